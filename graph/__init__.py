@@ -1,0 +1,1 @@
+"""graph: measurements -> estimates (GTSAM smoother, classic EKF) and their comparison."""
