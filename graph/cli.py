@@ -1,0 +1,204 @@
+"""The command line: parse, call the library, print. Exit codes: 0 success, 1 bad input (one line,
+no traceback), 2 usage error, 130 interrupted."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+from frontends import FlightError
+
+log = logging.getLogger("tagsmooth")
+
+
+class Progress:
+    """A one-line progress bar on a terminal; a few plain lines elsewhere (CI logs)."""
+
+    def __init__(self, enabled: bool = True, stream=sys.stderr):
+        self.stream, self.enabled = stream, enabled
+        self.tty = enabled and stream.isatty()
+        self._last, self._stage, self._t0, self._pct = 0.0, None, time.monotonic(), -1
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if stage != self._stage:
+            if self._stage is not None and self.tty:
+                self.stream.write("\n")
+            self._stage, self._t0, self._pct = stage, now, -1
+        if total <= 0:
+            return
+        pct = int(100 * done / total)
+        if self.tty:
+            if now - self._last < 0.1 and done < total:
+                return
+            self._last = now
+            bar = "#" * (pct // 4) + "-" * (25 - pct // 4)
+            self.stream.write(f"\r{stage:>8} [{bar}] {done}/{total} {now - self._t0:5.1f}s")
+            if done >= total:
+                self.stream.write("\n")
+            self.stream.flush()
+        elif pct // 25 != self._pct // 25 or done >= total:
+            self._pct = pct
+            if now - self._t0 > 1.0 or done >= total:
+                self.stream.write(f"{stage}: {done}/{total} ({now - self._t0:.1f} s)\n")
+                self.stream.flush()
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _version() -> str:
+    try:
+        return metadata.version("tagsmooth")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="tagsmooth", description="State estimation over an AprilTag mat: GTSAM smoother vs classic EKF.")
+    p.add_argument("--version", action="version", version=f"tagsmooth {_version()}")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or log lines")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("run", help="estimate a flight with every estimator and compare against truth",
+                       description="Run vision, EKF, online and offline smoother on one flight; write "
+                                   "trajectories/*.csv, metrics.json, figures and report.html.")
+    r.add_argument("flight", nargs="?", help="course studentdata .mat, vision-estimate .mat (with --truth), "
+                                             "or tagsmooth .npz; default: the embedded demo flight")
+    r.add_argument("--truth", help="Vicon file for a vision-estimate flight")
+    r.add_argument("--config", help="TOML configuration (see README: configuration)")
+    r.add_argument("--calib", help="course parameters.txt to use instead of the default calibration")
+    r.add_argument("--out", default="tagsmooth-out", help="output directory (default: %(default)s)")
+    r.add_argument("--mode", choices=("online", "offline", "both"), default="both")
+    r.add_argument("--estimators", nargs="+", metavar="NAME",
+                   help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother")
+    r.add_argument("--t0", type=float, default=None, help="start time (s, log clock)")
+    r.add_argument("--t1", type=float, default=None, help="end time (s, log clock)")
+
+    s = sub.add_parser("simulate", help="write a synthetic flight in the course studentdata format",
+                       description="Simulate a flight over the mat and write it as a course studentdata .mat "
+                                   "(with Vicon truth inside), or as a tagsmooth .npz.")
+    s.add_argument("out", help="output file (.mat: course format; .npz: tagsmooth format)")
+    s.add_argument("--trajectory", default="figure8",
+                   help="hover, figure8, lawnmower, fast_yaw, or a file of t x y z roll pitch yaw (default: %(default)s)")
+    s.add_argument("--duration", type=float, default=None, help="seconds (default: the preset's)")
+    s.add_argument("--height", type=float, default=None, help="flight height over the mat, m")
+    s.add_argument("--rate", type=float, default=50.0, help="packet rate, Hz")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--pixel-noise", type=float, default=0.5, help="corner noise, px")
+    s.add_argument("--no-images", action="store_true", help="corners and IMU only")
+    s.add_argument("--no-jitter", action="store_true", help="regular packet times")
+    s.add_argument("--wrong-id-rate", type=float, default=0.0, help="fraction of tags given a wrong id")
+    s.add_argument("--drop-rate", type=float, default=0.0, help="fraction of packets dropped")
+    s.add_argument("--off-mat", type=float, nargs=2, metavar=("T0", "T1"), help="no tags in view in this interval")
+    s.add_argument("--acc-in-g", action="store_true", help="write accelerometer in g (older logs)")
+    s.add_argument("--drpy", action="store_true", help="name the gyro field drpy (older logs)")
+    s.add_argument("--rgb", action="store_true", help="write 3-channel images")
+
+    b = sub.add_parser("bench", help="time the online pipeline and the smoothers (see README: speed)",
+                       description="Per-stage time per frame, real-time factor, peak memory and the ratios of issue 6.")
+    b.add_argument("flight", nargs="?", help="flight file (default: the demo flight)")
+    b.add_argument("--truth")
+    b.add_argument("--out", default=None, help="write the figures as JSON here")
+    b.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+    return p
+
+
+def _load_flight(args, config):
+    from frontends.calib import Calibration
+    calib = Calibration.from_parameters_txt(args.calib) if getattr(args, "calib", None) else config.calibration_obj()
+    if args.flight is None:
+        if args.truth:
+            raise FlightError("--truth needs a FLIGHT")
+        from frontends.demo import demo_flight
+        flight = demo_flight()
+    else:
+        from frontends.readers import read_flight
+        flight = read_flight(args.flight, truth=args.truth, calib=calib, config=config)
+    return flight
+
+
+def cmd_run(args) -> int:
+    from frontends.config import Config
+    from .report import write_run
+    from .runner import run, select
+
+    config = Config.load(args.config) if args.config else Config()
+    try:
+        select(args.estimators, args.mode)
+    except ValueError as e:
+        print(f"tagsmooth run: error: {e}", file=sys.stderr)
+        return 2
+    log.info("configuration: %s", json.dumps(config.resolved(), default=str))
+    flight = _load_flight(args, config)
+    if args.t0 is not None or args.t1 is not None:
+        flight = flight.slice_time(args.t0 if args.t0 is not None else -float("inf"),
+                                   args.t1 if args.t1 is not None else float("inf"))
+    if len(flight) < 2:
+        raise FlightError(f"{args.flight or 'demo'}: fewer than 2 usable packets")
+    log.info("%s", flight.summary_text())
+    progress = Progress(enabled=not args.quiet)
+    result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress)
+    m = write_run(result, args.out, config)
+    if not args.quiet:
+        print(f"{'estimate':<20}{'pos RMSE [cm]':>14}{'rot RMSE [deg]':>16}{'vel RMSE [cm/s]':>17}{'frames':>8}")
+        for n, e in m["estimates"].items():
+            f = lambda v, s=1.0: f"{v * s:.2f}" if isinstance(v, float) and v == v else "-"
+            print(f"{n:<20}{f(e['position_rmse_m'], 100):>14}{f(e['rotation_rmse_deg']):>16}"
+                  f"{f(e['velocity_rmse_mps'], 100):>17}{e['frames']:>8}")
+        t = m["timing"]
+        print(f"real-time factor (online) {t['real_time_factor_online']:.1f}; outputs in {Path(args.out).resolve()}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from frontends.readers import save_flight
+    from frontends.simulate import SimOptions, parse_trajectory, simulate, write_studentdata
+
+    traj = parse_trajectory(args.trajectory, duration=args.duration, height=args.height)
+    opts = SimOptions(rate_hz=args.rate, seed=args.seed, pixel_noise_px=args.pixel_noise, images=not args.no_images,
+                      jitter=not args.no_jitter, wrong_id_rate=args.wrong_id_rate, drop_rate=args.drop_rate,
+                      off_mat=tuple(args.off_mat) if args.off_mat else None, acc_in_g=args.acc_in_g,
+                      gyro_field="drpy" if args.drpy else "omg", rgb=args.rgb)
+    flight = simulate(traj, None, opts)
+    out = Path(args.out)
+    if out.suffix == ".npz":
+        save_flight(flight, out)
+    else:
+        write_studentdata(flight, out)
+    if not args.quiet:
+        print(flight.summary_text())
+        print(f"wrote {out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import main as bench_main
+    return bench_main(args)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr)
+    try:
+        return {"run": cmd_run, "simulate": cmd_simulate, "bench": cmd_bench}[args.command](args)
+    except FlightError as e:
+        print(f"tagsmooth: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

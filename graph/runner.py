@@ -1,0 +1,167 @@
+"""One runner for every estimator: a flight's frames go through the frontends once, online, and
+the very same ``Frame`` values are added to every estimator (DESIGN.md: one interface, one runner).
+
+Estimates produced (names of the output contract, plus optional extras):
+    vision              the raw per-frame tag pose; velocity = the flow twist rotated into the world
+    ekf                 the classic EKF ("filter 1": pose + twist), causal
+    ekf_twist           EKF "filter 2" (twist only), when asked for
+    smoother_online     iSAM2, the estimate available right after each frame's update (causal)
+    smoother_fixed_lag  bounded-window online smoother, when asked for
+    smoother            the offline smoother over the whole flight (batch LM), with marginals
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+import tracemalloc
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from frontends.config import Config
+from frontends.flight import Flight
+from frontends.geometry import make_T
+
+from .estimate import State, TrajectoryEstimate
+
+log = logging.getLogger("tagsmooth")
+
+ONLINE = ("vision", "ekf", "ekf_twist", "smoother_online", "smoother_fixed_lag")
+OFFLINE = ("smoother",)
+ALL = ONLINE + OFFLINE
+DEFAULT = ("vision", "ekf", "smoother_online", "smoother")
+
+
+@dataclass
+class RunResult:
+    flight: Flight
+    estimates: dict                      # name -> TrajectoryEstimate
+    frames: list                         # the Frame values every estimator saw
+    timing: dict = field(default_factory=dict)
+    latencies: dict = field(default_factory=dict)   # name -> per-frame seconds
+    stats: dict = field(default_factory=dict)       # name -> estimator stats
+    frontend_timings: dict = field(default_factory=dict)
+
+
+def select(estimators=None, mode: str = "both") -> tuple:
+    if mode not in ("online", "offline", "both"):
+        raise ValueError(f"mode must be online, offline or both, got {mode!r}")
+    names = tuple(estimators) if estimators else DEFAULT
+    unknown = [n for n in names if n not in ALL]
+    if unknown:
+        raise ValueError(f"unknown estimator {unknown[0]!r} (choose from {', '.join(ALL)})")
+    if mode == "online":
+        names = tuple(n for n in names if n in ONLINE)
+    elif mode == "offline":
+        names = tuple(n for n in names if n in OFFLINE or n == "vision")
+    return names
+
+
+def vision_state(frame) -> State | None:
+    """The raw measurement as a state: tag pose, and the twist's velocity rotated into the world."""
+    tp = frame.tag_pose
+    if tp is None:
+        return None
+    R = tp.T_world_body[:3, :3]
+    cov = np.full((9, 9), np.nan)
+    cov[:6, :6] = tp.cov
+    v = np.full(3, np.nan)
+    if frame.twist is not None:
+        v = R @ frame.twist.v_body
+        cv = frame.twist.cov[3:, 3:]
+        cov[6:, 6:] = R @ cv @ R.T
+        cov[:6, 6:] = 0.0
+        cov[6:, :6] = 0.0
+    return State(frame.t, tp.T_world_body, v, None, cov)
+
+
+def _make_online(name: str, config: Config, flight: Flight):
+    from .ekf import Ekf
+    from .smoother import Smoother
+
+    calib, imu = flight.calib, flight.has_imu
+    if name == "ekf":
+        cfg = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant="filter1"))
+        return Ekf(cfg, calib=calib, has_imu=imu)
+    if name == "ekf_twist":
+        cfg = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant="filter2"))
+        return Ekf(cfg, calib=calib, has_imu=imu)
+    if name == "smoother_online":
+        return Smoother(config, calib=calib, has_imu=imu, mode="online")
+    if name == "smoother_fixed_lag":
+        return Smoother(config, calib=calib, has_imu=imu, mode="fixed_lag")
+    raise ValueError(name)
+
+
+def run(flight: Flight, config: Config | None = None, estimators=None, mode: str = "both",
+        progress=None, trace_memory: bool = False) -> RunResult:
+    """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
+
+    progress: optional callable ``progress(stage, done, total)``.
+    """
+    from frontends.pipeline import FramePipeline
+
+    config = config or Config()
+    names = select(estimators, mode)
+    online = {n: _make_online(n, config, flight) for n in names if n in ONLINE and n != "vision"}
+    states = {n: [] for n in online}
+    lat = {n: [] for n in online}
+    vision = []
+    frames = []
+    if trace_memory:
+        tracemalloc.start()
+    t_start = time.perf_counter()
+    pipe = FramePipeline(flight, config)
+    n_total = len(flight)
+    t_front = 0.0
+    it = iter(pipe.frames())
+    while True:
+        t0 = time.perf_counter()
+        try:
+            frame = next(it)
+        except StopIteration:
+            break
+        t_front += time.perf_counter() - t0
+        frames.append(frame)
+        vision.append(vision_state(frame))
+        for n, est in online.items():
+            t0 = time.perf_counter()
+            est.add(frame)
+            s = est.estimate()
+            lat[n].append(time.perf_counter() - t0)
+            states[n].append(s)
+        if progress is not None:
+            progress("online", len(frames), n_total)
+    t_online = time.perf_counter() - t_start
+    t = np.array([f.t for f in frames])
+    estimates = {}
+    if "vision" in names:
+        estimates["vision"] = TrajectoryEstimate.from_states("vision", t, vision)
+    for n in online:
+        estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
+    timing = {"frontends_s": t_front, "online_total_s": t_online}
+    if "smoother" in names:
+        from .smoother import smooth_offline
+
+        if progress is not None:
+            progress("offline", 0, 1)
+        t0 = time.perf_counter()
+        estimates["smoother"] = smooth_offline(frames, config, calib=flight.calib, has_imu=flight.has_imu)
+        estimates["smoother"].name = "smoother"
+        timing["offline_s"] = time.perf_counter() - t0
+        if progress is not None:
+            progress("offline", 1, 1)
+    for n, v in lat.items():
+        timing[f"{n}_step_median_ms"] = 1e3 * float(np.median(v)) if v else float("nan")
+        timing[f"{n}_step_p99_ms"] = 1e3 * float(np.percentile(v, 99)) if v else float("nan")
+    dur = flight.duration
+    timing["flight_duration_s"] = dur
+    timing["real_time_factor_online"] = dur / t_online if t_online > 0 else float("inf")
+    if trace_memory:
+        timing["peak_memory_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+    ordered = {n: estimates[n] for n in ALL if n in estimates}
+    return RunResult(flight, ordered, frames, timing, lat,
+                     {n: getattr(e, "stats", {}) for n, e in online.items()},
+                     {k: list(v) for k, v in getattr(pipe, "timings", {}).items()})

@@ -1,0 +1,119 @@
+"""Evaluation and output writing: metrics equal an independent computation; NEES of samples drawn
+from the stated covariance is chi-square; outputs are replaced as a whole, never mixed."""
+import json
+import os
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from frontends.flight import Truth
+from frontends.geometry import make_T, so3_exp
+from graph.estimate import State, TrajectoryEstimate
+from graph.evaluate import chi2_interval, errors, metrics
+from graph.io import CSV_HEADER, OutputDir, read_trajectory_csv, trajectory_csv
+
+
+def _truth(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 4, n)
+    p = np.column_stack([np.sin(t), np.cos(t), 1 + 0.1 * t])
+    R = Rotation.from_rotvec(0.3 * rng.standard_normal((n, 3))).as_matrix()
+    v = np.column_stack([np.cos(t), -np.sin(t), 0.1 * np.ones(n)])
+    return Truth(t, p, R, v)
+
+
+def test_perfect_estimate_has_zero_error():
+    tr = _truth()
+    est = TrajectoryEstimate("x", tr.t, tr.p_world_body.copy(), tr.R_world_body.copy(), tr.v_world.copy())
+    m = metrics(est, tr)
+    assert m["frames"] == len(tr)
+    assert m["position_rmse_m"] < 1e-12 and m["rotation_rmse_deg"] < 1e-6 and m["velocity_rmse_mps"] < 1e-12
+
+
+def test_known_offsets_give_known_rmse_and_nan_rows_are_excluded():
+    tr = _truth()
+    dp = np.array([0.03, -0.04, 0.0])           # 5 cm
+    ang = np.radians(2.0)
+    R = tr.R_world_body @ so3_exp([0, 0, ang])
+    est = TrajectoryEstimate("x", tr.t, tr.p_world_body + dp, R, tr.v_world + [0.1, 0, 0])
+    est.p_world_body[:10] = np.nan              # an estimate that does not exist there
+    m = metrics(est, tr)
+    assert m["frames"] == len(tr) - 10
+    assert m["position_rmse_m"] == pytest.approx(0.05, rel=1e-9)
+    assert m["rotation_rmse_deg"] == pytest.approx(2.0, rel=1e-6)
+    assert m["velocity_rmse_mps"] == pytest.approx(0.1, rel=1e-9)
+
+
+def test_nees_of_consistent_estimate_is_inside_chi2_interval():
+    rng = np.random.default_rng(3)
+    tr = _truth(n=2000)
+    n = len(tr)
+    A = rng.standard_normal((9, 9)) * 0.02
+    C = A @ A.T + np.diag([1e-4] * 3 + [4e-4] * 3 + [1e-3] * 3)
+    L = np.linalg.cholesky(C)
+    e = rng.standard_normal((n, 9)) @ L.T          # the truth = est (+) e
+    states = []
+    for k in range(n):
+        # est = truth (-) e, so that T_true = T_est Exp(xi) with xi = e[:6]
+        R_est = tr.R_world_body[k] @ so3_exp(e[k, :3]).T
+        p_est = tr.p_world_body[k] - R_est @ e[k, 3:6] + 0.0
+        # pose_error is first order in xi; use small errors so linearisation holds
+        states.append(State(tr.t[k], make_T(R_est, p_est), tr.v_world[k] - e[k, 6:], None, C))
+    est = TrajectoryEstimate.from_states("x", tr.t, states)
+    err = errors(est, tr)
+    lo, hi = chi2_interval(9, n)
+    assert lo < np.nanmean(err.nees) < hi
+    lo6, hi6 = chi2_interval(6, n)
+    assert lo6 < np.nanmean(err.nees_pose) < hi6
+    # an overconfident covariance is caught
+    est.cov[:] = C / 4
+    assert np.nanmean(errors(est, tr).nees) > hi
+
+
+def test_csv_round_trip_and_header(tmp_path):
+    tr = _truth(n=50)
+    est = TrajectoryEstimate("x", tr.t, tr.p_world_body, tr.R_world_body, tr.v_world)
+    est.v_world[5] = np.nan
+    p = tmp_path / "a.csv"
+    p.write_text(trajectory_csv(est))
+    assert p.read_text().splitlines()[0] == CSV_HEADER
+    back = read_trajectory_csv(p)
+    np.testing.assert_allclose(back["p"], tr.p_world_body, atol=1e-15)
+    assert np.isnan(back["v"][5]).all()
+    q = back["q_wxyz"]
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    assert np.all(q[:, 0] >= 0)
+    R = Rotation.from_quat(q, scalar_first=True).as_matrix()
+    np.testing.assert_allclose(R, tr.R_world_body, atol=1e-12)
+
+
+def test_output_dir_replaces_whole_run_and_keeps_foreign_files(tmp_path):
+    out = tmp_path / "out"
+    with OutputDir(out) as od:
+        od.write_text("trajectories/a.csv", "1")
+        od.write_text("trajectories/b.csv", "2")
+        od.write_text("metrics.json", json.dumps({"run": 1}))
+        od.commit()
+    (out / "notes.txt").write_text("mine")
+    with OutputDir(out) as od:
+        od.write_text("trajectories/a.csv", "3")
+        od.write_text("metrics.json", json.dumps({"run": 2}))
+        od.commit()
+    assert sorted(p.name for p in (out / "trajectories").iterdir()) == ["a.csv"]   # b.csv of run 1 is gone
+    assert json.loads((out / "metrics.json").read_text()) == {"run": 2}
+    assert (out / "notes.txt").read_text() == "mine"
+    assert not [p for p in out.iterdir() if p.name.startswith(".tagsmooth-staging")]
+
+
+def test_interrupted_output_leaves_previous_run_untouched(tmp_path):
+    out = tmp_path / "out"
+    with OutputDir(out) as od:
+        od.write_text("metrics.json", "old")
+        od.commit()
+    with pytest.raises(KeyboardInterrupt):
+        with OutputDir(out) as od:
+            od.write_text("metrics.json", "new")
+            raise KeyboardInterrupt
+    assert (out / "metrics.json").read_text() == "old"
+    assert sorted(os.listdir(out)) == ["metrics.json"]
