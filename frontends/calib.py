@@ -15,6 +15,7 @@ import numpy as np
 from . import FlightError
 from .geometry import make_T
 
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
 K_COURSE = np.array([[311.0520, 0.0, 201.8724], [0.0, 311.3885, 113.6210], [0.0, 0.0, 1.0]])
 
 
@@ -46,7 +47,10 @@ class Camera:
         """Pixels (N, 2) -> normalised image coordinates (N, 2) (undistorted, z = 1 plane)."""
         px = np.asarray(px, dtype=float).reshape(-1, 2)
         if self.has_distortion:
-            return cv2.undistortPoints(px.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
+            # OpenCV's default is 5 fixed-point iterations without a convergence test (~0.05 px
+            # off with the course's strong k1); iterate to convergence instead.
+            return cv2.undistortPoints(px.reshape(-1, 1, 2), self.K, self.dist,
+                                       criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
         return px @ self.K_inv[:2, :2].T + self.K_inv[:2, 2]
 
     def distort_normalized(self, xy) -> np.ndarray:

@@ -91,6 +91,8 @@ class Flight:
     on-board attitude; each None when the log has no such field.
     vision: per-packet vision estimates (measurement-level flights) or None.
     skipped: (packet index in the file, reason) for every packet the reader dropped.
+    meta: provenance and extras (JSON-able values, numpy arrays, lists of arrays); the keys named
+    in meta['packet_arrays'] hold one entry per packet and are subset with the packets.
     """
 
     name: str
@@ -139,13 +141,19 @@ class Flight:
         vision = None
         if self.vision is not None:
             vision = VisionEstimates(self.vision.T_world_body[idx], self.vision.v_cam[idx], self.vision.omega_cam[idx])
+        # per-packet meta entries (listed in meta['packet_arrays']) follow the packets
+        meta = dict(self.meta)
+        for k in meta.get("packet_arrays", ()):
+            v = meta.get(k)
+            if v is not None:
+                meta[k] = v[idx] if isinstance(v, np.ndarray) else [v[i] for i in idx]
         return replace(
             self,
             t=self.t[idx],
             tags=[self.tags[i] for i in idx],
             images=None if self.images is None else [self.images[i] for i in idx],
             gyro=take(self.gyro), accel=take(self.accel), rpy=take(self.rpy),
-            vision=vision, skipped=list(self.skipped), meta=dict(self.meta),
+            vision=vision, skipped=list(self.skipped), meta=meta,
         )
 
     def longest_gap_without_tags(self) -> float:

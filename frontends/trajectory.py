@@ -79,10 +79,18 @@ def _sinusoids(centre, amp, omega, phase):
 
 
 def _ramp(duration, t_ramp=2.0):
-    """Smooth 0 -> 1 blend over the first t_ramp seconds (C2), so flights start from rest."""
+    """Smooth 0 -> 1 blend over the first t_ramp seconds, so flights start from rest.
+
+    C4 (s' = 630 x^4 (1-x)^4): the attitude follows the acceleration, so the body rate depends on
+    the jerk and the angular acceleration on the snap; a C2 blend made the body rate jump by
+    ~0.7 rad/s at t_ramp (a step the gyro would see), C4 keeps rate and its derivative continuous.
+    """
     def s(t):
         x = np.clip(np.asarray(t) / t_ramp, 0, 1)
-        return x**3 * (10 - 15 * x + 6 * x**2), (30 * x**2 * (1 - x) ** 2) / t_ramp, (60 * x * (1 - x) * (1 - 2 * x)) / t_ramp**2
+        val = x**5 * (126 - 420 * x + 540 * x**2 - 315 * x**3 + 70 * x**4)
+        d1 = 630 * x**4 * (1 - x) ** 4 / t_ramp
+        d2 = 2520 * x**3 * (1 - x) ** 3 * (1 - 2 * x) / t_ramp**2
+        return val, d1, d2
     return s
 
 
