@@ -7,6 +7,7 @@ simulator. ``Config.resolved()`` gives the full, resolved configuration for the 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,20 +28,39 @@ class TagPoseConfig:
     outlier_px: float = 4.0             # a tag whose corners miss by more than this is a wrong id
     min_tags: int = 1
     use_centre: bool = True             # use p0 as well as p1..p4
+    hypothesis_gate_px: float = 12.0    # consensus over tags: a tag agrees with another's pose (px)
+    sigma_prior_dof: float = 20.0       # weight (pseudo-residuals) of pixel_sigma_px in the pooled sigma
 
 
 @dataclass
 class FlowConfig:
-    max_corners: int = 200
+    # KLT dominates the cost (tracks x window area x levels): 100 tracks, a 13 px window,
+    # 3 pyramid levels and 10 iterations keep the twist within ~1-3 cm/s on simulated flights
+    # (0.5-1.2 m, fast yaw included) at about a third of the cost of 200 tracks with 21 px
+    # windows (tests/bench_frontends.py); 2 levels lose tracks at 0.5 m altitude.
+    max_corners: int = 100
     grid: tuple = (4, 6)                # corner detection grid (rows, cols)
-    klt_win_px: int = 21
-    klt_levels: int = 3
+    klt_win_px: int = 13
+    klt_levels: int = 3                 # OpenCV maxLevel: 3 = four pyramid images
+    klt_levels_predicted: int = 1       # maxLevel when KLT starts from the twist's prediction
     fb_max_px: float = 1.0              # forward-backward check
     ransac_p_success: float = 0.99
     ransac_eps: float = 0.7             # assumed inlier ratio (course: 0.7)
     ransac_threshold_px: float = 1.5    # inlier residual threshold on flow displacement (px)
     min_inliers: int = 10
     detector: str = "fast"              # "fast" or "shi-tomasi"
+    fast_threshold: int = 20            # FAST intensity threshold (grey levels)
+    min_distance_px: float = 5.0        # Shi-Tomasi minimum corner spacing
+    border_px: int = 8                  # no corners closer than this to the image edge
+    klt_iters: int = 10                 # KLT stopping: iterations per level ...
+    klt_eps: float = 0.03               # ... or update below this (px)
+    ransac_max_iters: int = 300         # cap on the adaptive RANSAC hypothesis count
+    min_sigma_px: float = 0.05          # floor of the residual sigma in the twist covariance (px)
+    min_inv_depth: float = 0.02         # tracks must meet the mat closer than 1/this (m)
+    max_dt: float = 0.25                # no twist across a larger frame gap (s)
+    seed: int = 0                       # RANSAC sampling
+    redetect_fraction: float = 0.7      # keep tracking the surviving tracks until fewer than this
+    #                                     fraction of the last detection is left, then detect anew
 
 
 @dataclass
@@ -59,34 +79,51 @@ class MeasurementNoise:
     """Noise of measurements that come without a covariance (vision-estimate files)."""
     vision_rot_sigma: float = 0.01      # rad
     vision_pos_sigma: float = 0.01      # m
-    vision_omega_sigma: float = 0.1     # rad/s
-    vision_vel_sigma: float = 0.05      # m/s
+    vision_omega_sigma: float = 0.4     # rad/s (dataset1: 0.2 white, and it lags Vicon by ~1-2 frames)
+    vision_vel_sigma: float = 0.1       # m/s (dataset1: 0.03-0.065, time-correlated, lags Vicon ~50 ms)
     cov_scale_tagpose: float = 1.0      # inflation applied to frontend covariances
     cov_scale_twist: float = 1.0
 
 
 @dataclass
 class SmootherConfig:
-    huber_k: float = 1.345              # robust kernel on tag-pose priors (sigmas)
+    """Factor-graph smoother (graph/smoother.py). Sigmas are 1-sigma, SI units."""
+    huber_k: float = 4.0                # Huber threshold on the Mahalanobis norm of the 6-D tag-pose
+    #                                     residual (chi with 6 dof when consistent: mean 2.35, 99 % below 4.0)
     use_twist: bool = True
-    const_vel_accel_sigma: float = 2.0  # m/s²/sqrt(Hz): motion model without IMU
-    const_vel_alpha_sigma: float = 4.0  # rad/s²/sqrt(Hz)
+    const_vel_accel_sigma: float = 0.25  # m/s²/sqrt(Hz): motion model without IMU (white acceleration)
+    const_vel_alpha_sigma: float = 4.0  # rad/s²/sqrt(Hz): random walk of the body rate (no IMU)
+    const_vel_omega_sigma: float = 0.02  # rad/s/sqrt(Hz): white rotation jitter on top (no IMU)
+    const_vel_prior_omega_sigma: float = 1.0  # rad/s: prior on the body rate at the first frame (no IMU)
     prior_rot_sigma: float = 0.05
     prior_pos_sigma: float = 0.05
     prior_vel_sigma: float = 0.5
     prior_gyro_bias_sigma: float = 0.02
     prior_accel_bias_sigma: float = 0.2
-    relinearize_threshold: float = 0.01
+    relinearize_threshold: float = 0.05  # iSAM2 relinearises a variable whose delta exceeds this
+    #                                      (rad, m, m/s, bias units): 0.01 re-eliminates ~1000 old states
+    #                                      at times (p99 16 ms); offline smoothing converges fully anyway
+    relinearize_skip: int = 1           # iSAM2: check for relinearisation every n updates
+    online_cov: bool = True             # marginal covariance of the newest state after each update
     lag_s: float = 2.0                  # fixed-lag window
+    fixed_lag: str = "incremental"      # "incremental" (gtsam IncrementalFixedLagSmoother) or "batch"
 
 
 @dataclass
 class EkfConfig:
+    """Classic 15-state EKF (graph/ekf.py); priors and the no-IMU model as in [smoother]."""
     variant: str = "filter1"            # "filter1": pose + twist; "filter2": twist only
     use_twist: bool = True
+    use_twist_omega: bool = True        # fuse the twist's angular rate too (gyro bias / body rate)
     gate_chi2_p: float = 0.0            # 0 disables gating; else the chi-square tail probability
-    const_vel_accel_sigma: float = 2.0
-    const_vel_alpha_sigma: float = 4.0
+    gate_reinit_after: int = 10         # consecutive rejected pose updates that re-initialise the filter
+    const_vel_accel_sigma: float = 0.25  # m/s²/sqrt(Hz)
+    const_vel_alpha_sigma: float = 4.0  # rad/s²/sqrt(Hz)
+    const_vel_omega_sigma: float = 0.02  # rad/s/sqrt(Hz)
+    const_vel_prior_omega_sigma: float = 1.0  # rad/s
+    prior_vel_sigma: float = 0.5        # m/s, when the first frame has no twist
+    prior_gyro_bias_sigma: float = 0.02
+    prior_accel_bias_sigma: float = 0.2
 
 
 @dataclass
@@ -139,16 +176,27 @@ class Config:
         def positive(section, *names):
             for n in names:
                 v = getattr(getattr(self, section), n)
-                if not (isinstance(v, (int, float)) and v > 0):
-                    raise FlightError(f"{source}: {section}.{n}: must be > 0, got {v!r}")
+                if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                    raise FlightError(f"{source}: {section}.{n}: must be > 0 and finite, got {v!r}")
         positive("imu", "gyro_sigma", "accel_sigma", "gyro_bias_walk", "accel_bias_walk", "gravity")
-        positive("tagpose", "pixel_sigma_px", "outlier_px")
-        positive("flow", "max_corners", "klt_win_px", "fb_max_px", "ransac_threshold_px", "min_inliers")
+        positive("tagpose", "pixel_sigma_px", "outlier_px", "hypothesis_gate_px")
+        positive("flow", "max_corners", "klt_win_px", "fb_max_px", "ransac_threshold_px", "min_inliers",
+                 "klt_iters", "klt_eps", "ransac_max_iters", "min_sigma_px", "min_inv_depth", "max_dt")
+        if not self.tagpose.sigma_prior_dof >= 0 or not 0 <= self.flow.redetect_fraction <= 1:
+            raise FlightError(f"{source}: tagpose.sigma_prior_dof must be >= 0 and flow.redetect_fraction in [0, 1]")
         positive("noise", "vision_rot_sigma", "vision_pos_sigma", "vision_omega_sigma", "vision_vel_sigma",
                  "cov_scale_tagpose", "cov_scale_twist")
         positive("smoother", "huber_k", "prior_rot_sigma", "prior_pos_sigma", "prior_vel_sigma",
                  "prior_gyro_bias_sigma", "prior_accel_bias_sigma", "lag_s", "const_vel_accel_sigma",
-                 "const_vel_alpha_sigma")
+                 "const_vel_alpha_sigma", "const_vel_omega_sigma", "const_vel_prior_omega_sigma",
+                 "relinearize_threshold", "relinearize_skip")
+        positive("ekf", "const_vel_accel_sigma", "const_vel_alpha_sigma", "const_vel_omega_sigma",
+                 "const_vel_prior_omega_sigma", "prior_vel_sigma", "prior_gyro_bias_sigma",
+                 "prior_accel_bias_sigma", "gate_reinit_after")
+        if not 0 <= self.ekf.gate_chi2_p < 1:
+            raise FlightError(f"{source}: ekf.gate_chi2_p: must lie in [0, 1), got {self.ekf.gate_chi2_p!r}")
+        if self.smoother.fixed_lag not in ("incremental", "batch"):
+            raise FlightError(f"{source}: smoother.fixed_lag: must be 'incremental' or 'batch', got {self.smoother.fixed_lag!r}")
         if not 0 < self.flow.ransac_p_success < 1 or not 0 < self.flow.ransac_eps < 1:
             raise FlightError(f"{source}: flow.ransac_p_success and flow.ransac_eps must lie in (0, 1)")
         if self.imu.accel_unit not in ("auto", "mps2", "g"):
@@ -157,6 +205,22 @@ class Config:
             raise FlightError(f"{source}: ekf.variant: must be 'filter1' or 'filter2', got {self.ekf.variant!r}")
         if self.flow.detector not in ("fast", "shi-tomasi"):
             raise FlightError(f"{source}: flow.detector: must be 'fast' or 'shi-tomasi', got {self.flow.detector!r}")
+        for key, v, lo in (("flow.klt_levels", self.flow.klt_levels, 0), ("flow.border_px", self.flow.border_px, 0),
+                           ("flow.fast_threshold", self.flow.fast_threshold, 0), ("tagpose.min_tags", self.tagpose.min_tags, 1)):
+            if not v >= lo:
+                raise FlightError(f"{source}: {key}: must be >= {lo}, got {v!r}")
+        if not (len(self.flow.grid) == 2 and all(isinstance(g, int) and g >= 1 for g in self.flow.grid)):
+            raise FlightError(f"{source}: flow.grid: must be [rows, cols] of positive integers, got {list(self.flow.grid)!r}")
+        if self.calibration:
+            # built here so that a broken [calibration] names the configuration file
+            from .calib import Calibration
+            try:
+                Calibration.from_dict(self.calibration, source)
+            except FlightError as e:
+                msg = str(e)
+                raise FlightError(msg if msg.startswith(source) else f"{source}: calibration: {msg}") from None
+            except (TypeError, ValueError, KeyError) as e:
+                raise FlightError(f"{source}: calibration: {e}") from None
 
     def resolved(self) -> dict:
         return dataclasses.asdict(self)
@@ -181,8 +245,13 @@ def _section(typ, d: dict, where: str):
         elif isinstance(default, (int, float)):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise FlightError(f"{where}.{k}: must be a number, got {v!r}")
-            v = type(default)(v) if isinstance(default, float) or float(v).is_integer() else v
+            if isinstance(default, int) and not float(v).is_integer():
+                raise FlightError(f"{where}.{k}: must be an integer, got {v!r}")
+            v = type(default)(v)
         elif isinstance(default, tuple):
+            if not (isinstance(v, list) and len(v) == len(default)
+                    and all(isinstance(x, type(y)) and not isinstance(x, bool) for x, y in zip(v, default))):
+                raise FlightError(f"{where}.{k}: must be a list like {list(default)!r}, got {v!r}")
             v = tuple(v)
         elif isinstance(default, str) and not isinstance(v, str):
             raise FlightError(f"{where}.{k}: must be a string, got {v!r}")

@@ -19,10 +19,12 @@ def _check(name: str, value, shape, *, spd: bool = False) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name}: not finite")
     if spd:
-        if not np.allclose(a, a.T, rtol=1e-6, atol=1e-12):
+        # np.allclose(a, a.T, rtol=1e-6, atol=1e-12), spelled out: allclose's overhead was a
+        # sizeable part of building a measurement (every frame, several measurements)
+        if not (np.abs(a - a.T) <= 1e-12 + 1e-6 * np.abs(a.T)).all():
             raise ValueError(f"{name}: covariance is not symmetric")
         try:
             np.linalg.cholesky(a)

@@ -1,0 +1,219 @@
+"""Flight -> Frames, online: the frontends run frame by frame, as on the vehicle.
+
+``FramePipeline(flight, config).frames()`` yields one ``frontends.measurements.Frame`` per packet
+k (in time order), with
+
+- ``tag_pose``: from the tag detections of the packet (given in the log, or detected in its image
+  by ``frontends.detect`` when the log has images but no detections, or when asked), through
+  ``frontends.tagpose.estimate_tag_pose``; for measurement-level flights (the course
+  vision-estimate files, ``flight.vision``) the given body pose with the configured sigmas;
+- ``twist``: the optical-flow twist over [t_{k-1}, t_k] (``frontends.flow.FlowTracker``; needs
+  images and a body pose at k-1: the tag pose of k-1, or the latest one moved to t_{k-1} with
+  the latest twist, at most ``MAX_POSE_AGE_S`` old); for measurement-level flights the given
+  camera-frame velocities moved into the body frame by the same adjoint as the flow (t0 == t1);
+- ``imu``: the samples over [t_{k-1}, t_k) (``frontends.imu.ImuStream``), None for k = 0;
+- ``skipped``: why a measurement is missing (or flagged, e.g. an IMU gap).
+
+Covariances are scaled by ``config.noise.cov_scale_tagpose`` / ``cov_scale_twist``.
+``pipe.timings`` maps each stage (detection, tagpose, flow_corners, flow_klt, flow_ransac, imu,
+vision) to the list of its per-frame times (s), one entry per frame where the stage ran;
+``pipe.stats`` counts what was produced and why not.
+"""
+from __future__ import annotations
+
+import re
+import time
+from collections import Counter
+
+import cv2
+import numpy as np
+
+from .config import Config
+from .detect import detect_tags
+from .flow import FlowTracker, adjoint_body_cam, twist_cam_to_body
+from .imu import ImuStream
+from .measurements import Frame, TagPose, Twist
+from .tagpose import estimate_tag_pose
+
+__all__ = ["FramePipeline", "frames_list", "STAGES"]
+
+STAGES = ("detection", "tagpose", "flow_corners", "flow_klt", "flow_ransac", "imu", "vision")
+MAX_POSE_AGE_S = 1.0     # a pose older than this is not used for the depth of the flow
+
+
+def _so3_exp(w):
+    return cv2.Rodrigues(np.ascontiguousarray(w, dtype=float))[0]
+
+
+class FramePipeline:
+    """Turns a Flight into Frames, one at a time (see the module docstring).
+
+    use_detection: 'auto' (detect in the images when the log has images but no packet has tag
+    detections), True (always detect, ignoring given detections) or False (never).
+    clock: the timer of ``timings`` (``time.perf_counter``: wall time; ``time.process_time``:
+    CPU time of the process, which a loaded machine does not inflate).
+    """
+
+    def __init__(self, flight, config: Config | None = None, use_detection="auto", clock=time.perf_counter):
+        self.flight = flight
+        self._clock = clock       # stage timer: wall time by default, time.process_time for CPU time
+        self.config = config if config is not None else Config()
+        self.calib = self.config.calibration_obj(default=flight.calib)
+        if use_detection not in ("auto", True, False):
+            raise ValueError(f"use_detection must be 'auto', True or False, got {use_detection!r}")
+        if use_detection == "auto":
+            use_detection = bool(flight.vision is None and flight.has_images
+                                 and not any(len(g) for g in flight.tags))
+        self.use_detection = bool(use_detection) and flight.has_images
+        self.timings = {s: [] for s in STAGES}
+        self.stats = Counter()
+        self.reasons = Counter()
+
+    # ------------------------------------------------------------------------------------------
+    def frames(self):
+        """Generator of Frames k = 0..N-1 (fresh state on every call)."""
+        self.timings = {s: [] for s in STAGES}
+        self.stats, self.reasons = Counter(), Counter()
+        fl, cfg = self.flight, self.config
+        imu = ImuStream.from_flight(fl)
+        if fl.vision is not None:
+            make = self._vision_frame
+        else:
+            make = self._image_frame
+            self._tracker = FlowTracker(self.calib, cfg.flow, clock=self._clock) if fl.has_images else None
+            self._last_pose = None          # (t, T_world_body) of the latest tag pose
+            self._last_twist = None         # latest Twist
+        for k in range(len(fl)):
+            t = float(fl.t[k])
+            skipped = []
+            samples = None
+            if imu is not None and k > 0:
+                t0 = self._clock()
+                samples, info = imu.between(float(fl.t[k - 1]), t)
+                self.timings["imu"].append(self._clock() - t0)
+                if samples is None:
+                    skipped.append(f"imu: {info.get('reason', 'none')}")
+                elif info["gap"]:
+                    skipped.append(f"imu: gap, a sample held {info['max_hold_s']:.3f} s")
+                    self.stats["imu_gaps"] += 1
+                if info.get("nan_skipped"):
+                    skipped.append(f"imu: {info['nan_skipped']} non-finite sample(s) skipped")
+            tag_pose, twist = make(k, t, skipped)
+            self.stats["frames"] += 1
+            self.stats["tag_poses"] += tag_pose is not None
+            self.stats["twists"] += twist is not None
+            self.stats["imu"] += samples is not None
+            for s in skipped:   # counted by kind: numbers and id lists blanked out
+                self.reasons[re.sub(r"\[[^\]]*\]|-?\d+(\.\d+)?", "#", s)] += 1
+            yield Frame(k, t, tag_pose, twist, samples, tuple(skipped))
+
+    # ------------------------------------------------------------------------------------------
+    def _image_frame(self, k, t, skipped):
+        fl, cfg = self.flight, self.config
+        image = fl.images[k] if fl.images is not None else None
+        # tags
+        if self.use_detection and image is not None:
+            t0 = self._clock()
+            tags = detect_tags(image, self.calib)
+            self.timings["detection"].append(self._clock() - t0)
+        else:
+            tags = fl.tags[k]
+        tag_pose = None
+        if len(tags):
+            t0 = self._clock()
+            tag_pose, why = estimate_tag_pose(t, tags.ids, tags.corners_px, self.calib, cfg.tagpose)
+            self.timings["tagpose"].append(self._clock() - t0)
+            if tag_pose is None:
+                skipped.append(f"tagpose: {why}")
+            else:
+                self.stats["tags_rejected"] += tag_pose.n_rejected
+                if tag_pose.n_rejected:
+                    skipped.append(f"tagpose: {why}")
+                tag_pose = _scaled_pose(tag_pose, cfg.noise.cov_scale_tagpose)
+        else:
+            skipped.append("tagpose: no tags" if image is not None or not self.use_detection else "tagpose: no image")
+        # flow
+        twist = None
+        if self._tracker is not None:
+            if image is None:
+                skipped.append("twist: no image")
+            else:
+                T_prev = self._pose_at(float(fl.t[k - 1])) if k > 0 else None
+                T_now = tag_pose.T_world_body if tag_pose is not None else None
+                twist, info = self._tracker.step(t, image, T_prev, T_now)
+                self.timings["flow_klt"].append(info["t_klt"])
+                if info.get("t_corners"):
+                    self.timings["flow_corners"].append(info["t_corners"])
+                if info["t_ransac"]:
+                    self.timings["flow_ransac"].append(info["t_ransac"])
+                if twist is None:
+                    if k > 0:
+                        skipped.append(f"twist: {info['reason']}")
+                else:
+                    twist = _scaled_twist(twist, cfg.noise.cov_scale_twist)
+                    self._last_twist = twist
+        if tag_pose is not None:
+            self._last_pose = (t, tag_pose.T_world_body)
+        return tag_pose, twist
+
+    def _pose_at(self, t):
+        """Body pose at time t for the depth of the flow: the latest tag pose (at or before t),
+        moved to t with the latest twist (first order, body frame), if not older than
+        MAX_POSE_AGE_S."""
+        if self._last_pose is None:
+            return None
+        t_p, T = self._last_pose
+        age = t - t_p
+        if age > MAX_POSE_AGE_S:
+            return None
+        if age > 0 and self._last_twist is not None:
+            T = T.copy()
+            R = T[:3, :3]
+            T[:3, 3] = T[:3, 3] + R @ (self._last_twist.v_body * age)
+            T[:3, :3] = R @ _so3_exp(self._last_twist.omega_body * age)
+        return T
+
+    # ------------------------------------------------------------------------------------------
+    def _vision_frame(self, k, t, skipped):
+        """Measurement-level flight: the given pose and camera-frame twist (course vision files)."""
+        t0 = self._clock()
+        v, nz = self.flight.vision, self.config.noise
+        T = v.T_world_body[k]
+        tag_pose = twist = None
+        if np.all(np.isfinite(T)):
+            cov = np.diag([nz.vision_rot_sigma**2] * 3 + [nz.vision_pos_sigma**2] * 3) * nz.cov_scale_tagpose
+            try:
+                tag_pose = TagPose(t, T, cov)
+            except ValueError as e:
+                skipped.append(f"tagpose: {e}")
+        else:
+            skipped.append("tagpose: vision pose not finite")
+        w_c, v_c = v.omega_cam[k], v.v_cam[k]
+        if np.all(np.isfinite(w_c)) and np.all(np.isfinite(v_c)):
+            T_bc = self.calib.T_body_cam
+            w_b, v_b = twist_cam_to_body(w_c, v_c, T_bc)
+            Ad = adjoint_body_cam(T_bc)
+            C = np.diag([nz.vision_omega_sigma**2] * 3 + [nz.vision_vel_sigma**2] * 3)
+            cov = Ad @ C @ Ad.T * nz.cov_scale_twist
+            twist = Twist(t, t, w_b, v_b, 0.5 * (cov + cov.T))
+        else:
+            skipped.append("twist: vision velocity not finite")
+        self.timings["vision"].append(self._clock() - t0)
+        return tag_pose, twist
+
+
+def _scaled_pose(p: TagPose, s: float) -> TagPose:
+    if s == 1.0:
+        return p
+    return TagPose(p.t, p.T_world_body, p.cov * s, p.tag_ids, p.reproj_rmse_px, p.n_rejected)
+
+
+def _scaled_twist(w: Twist, s: float) -> Twist:
+    if s == 1.0:
+        return w
+    return Twist(w.t0, w.t1, w.omega_body, w.v_body, w.cov * s, w.n_inliers)
+
+
+def frames_list(flight, config: Config | None = None, use_detection="auto") -> list:
+    """All Frames of a flight (``FramePipeline(flight, config).frames()`` as a list)."""
+    return list(FramePipeline(flight, config, use_detection).frames())

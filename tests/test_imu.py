@@ -1,0 +1,93 @@
+"""IMU samples between camera frames (frontends.imu): zero-order hold, gaps, bad samples."""
+import numpy as np
+import pytest
+
+from frontends.flight import Flight, Tags
+from frontends.imu import ImuStream
+
+
+def packet_stream(n=50, seed=0, rate=50.0):
+    rng = np.random.default_rng(seed)
+    t = 0.02 + np.cumsum(np.r_[0.0, rng.uniform(0.8, 1.2, n - 1) / rate])
+    return t, rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) + [0, 0, 9.81]
+
+
+def test_one_sample_per_packet_is_held_over_the_frame_interval():
+    t, g, a = packet_stream()
+    imu = ImuStream(t, g, a)
+    for k in range(1, len(t)):
+        s, info = imu.between(t[k - 1], t[k])
+        assert s.t0 == t[k - 1] and s.t1 == t[k]
+        np.testing.assert_array_equal(s.t, [t[k - 1]])
+        np.testing.assert_array_equal(s.gyro, g[k - 1:k])      # packet k-1 holds over [t_{k-1}, t_k)
+        np.testing.assert_array_equal(s.accel, a[k - 1:k])
+        np.testing.assert_allclose(s.dt, [t[k] - t[k - 1]])
+        assert not info["gap"] and info["n"] == 1
+    # the held samples integrate the stream exactly: sum of dt = span
+    total = sum(imu.between(t[k - 1], t[k])[0].dt.sum() for k in range(1, len(t)))
+    assert total == pytest.approx(t[-1] - t[0], abs=1e-12)
+
+
+def test_faster_stream_window_starts_with_the_sample_holding_at_t0():
+    t = np.arange(0, 1, 0.005)                       # 200 Hz
+    g = np.column_stack([t, 2 * t, 3 * t])
+    imu = ImuStream(t, g, g)
+    s, info = imu.between(0.0123, 0.0321)
+    np.testing.assert_allclose(s.t, [0.0123, 0.015, 0.02, 0.025, 0.03])
+    np.testing.assert_allclose(s.gyro[:, 0], [0.010, 0.015, 0.02, 0.025, 0.03])
+    assert s.dt.sum() == pytest.approx(0.0321 - 0.0123)
+    assert info["n"] == 5
+
+
+def test_gap_is_flagged_but_samples_still_come():
+    t, g, a = packet_stream(100)
+    keep = (t < 0.8) | (t > 1.8)                     # a 1 s IMU gap
+    imu = ImuStream(t[keep], g[keep], a[keep])
+    k = np.flatnonzero(t > 1.8)[0]
+    s, info = imu.between(t[k - 1], t[k])            # the frame interval inside the gap
+    assert s is not None and info["gap"] and info["max_hold_s"] > 0.5
+    s, info = imu.between(t[5], t[6])
+    assert not info["gap"]
+    assert imu.gap_s == pytest.approx(max(5 * np.median(np.diff(t[keep])), 0.1))
+
+
+def test_nan_samples_are_skipped_and_the_previous_one_holds():
+    t, g, a = packet_stream(20)
+    g[7] = np.nan
+    a[12, 1] = np.inf
+    imu = ImuStream(t, g, a)
+    assert len(imu) == 18
+    s, info = imu.between(t[7], t[8])
+    np.testing.assert_array_equal(s.gyro, g[6:7])    # sample 6 keeps holding
+    assert info["nan_skipped"] == 1
+    s, info = imu.between(t[5], t[9])
+    np.testing.assert_array_equal(s.t, [t[5], t[6], t[8]])
+    assert info["nan_skipped"] == 1 and np.all(np.isfinite(s.gyro)) and np.all(np.isfinite(s.accel))
+
+
+def test_stream_starting_late_unsorted_duplicates_and_empty():
+    t, g, a = packet_stream(30)
+    imu = ImuStream(t[5:], g[5:], a[5:])
+    s, info = imu.between(t[0], t[7])
+    assert s.t[0] == t[0] and info["held_back_s"] == pytest.approx(t[5] - t[0])
+    np.testing.assert_array_equal(s.gyro[0], g[5])
+    assert imu.between(t[0], t[3])[0] is None        # nothing before the end of the interval
+    assert imu.between(t[3], t[3])[0] is None        # empty interval
+    perm = np.random.default_rng(1).permutation(30)
+    tt = np.r_[t[perm], t[4]]
+    gg = np.r_[g[perm], g[4:5] + 1.0]                # a later duplicate of packet 4's stamp
+    imu2 = ImuStream(tt, gg, np.r_[a[perm], a[4:5]])
+    np.testing.assert_array_equal(imu2.t, t)
+    np.testing.assert_array_equal(imu2.between(t[4], t[5])[0].gyro, g[4:5] + 1.0)
+    with pytest.raises(ValueError):
+        ImuStream(t, g[:-1], a)
+    empty = ImuStream(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+    assert empty.between(0.0, 1.0)[0] is None
+
+
+def test_from_flight():
+    t, g, a = packet_stream(10)
+    fl = Flight("x", t, [Tags.empty()] * 10, gyro=g, accel=a)
+    imu = ImuStream.from_flight(fl)
+    np.testing.assert_array_equal(imu.between(t[2], t[3])[0].accel, a[2:3])
+    assert ImuStream.from_flight(Flight("y", t, [Tags.empty()] * 10)) is None

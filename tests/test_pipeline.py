@@ -1,0 +1,185 @@
+"""Flight -> Frames (frontends.pipeline): both frontends and the IMU on simulated flights, with
+given and detected tags, measurement-level flights (synthetic and the real course flight)."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from frontends.config import Config
+from frontends.flight import Flight, Tags, VisionEstimates
+from frontends.flow import adjoint_body_cam
+from frontends.geometry import make_T, pose_error, so3_exp, so3_log
+from frontends.pipeline import STAGES, FramePipeline, frames_list
+
+
+@pytest.fixture(scope="module")
+def flight():
+    from frontends import trajectory
+    from frontends.simulate import SimOptions, simulate
+    return simulate(trajectory.figure_eight(duration=3.0), opts=SimOptions(seed=21, wrong_id_rate=0.03))
+
+
+def true_poses(fl):
+    return make_T(fl.meta["true_R_world_body"], fl.meta["true_p_world_body"])
+
+
+def interval_twist(T0, T1, dt):
+    w = so3_log(T0[:3, :3].T @ T1[:3, :3]) / dt
+    Rm = T0[:3, :3] @ so3_exp(w * dt / 2)
+    return w, Rm.T @ (T1[:3, 3] - T0[:3, 3]) / dt
+
+
+def test_frames_from_a_simulated_flight(flight):
+    pipe = FramePipeline(flight)
+    assert not pipe.use_detection                     # the log has detections
+    frames = list(pipe.frames())
+    T = true_poses(flight)
+    assert [f.k for f in frames] == list(range(len(flight)))
+    assert np.array_equal([f.t for f in frames], flight.t)
+    n_pose = n_twist = 0
+    for f in frames:
+        if f.tag_pose is not None:
+            n_pose += 1
+            assert np.linalg.norm(pose_error(f.tag_pose.T_world_body, T[f.k])[3:]) < 0.05
+        if f.twist is not None:
+            n_twist += 1
+            w, v = interval_twist(T[f.k - 1], T[f.k], f.twist.t1 - f.twist.t0)
+            assert f.twist.t0 == flight.t[f.k - 1] and f.twist.t1 == f.t
+            assert np.linalg.norm(f.twist.v_body - v) < 0.1 and np.linalg.norm(f.twist.omega_body - w) < 0.1
+        if f.k == 0:
+            assert f.imu is None and f.twist is None
+        else:
+            assert f.imu.t0 == flight.t[f.k - 1] and f.imu.t1 == f.t
+            np.testing.assert_array_equal(f.imu.gyro, flight.gyro[f.k - 1:f.k])
+    assert n_pose >= 0.95 * len(frames) and n_twist >= 0.95 * (len(frames) - 1)
+    wrong = sum(int(np.sum(m)) for m in flight.meta["wrong_id_mask"])
+    assert pipe.stats["tags_rejected"] >= 0.8 * wrong          # wrong ids caught (2-tag frames give none)
+    assert pipe.stats["frames"] == len(frames) and pipe.stats["twists"] == n_twist
+    assert set(pipe.timings) == set(STAGES)
+    for stage in ("tagpose", "flow_klt", "flow_ransac", "flow_corners", "imu"):
+        assert len(pipe.timings[stage]) > 0 and all(x >= 0 for x in pipe.timings[stage])
+    assert pipe.timings["detection"] == []
+
+
+def test_detection_from_images_when_the_log_has_none(flight):
+    no_tags = replace(flight, tags=[Tags.empty() for _ in flight.tags])
+    pipe = FramePipeline(no_tags)
+    assert pipe.use_detection
+    frames = list(pipe.frames())
+    T = true_poses(flight)
+    err = [np.linalg.norm(pose_error(f.tag_pose.T_world_body, T[f.k])[3:]) for f in frames if f.tag_pose]
+    assert len(err) >= 0.95 * len(frames)
+    assert np.sqrt(np.mean(np.square(err))) < 0.01
+    assert len(pipe.timings["detection"]) == len(frames)
+    assert not FramePipeline(no_tags, use_detection=False).use_detection
+    assert FramePipeline(flight, use_detection=True).use_detection
+    with pytest.raises(ValueError):
+        FramePipeline(flight, use_detection="sometimes")
+
+
+def test_covariance_scaling_and_frames_list(flight):
+    short = flight.subset(np.arange(15))
+    cfg = Config()
+    cfg.noise.cov_scale_tagpose = 4.0
+    cfg.noise.cov_scale_twist = 9.0
+    a, b = frames_list(short), frames_list(short, cfg)
+    for fa, fb in zip(a, b):
+        if fa.tag_pose is not None:
+            np.testing.assert_allclose(fb.tag_pose.cov, 4.0 * fa.tag_pose.cov)
+        if fa.twist is not None:
+            np.testing.assert_allclose(fb.twist.cov, 9.0 * fa.twist.cov)
+            np.testing.assert_allclose(fb.twist.v_body, fa.twist.v_body)
+
+
+def test_dropped_images_imu_gap_and_no_images(flight):
+    short = flight.subset(np.arange(40))
+    images = list(short.images)
+    images[10] = None
+    gyro = short.gyro.copy()
+    keep = np.ones(len(short), bool)
+    keep[15:30] = False                         # IMU missing for 0.3 s
+    gyro[~keep] = np.nan
+    fl = replace(short, images=images, gyro=gyro)
+    frames = list(FramePipeline(fl).frames())
+    assert any("twist: no image" in s for s in frames[10].skipped)
+    assert frames[11].twist is not None          # tracks from frame 9 across the missing image
+    assert any("gap" in s for f in frames for s in f.skipped)
+    assert all(f.imu is not None for f in frames[1:])
+    no_img = replace(short, images=None)
+    frames = frames_list(no_img)
+    assert all(f.twist is None for f in frames) and all(f.tag_pose is not None for f in frames)
+
+
+def test_twist_uses_a_propagated_pose_when_the_previous_frame_has_none(flight):
+    short = flight.subset(np.arange(30))
+    tags = list(short.tags)
+    tags[12] = Tags.empty()
+    frames = frames_list(replace(short, tags=tags))
+    assert frames[12].tag_pose is None and frames[13].twist is not None
+    T = true_poses(short)
+    w, v = interval_twist(T[12], T[13], frames[13].twist.t1 - frames[13].twist.t0)
+    assert np.linalg.norm(frames[13].twist.v_body - v) < 0.05
+
+
+def _vision_flight(n=200, seed=0):
+    """A measurement-level flight from a known trajectory: the course files' camera-frame
+    velocities are built from the body truth with the inverse adjoint."""
+    from frontends import trajectory
+    from frontends.calib import Calibration
+    calib = Calibration()
+    t = 0.02 + 0.02 * np.arange(n)
+    s = trajectory.lawnmower().sample(t)
+    T_wb = make_T(s.R_world_body, s.p_world_body)
+    v_body = np.einsum("nji,nj->ni", s.R_world_body, s.v_world)
+    Ad_inv = np.linalg.inv(adjoint_body_cam(calib.T_body_cam))
+    cam = np.column_stack([s.omega_body, v_body]) @ Ad_inv.T
+    vision = VisionEstimates(T_wb, cam[:, 3:], cam[:, :3])
+    fl = Flight("vision-sim", t, [Tags.empty()] * n, calib=calib, vision=vision)
+    return fl, s, v_body
+
+
+def test_measurement_level_flight():
+    fl, s, v_body = _vision_flight()
+    cfg = Config()
+    cfg.noise.cov_scale_twist = 2.0
+    pipe = FramePipeline(fl, cfg)
+    frames = list(pipe.frames())
+    assert not pipe.use_detection and len(pipe.timings["vision"]) == len(fl)
+    for f in frames:
+        np.testing.assert_allclose(f.tag_pose.T_world_body, fl.vision.T_world_body[f.k])
+        np.testing.assert_allclose(f.tag_pose.cov, np.diag([cfg.noise.vision_rot_sigma**2] * 3 + [cfg.noise.vision_pos_sigma**2] * 3))
+        assert f.twist.t0 == f.twist.t1 == f.t
+        np.testing.assert_allclose(f.twist.omega_body, s.omega_body[f.k], atol=1e-9)
+        np.testing.assert_allclose(f.twist.v_body, v_body[f.k], atol=1e-9)
+        assert f.imu is None
+    # the camera-frame noise moves through the adjoint (lever arm couples omega into v)
+    Ad = adjoint_body_cam(fl.calib.T_body_cam)
+    C = np.diag([cfg.noise.vision_omega_sigma**2] * 3 + [cfg.noise.vision_vel_sigma**2] * 3)
+    np.testing.assert_allclose(frames[0].twist.cov, 2.0 * Ad @ C @ Ad.T, atol=1e-15)
+    # non-finite values: that measurement is skipped with a reason, the frame stays
+    bad = VisionEstimates(fl.vision.T_world_body.copy(), fl.vision.v_cam.copy(), fl.vision.omega_cam.copy())
+    bad.T_world_body[3] = np.nan
+    bad.v_cam[5, 1] = np.inf
+    frames = frames_list(replace(fl, vision=bad))
+    assert frames[3].tag_pose is None and frames[3].twist is not None and "tagpose" in frames[3].skipped[0]
+    assert frames[5].twist is None and frames[5].tag_pose is not None
+
+
+def test_real_course_flight(rob6213):
+    """The course vision estimates for flight 1: body velocities from the camera-frame ones
+    agree with Vicon (DATA.md: ~5 cm/s per axis, which confirms the frame and the adjoint)."""
+    from frontends.readers import read_vision
+    from frontends.calib import Calibration
+    calib = Calibration.from_parameters_txt(rob6213 / "parameters.txt")
+    fl = read_vision(rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat", calib=calib)
+    frames = frames_list(fl)
+    assert len(frames) == len(fl) and all(f.tag_pose is not None and f.twist is not None for f in frames)
+    truth = fl.truth_at_packets()
+    ok = np.all(np.isfinite(truth.v_world), axis=1)
+    v_body_truth = np.einsum("nji,nj->ni", truth.R_world_body[ok], truth.v_world[ok])
+    v_body = np.array([f.twist.v_body for f in frames])[ok]
+    rmse = np.sqrt(np.mean((v_body - v_body_truth) ** 2, axis=0))
+    assert np.all(rmse < 0.08), rmse
+    # without the extrinsic rotation the agreement is lost
+    v_cam = fl.vision.v_cam[ok]
+    assert np.sqrt(np.mean((v_cam - v_body_truth) ** 2)) > 2 * rmse.max()
