@@ -110,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--truth")
     b.add_argument("--out", default=None, help="write the figures as JSON here")
     b.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+
+    from .sweep import add_sweep_parser
+    add_sweep_parser(sub)
     return p
 
 
@@ -143,11 +146,22 @@ def cmd_run(args) -> int:
     if args.t0 is not None or args.t1 is not None:
         flight = flight.slice_time(args.t0 if args.t0 is not None else -float("inf"),
                                    args.t1 if args.t1 is not None else float("inf"))
+    name = args.flight or "demo"
+    s = flight.summary()
     if len(flight) < 2:
-        raise FlightError(f"{args.flight or 'demo'}: fewer than 2 usable packets")
+        why = "; ".join(f"{k}: {v}" for d in (s["skipped_reasons"], s["tags_dropped"]) for k, v in sorted(d.items()))
+        raise FlightError(f"{name}: fewer than 2 usable packets ({len(flight)} left{'; skipped ' + why if why else ''})")
+    if s["frames_with_tags"] == 0 and not s["measurement_level"] and not s["has_images"]:
+        why = "; ".join(f"{k}: {v}" for k, v in sorted(s["tags_dropped"].items()))
+        raise FlightError(f"{name}: data: no packet has a usable tag{' (dropped ' + why + ')' if why else ''}: "
+                          "no pose to estimate")
     log.info("%s", flight.summary_text())
     progress = Progress(enabled=not args.quiet)
     result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress)
+    if not any(f.tag_pose is not None for f in result.frames):
+        from .report import measurement_skips
+        why = "; ".join(f"{k}: {v}" for k, v in measurement_skips(result.frames).items() if k.startswith("tagpose"))
+        raise FlightError(f"{name}: no frame gave a tag pose ({why or 'no tags'}): nothing written")
     m = write_run(result, args.out, config)
     if not args.quiet:
         print(f"{'estimate':<20}{'pos RMSE [cm]':>14}{'rot RMSE [deg]':>16}{'vel RMSE [cm/s]':>17}{'frames':>8}")
@@ -186,17 +200,26 @@ def cmd_bench(args) -> int:
     return bench_main(args)
 
 
+def cmd_sweep(args) -> int:
+    from .sweep import cmd_sweep as sweep_main
+    return sweep_main(args)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
-        return {"run": cmd_run, "simulate": cmd_simulate, "bench": cmd_bench}[args.command](args)
+        return {"run": cmd_run, "simulate": cmd_simulate, "bench": cmd_bench, "sweep": cmd_sweep}[args.command](args)
     except FlightError as e:
         print(f"tagsmooth: error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        from .io import InterruptedAfterCommit
+        if isinstance(e, InterruptedAfterCommit):
+            print(f"tagsmooth: interrupted: the outputs in {e.root} are complete (this run's)", file=sys.stderr)
+        else:
+            print("tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)", file=sys.stderr)
         return 130
 
 

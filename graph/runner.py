@@ -95,13 +95,15 @@ def _make_online(name: str, config: Config, flight: Flight):
 
 
 def run(flight: Flight, config: Config | None = None, estimators=None, mode: str = "both",
-        progress=None, trace_memory: bool = False) -> RunResult:
+        progress=None, trace_memory: bool = False, frames=None) -> RunResult:
     """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
 
     progress: optional callable ``progress(stage, done, total)``.
+    frames: ready-made ``Frame`` values (measurement-level simulation, ``frontends.simmeas``):
+    the frontends are skipped and these are fed instead; ``flight`` then supplies the truth,
+    the calibration and whether there is an IMU.
     """
-    from frontends.pipeline import FramePipeline
-
+    given = None if frames is None else list(frames)
     config = config or Config()
     names = select(estimators, mode)
     online = {n: _make_online(n, config, flight) for n in names if n in ONLINE and n != "vision"}
@@ -112,10 +114,14 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     if trace_memory:
         tracemalloc.start()
     t_start = time.perf_counter()
-    pipe = FramePipeline(flight, config)
-    n_total = len(flight)
+    if given is None:
+        from frontends.pipeline import FramePipeline
+        pipe = FramePipeline(flight, config)
+        it = iter(pipe.frames())
+    else:
+        pipe, it = None, iter(given)
+    n_total = len(flight) if given is None else len(given)
     t_front = 0.0
-    it = iter(pipe.frames())
     while True:
         t0 = time.perf_counter()
         try:

@@ -1,0 +1,378 @@
+"""Sweeps on Dask (issue 8): a real LocalCluster (no mocks), a worker killed mid-sweep, resume.
+
+Flights are 3 s measurement-level simulations (frontends.simmeas) so a run costs well under a
+second; the cluster is started once for the module.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from frontends import FlightError  # noqa: E402
+from graph import sweep  # noqa: E402
+from graph.evaluate import chi2_interval  # noqa: E402
+from graph.sweep import FlightSpec, Scenario, SweepSpec, grid, monte_carlo, random_settings, run_sweep  # noqa: E402
+
+BOTH = ("vision", "ekf", "smoother_online", "smoother")
+SCEN = Scenario("figure8", duration=3.0)
+SHORT = Scenario("figure8", duration=2.0)
+
+
+def spec_of(n_flights, settings=None, estimators=BOTH, scenario=SCEN, seed0=0):
+    return SweepSpec([FlightSpec.simulated(scenario, s) for s in range(seed0, seed0 + n_flights)],
+                     settings or [{}], estimators=estimators)
+
+
+def records_on_disk(out) -> dict:
+    return {p.stem: p for p in (Path(out) / "runs").glob("*.json")}
+
+
+def read_csv(path) -> list:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def client():
+    from dask.distributed import Client
+    cluster = sweep._cluster(2)
+    c = Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+# --- settings: named keys, grids, samples, run keys --------------------------------------------
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("imu.gyro_sigm", 1e-3, "'imu.gyro_sigm'"),           # unknown field
+    ("imux.gyro_sigma", 1e-3, "'imux.gyro_sigma'"),        # unknown section
+    ("smoother.huber_k", "big", "'smoother.huber_k'"),     # wrong type
+    ("imu.gyro_sigma", -1.0, "imu.gyro_sigma"),            # impossible value
+    ("imu", 1.0, "'imu'"),                                 # a section given a value
+])
+def test_unknown_or_bad_setting_rejected_by_name(key, value, needle):
+    with pytest.raises(FlightError) as e:
+        spec_of(1, [{"imu.gyro_sigma": 2e-3}, {key: value}])
+    msg = str(e.value)
+    assert needle in msg and "\n" not in msg
+
+
+def test_unknown_key_rejected_before_any_run(tmp_path):
+    with pytest.raises(FlightError, match="'ekf.gate'"):
+        run_sweep(spec_of(1, [{"ekf.gate": 0.5}]), tmp_path / "out", serial=True)
+    assert not (tmp_path / "out").exists()
+
+
+def test_grid_and_random_settings():
+    g = grid({"imu.gyro_sigma": [1e-3, 2e-3, 4e-3], "smoother.huber_k": [2.0, 4.0]})
+    assert len(g) == 6 and len({json.dumps(s, sort_keys=True) for s in g}) == 6
+    space = {"imu.gyro_sigma": ("log", 1e-4, 1e-2), "ekf.variant": ["filter1", "filter2"]}
+    a, b = random_settings(space, 20, seed=3), random_settings(space, 20, seed=3)
+    assert a == b and a != random_settings(space, 20, seed=4)
+    v = np.array([s["imu.gyro_sigma"] for s in a])
+    assert np.all((v >= 1e-4 * 0.9999) & (v <= 1e-2 * 1.0001))
+    assert {s["ekf.variant"] for s in a} == {"filter1", "filter2"}
+    with pytest.raises(FlightError, match="imu.gyro_sigma"):
+        random_settings({"imu.gyro_sigma": ("log", 0.0, 1.0)}, 2)
+
+
+def test_run_keys_stable_distinct_and_versioned(monkeypatch):
+    s1 = spec_of(3, [{"imu.gyro_sigma": 1e-3, "smoother.huber_k": 3.0}, {"imu.gyro_sigma": 2e-3}])
+    s2 = spec_of(3, [{"smoother.huber_k": 3.0, "imu.gyro_sigma": 1e-3}, {"imu.gyro_sigma": 2e-3}])
+    k1 = [t["key"] for t in s1.tasks()]
+    assert k1 == [t["key"] for t in s2.tasks()]          # dict order does not matter
+    assert len(set(k1)) == 6                             # every (flight, setting) its own key
+    for t in s1.tasks("/tmp/x"):                         # tasks are plain values (nothing of GTSAM)
+        assert json.loads(json.dumps(t)) == t
+    # A setting equal to the default resolves to the same configuration: the same run.
+    from frontends.config import ImuNoise
+    default = spec_of(1, [{}]).tasks()[0]["key"]
+    assert spec_of(1, [{"imu.gyro_sigma": ImuNoise().gyro_sigma}]).tasks()[0]["key"] == default
+    assert spec_of(1, [{"imu.gyro_sigma": 3 * ImuNoise().gyro_sigma}]).tasks()[0]["key"] != default
+    monkeypatch.setattr(sweep, "tagsmooth_version", lambda: "9.9.9")
+    assert not set(k1) & {t["key"] for t in s1.tasks()}  # a new version redoes everything
+
+
+def test_parse_seeds_and_values():
+    assert sweep.parse_seeds("0-3,7,9-10") == [0, 1, 2, 3, 7, 9, 10]
+    assert sweep.parse_seeds("5") == [5]
+    for bad in ("3-1", "a", ""):
+        with pytest.raises(FlightError, match="--seeds"):
+            sweep.parse_seeds(bad)
+    assert sweep.parse_value("1e-3") == 1e-3 and sweep.parse_value("200") == 200
+    assert sweep.parse_value("true") is True and sweep.parse_value("filter2") == "filter2"
+
+
+def test_file_flights_are_keyed_by_content(tmp_path):
+    a, b, c = tmp_path / "a.npz", tmp_path / "b.npz", tmp_path / "c.npz"
+    a.write_bytes(b"flight one")
+    b.write_bytes(b"flight one")
+    c.write_bytes(b"flight two")
+    keys = [SweepSpec([FlightSpec.file(p)], estimators=("vision",)).tasks()[0]["key"] for p in (a, b, c)]
+    assert keys[0] == keys[1] != keys[2]
+    with pytest.raises(FlightError, match="missing.npz"):
+        SweepSpec([FlightSpec.file(tmp_path / "missing.npz")]).tasks()
+
+
+# --- a real sweep on a LocalCluster ------------------------------------------------------------
+
+def test_monte_carlo_on_local_cluster(client, tmp_path):
+    """N simulated flights through both estimators on 2 worker processes: every run once, the
+    table and summary consistent with the records, the same numbers as in this process."""
+    out = tmp_path / "mc"
+    n = 4
+    res = monte_carlo(SHORT, n, out, client=client)
+    assert res.ok and res.computed == n and res.skipped == 0
+    recs = {k: json.loads(p.read_text()) for k, p in records_on_disk(out).items()}
+    assert len(recs) == n
+    assert len({r["worker"] for r in recs.values()}) >= 1
+    assert all(r["worker"].split(":")[1] != str(os.getpid()) for r in recs.values())   # ran on workers
+    assert all(r["blas_threads"] == "1" for r in recs.values())
+    rows = read_csv(out / "results.csv")
+    assert len(rows) == n * len(BOTH)
+    assert len({(r["key"], r["estimator"]) for r in rows}) == len(rows)
+    assert {r["estimator"] for r in rows} == set(BOTH)
+    for r in rows:
+        assert np.isfinite(float(r["position_rmse_m"])) and float(r["position_rmse_m"]) < 0.1
+    # The summary's ANEES is the mean of every NEES value of every run, its interval chi2's.
+    summ = json.loads((out / "summary.json").read_text())
+    for g in summ["groups"]:
+        vals = np.concatenate([[v for v in r["nees_series"][g["estimator"]]["nees_pose"] if v is not None]
+                               for r in recs.values()])
+        c = g["nees_pose"]
+        assert c["n"] == vals.size
+        assert c["anees"] == pytest.approx(vals.mean(), rel=1e-3)
+        assert c["interval"] == pytest.approx(list(chi2_interval(6, vals.size)))
+        assert (c["verdict"] == "consistent") == (c["interval"][0] <= c["anees"] <= c["interval"][1])
+        rm = [float(r["position_rmse_m"]) for r in rows if r["estimator"] == g["estimator"]]
+        assert g["position_rmse_m"]["worst"] == pytest.approx(max(rm))
+        assert g["position_rmse_m"]["median"] == pytest.approx(float(np.median(rm)))
+    # Vision poses are drawn from the covariance they carry: their NEES must be consistent.
+    vis = next(g for g in summ["groups"] if g["estimator"] == "vision")
+    assert vis["nees_pose"]["verdict"] == "consistent"
+    for f in ("anees_runs.png", "anees_time.png"):
+        assert (out / "figures" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "ANEES" in (out / "summary.html").read_text()
+    # Done once, skipped after: the same sweep again computes nothing.
+    again = monte_carlo(SHORT, n, out, client=client)
+    assert again.computed == 0 and again.skipped == n
+    assert read_csv(out / "results.csv") == rows
+
+
+def test_same_work_on_an_existing_scheduler(client, tmp_path):
+    """--scheduler tcp://HOST:PORT: the same tasks, the same records, on a cluster we did not start."""
+    spec = spec_of(2, [{"smoother.huber_k": 3.0}], estimators=("vision", "ekf", "smoother"), scenario=SHORT, seed0=20)
+    res = run_sweep(spec, tmp_path / "tcp", scheduler=client.scheduler.address)
+    assert res.ok and res.computed == 2 and res.where == f"scheduler {client.scheduler.address}"
+    workers = {a: pid for a, pid in client.run(os.getpid).items()}
+    recs = [json.loads(p.read_text()) for p in records_on_disk(tmp_path / "tcp").values()]
+    assert {int(r["worker"].split(":")[1]) for r in recs} <= set(workers.values())
+    serial = run_sweep(spec, tmp_path / "serial", serial=True)
+    a, b = read_csv(tmp_path / "tcp" / "results.csv"), read_csv(serial.paths["results_csv"])
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("runtime_s", "worker", "estimator_runtime_s",
+                                                                   "step_median_ms")} for r in rows]
+    assert strip(a) == strip(b)      # identical numbers from workers and from this process
+
+
+def test_killed_worker_loses_nothing(client, tmp_path):
+    """SIGKILL one worker process mid-sweep: its run in progress is redone elsewhere, finished
+    runs are neither lost nor redone, and every run is in the table exactly once."""
+    out = tmp_path / "kill"
+    spec = spec_of(8, estimators=("vision", "ekf", "smoother"), scenario=SHORT, seed0=100)
+    tasks = spec.tasks(out)
+    state = {}
+
+    def progress(stage, done, total):
+        if done == 3 and not state:
+            processing = client.processing()
+            addr = max(processing, key=lambda a: len(processing[a]))
+            pid = client.run(os.getpid, workers=[addr])[addr]
+            state["running"] = {k.removeprefix("tagsmooth-run-") for k in processing[addr]}
+            state["before"] = {k: (p.stat().st_mtime_ns, p.read_bytes()) for k, p in records_on_disk(out).items()}
+            os.kill(pid, signal.SIGKILL)
+            state["pid"] = pid
+
+    res = run_sweep(spec, out, client=client, progress=progress)
+    assert state["pid"] and state["running"], "the kill did not hit a worker with work"
+    assert res.ok, res.failed
+    assert res.computed + res.skipped == len(tasks)
+    on_disk = records_on_disk(out)
+    assert set(on_disk) == {t["key"] for t in tasks}
+    for k, (mtime, data) in state["before"].items():      # finished before the kill: untouched
+        assert on_disk[k].stat().st_mtime_ns == mtime and on_disk[k].read_bytes() == data
+    assert state["running"] <= set(on_disk)               # the killed worker's runs finished elsewhere
+    rows = read_csv(out / "results.csv")
+    keys = [r["key"] for r in rows if r["estimator"] == "ekf"]
+    assert sorted(keys) == sorted(t["key"] for t in tasks)   # each run exactly once
+    assert len(rows) == 3 * len(tasks)
+    deadline = time.monotonic() + 30                      # the nanny brought a worker back
+    while len(client.scheduler_info()["workers"]) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    pids = set(client.run(os.getpid).values())
+    assert state["pid"] not in pids and len(pids) == 2
+
+
+# --- resume ------------------------------------------------------------------------------------
+
+def test_interrupted_sweep_resumes_without_redoing(tmp_path):
+    out = tmp_path / "resume"
+    spec = spec_of(5, estimators=("vision", "smoother"), scenario=SHORT, seed0=50)
+
+    def stop_after_two(stage, done, total):
+        if done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(spec, out, serial=True, progress=stop_after_two)
+    first = {k: (p.stat().st_mtime_ns, p.read_bytes()) for k, p in records_on_disk(out).items()}
+    assert len(first) == 2
+    assert not list((out / "runs").glob(".*.tmp"))           # nothing half-written
+    res = run_sweep(spec, out, serial=True)
+    assert res.skipped == 2 and res.computed == 3 and res.ok
+    now = records_on_disk(out)
+    assert len(now) == 5
+    for k, (mtime, data) in first.items():
+        assert now[k].stat().st_mtime_ns == mtime and now[k].read_bytes() == data
+    # A damaged record is not trusted: that run alone is redone.
+    victim = sorted(now)[0]
+    now[victim].write_text('{"format": "tagsmooth-sweep-run", "rows": [')
+    res = run_sweep(spec, out, serial=True)
+    assert res.computed == 1 and res.skipped == 4
+    assert json.loads(now[victim].read_text())["key"] == victim
+    assert len(read_csv(out / "results.csv")) == 5 * 2
+
+
+def test_unknown_simulator_option_rejected_by_name():
+    with pytest.raises(FlightError, match="'no_such_option'"):
+        Scenario("figure8", duration=3.0, options={"no_such_option": 1})
+    with pytest.raises(FlightError, match="'imu_noise.gyro'"):
+        Scenario("figure8", options={"imu_noise.gyro": 1e-3})
+    with pytest.raises(FlightError, match="'rgb_typo'"):
+        Scenario("figure8", level="images", options={"rgb_typo": True})
+
+
+def test_failed_run_is_listed_and_retried_on_resume(tmp_path):
+    """A run that raises does not end the sweep; it is listed, has no record, and runs again."""
+    out = tmp_path / "fail"
+    junk = tmp_path / "junk.mat"
+    junk.write_bytes(b"this is not a MAT file")
+    spec = SweepSpec([FlightSpec.simulated(SHORT, 0), FlightSpec.file(junk)], estimators=("vision",))
+    res = run_sweep(spec, out, serial=True)
+    assert res.computed == 1 and len(res.failed) == 1
+    assert "junk.mat" in res.failed[0][3]
+    assert len(records_on_disk(out)) == 1 and len(list((out / "runs" / "failed").glob("*.json"))) == 1
+    assert json.loads((out / "summary.json").read_text())["missing"] == 1
+    res = run_sweep(spec, out, serial=True)
+    assert res.skipped == 1 and len(res.failed) == 1
+
+
+# --- the command line --------------------------------------------------------------------------
+
+def _parser():
+    p = argparse.ArgumentParser(prog="tagsmooth")
+    sweep.add_sweep_parser(p.add_subparsers(dest="command"))
+    return p
+
+
+def test_cli_sweep_grid_serial(tmp_path, capsys):
+    out = tmp_path / "cli"
+    args = _parser().parse_args(["sweep", "--scenario", "hover", "--seeds", "7", "--duration", "2",
+                                 "--grid", "imu.gyro_sigma=1e-3,4e-3", "--estimators", "vision", "ekf",
+                                 "--serial", "--out", str(out)])
+    args.quiet = False
+    assert sweep.cmd_sweep(args) == 0
+    rows = read_csv(out / "results.csv")
+    assert len(rows) == 1 * 2 * 2
+    assert {float(r["imu.gyro_sigma"]) for r in rows} == {1e-3, 4e-3}
+    # The EKF's assumed gyro noise changes its answer; the flights (seeds) are the same.
+    ekf = {(r["seed"], r["imu.gyro_sigma"]): float(r["position_rmse_m"]) for r in rows if r["estimator"] == "ekf"}
+    assert ekf[("7", "0.001")] != ekf[("7", "0.004")]
+    summ = json.loads((out / "summary.json").read_text())
+    assert {b["estimator"] for b in summ["best"]} == {"vision", "ekf"}
+    assert (out / "figures" / "settings.png").exists()
+    text = capsys.readouterr().out
+    assert "2 runs computed" in text
+    args.quiet = True
+    assert sweep.cmd_sweep(args) == 0                      # all finished: nothing to do
+
+
+def test_cli_rejects_unknown_key_by_name(tmp_path):
+    args = _parser().parse_args(["sweep", "--scenario", "hover", "--grid", "smoother.huberk=1,2", "--out", str(tmp_path)])
+    with pytest.raises(FlightError, match="'smoother.huberk'"):
+        sweep.cmd_sweep(args)
+    args = _parser().parse_args(["sweep", "--scenario", "hover", "--set", "ekf.bogus=1", "--out", str(tmp_path)])
+    with pytest.raises(FlightError, match="'ekf.bogus'"):
+        sweep.cmd_sweep(args)
+
+
+def test_unknown_trajectory_rejected_and_replay_keyed_by_content(tmp_path):
+    with pytest.raises(FlightError, match="'figure9'"):
+        Scenario("figure9")
+    t = np.linspace(0, 4, 81)
+    rows = np.column_stack([t, 1.7 + 0.1 * np.sin(t), 1.3 + 0.1 * np.cos(t), 1.0 + 0 * t, 0 * t, 0 * t, 0.1 * t])
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    np.savetxt(a, rows)
+    np.savetxt(b, rows)
+    key = lambda p: SweepSpec([FlightSpec.simulated(Scenario(str(p)), 0)], estimators=("vision",)).tasks()[0]["key"]
+    assert key(a) == key(b)
+    np.savetxt(b, rows * 1.01)
+    assert key(a) != key(b)
+
+
+def test_file_flight_sweep_on_the_real_flight(rob6213, tmp_path):
+    """A file flight (course vision estimates + Vicon) under two EKF settings: the setting
+    reaches the EKF and nothing else (vision identical), and the file is keyed by its content."""
+    spec = SweepSpec([FlightSpec.file(rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat")],
+                     grid({"ekf.use_twist": [True, False]}), estimators=("vision", "ekf"))
+    res = run_sweep(spec, tmp_path / "real", serial=True)
+    assert res.ok and res.computed == 2
+    by = {(r["setting"], r["estimator"]): r for r in res.table}
+    v1, v2 = by[("ekf.use_twist=True", "vision")], by[("ekf.use_twist=False", "vision")]
+    assert v1["position_rmse_m"] == v2["position_rmse_m"] and v1["frames"] == v2["frames"] > 800
+    e1, e2 = by[("ekf.use_twist=True", "ekf")], by[("ekf.use_twist=False", "ekf")]
+    assert e1["nees_pose_mean"] != e2["nees_pose_mean"]
+    assert all(r["position_rmse_m"] < 0.05 for r in res.table)    # cm-level on the real flight
+    assert {r["scenario"] for r in res.table} == {"files"} and {r["flight"] for r in res.table} == {"dataset1_vision.mat"}
+
+
+def test_image_level_scenario_runs_the_frontends(tmp_path):
+    spec = SweepSpec([FlightSpec.simulated(Scenario("hover", duration=2.0, level="images"), 0)],
+                     estimators=("vision", "ekf"))
+    res = run_sweep(spec, tmp_path / "img", serial=True)
+    assert res.ok
+    rec = json.loads(next(iter(records_on_disk(tmp_path / "img").values())).read_text())
+    assert rec["timing"]["frontends_s"] > 0.05             # detection and flow on 100 rendered images
+    vis = next(r for r in res.table if r["estimator"] == "vision")
+    assert vis["frames"] > 0.8 * vis["frames_total"] and vis["position_rmse_m"] < 0.05
+
+
+def test_parquet_when_pyarrow_is_installed(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    res = run_sweep(spec_of(1, estimators=("vision",), scenario=SHORT), tmp_path / "pq", serial=True)
+    t = pq.read_table(res.paths["results_parquet"]).to_pylist()
+    assert [r["key"] for r in t] == [r["key"] for r in res.table]
+    assert t[0]["position_rmse_m"] == pytest.approx(res.table[0]["position_rmse_m"])
+
+
+def test_client_keeps_the_record_when_the_worker_cannot_write(tmp_path, monkeypatch):
+    """A worker without the output folder (a cluster without a shared disk): the client writes
+    the record it receives, so the run is still kept exactly once."""
+    blocked = tmp_path / "not-a-dir"
+    blocked.write_text("a file where the worker's output folder would be")
+    spec = spec_of(2, estimators=("vision",), scenario=SHORT)
+    tasks = spec.tasks
+    monkeypatch.setattr(spec, "tasks", lambda out_dir=None: [dict(t, out_dir=str(blocked)) for t in tasks(out_dir)])
+    res = run_sweep(spec, tmp_path / "out", serial=True)
+    assert res.ok and res.computed == 2
+    recs = records_on_disk(tmp_path / "out")
+    assert set(recs) == {t["key"] for t in tasks()}
+    assert all("written" not in json.loads(p.read_text()) for p in recs.values())
