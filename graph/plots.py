@@ -171,3 +171,239 @@ def png_bytes(fig, dpi: int = 90) -> bytes:
     fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
     return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------
+# Helpers of the notebooks (notebooks/tour.ipynb, notebooks/frontends.ipynb): they define nothing
+# of their own, so what they need beyond the report's figures lives here.
+
+_METRIC_COLUMNS = (("position_rmse_m", "pos RMSE [cm]", 100.0), ("rotation_rmse_deg", "rot RMSE [deg]", 1.0),
+                   ("velocity_rmse_mps", "vel RMSE [cm/s]", 100.0), ("nees_pose_mean", "pose NEES", 1.0))
+
+
+def metrics_table(m: dict) -> str:
+    """The metrics of ``graph.report.compute_metrics`` (or metrics.json) as a plain-text table:
+    one row per estimate, RMSE in cm / deg / cm/s, mean pose NEES (6 for a consistent
+    estimator), frames with truth out of all frames."""
+    head = f"{'estimate':<20}" + "".join(f"{title:>17}" for _, title, _ in _METRIC_COLUMNS) + f"{'frames':>13}"
+    rows = [head, "-" * len(head)]
+    for name, e in m["estimates"].items():
+        cells = "".join(f"{e[key] * scale:>17.3f}" if isinstance(e.get(key), float) and np.isfinite(e[key])
+                        else f"{'-':>17}" for key, _, scale in _METRIC_COLUMNS)
+        rows.append(f"{name:<20}{cells}{str(e.get('frames', 0)) + '/' + str(e.get('frames_total', 0)):>13}")
+    return "\n".join(rows)
+
+
+def rmse_windows(errs: dict, width_s: float = 1.0) -> tuple[np.ndarray, dict]:
+    """RMSE of every estimate's errors (``graph.evaluate.Errors``) in consecutive windows of
+    ``width_s`` from the first frame: where along the flight an estimate is good or bad.
+
+    Returns ``(t_start (W,), {name: (W, 3)})``, columns [position m (3-D norm), rotation deg
+    (geodesic), velocity m/s (3-D norm)]; NaN in a window without a frame that has both estimate
+    and truth. The estimates must share their frame times (as those of one run do).
+    """
+    if not errs:
+        return np.zeros(0), {}
+    t = next(iter(errs.values())).t
+    w = np.floor((t - t[0]) / width_s).astype(int)
+    n_w = int(w.max()) + 1 if w.size else 0
+    out = {}
+    for name, e in errs.items():
+        sq = np.column_stack([np.sum(e.dp**2, axis=1), np.degrees(e.dtheta) ** 2, np.sum(e.dv**2, axis=1)])
+        ok = np.isfinite(sq)
+        cnt = np.column_stack([np.bincount(w, ok[:, i], n_w) for i in range(3)])
+        tot = np.column_stack([np.bincount(w, np.where(ok[:, i], sq[:, i], 0.0), n_w) for i in range(3)])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[name] = np.sqrt(tot / cnt)
+    return t[0] + width_s * np.arange(n_w), out
+
+
+def window_rmse_figure(errs: dict, width_s: float = 1.0):
+    """Per-window RMSE (``rmse_windows``) of every estimate against time: position, rotation,
+    velocity side by side (log scale)."""
+    t0, per = rmse_windows(errs, width_s)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.4), sharex=True)
+    for c, (label, scale) in enumerate((("position RMSE [cm]", 100.0), ("rotation RMSE [deg]", 1.0),
+                                        ("velocity RMSE [cm/s]", 100.0))):
+        for name, v in per.items():
+            kw = dict(color=_color(name), label=name, where="post", lw=1.2)
+            if np.any(np.isfinite(v[:, c])):
+                axes[c].step(np.append(t0, t0[-1] + width_s), scale * np.append(v[:, c], v[-1, c]), **kw)
+        axes[c].set_yscale("log")
+        axes[c].set_ylabel(label)
+        axes[c].set_xlabel("t [s]")
+        axes[c].grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"RMSE per {width_s:g} s window")
+    fig.tight_layout()
+    return fig
+
+
+def comparison(m: dict, errs: dict, filt: str = "ekf", online: str = "smoother_online",
+               offline: str = "smoother", width_s: float = 1.0) -> dict:
+    """The numbers behind "where does the smoother beat the filter, and why" for one run.
+
+    m, errs: ``graph.report.compute_metrics``. Quantities are [position, rotation, velocity].
+    Returns a dict of
+      ``ratio``: filter RMSE / offline-smoother RMSE (> 1: the smoother is better);
+      ``model``: filter / online smoother -- both causal, the same measurements up to each frame,
+      so this is what the estimator itself (relinearisation, IMU preintegration, noise models)
+      buys;
+      ``hindsight``: online / offline smoother -- the same model, the offline one also sees the
+      frames after each one; ratio = model x hindsight;
+      ``frames_better``: fraction of the frames where the offline smoother's error is below the
+      filter's;
+      ``windows``: (t_start (W,), ratio per ``width_s`` window (W, 3)); ``best_window`` /
+      ``worst_window``: per quantity, (t_start, ratio) of the window with the largest / smallest
+      ratio;
+      ``nees_pose_mean``: mean pose NEES of the three estimates (6 when consistent).
+    Estimates missing from the run give NaN entries.
+    """
+    keys = ("position_rmse_m", "rotation_rmse_deg", "velocity_rmse_mps")
+    est = m["estimates"]
+    nan3 = np.full(3, np.nan)
+
+    def rm(name):
+        return np.array([est[name][k] for k in keys]) if name in est else nan3
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio, model, hind = rm(filt) / rm(offline), rm(filt) / rm(online), rm(online) / rm(offline)
+    quantities = ("position", "rotation", "velocity")
+    out = {"ratio": dict(zip(quantities, ratio)), "model": dict(zip(quantities, model)),
+           "hindsight": dict(zip(quantities, hind)),
+           "nees_pose_mean": {n: est.get(n, {}).get("nees_pose_mean", float("nan")) for n in (filt, online, offline)}}
+    if filt in errs and offline in errs:
+        a, b = errs[filt], errs[offline]
+        pairs = ((np.linalg.norm(a.dp, axis=1), np.linalg.norm(b.dp, axis=1)), (a.dtheta, b.dtheta),
+                 (np.linalg.norm(a.dv, axis=1), np.linalg.norm(b.dv, axis=1)))
+        frac = [float(np.mean(eb[ok] < ea[ok])) if (ok := np.isfinite(ea) & np.isfinite(eb)).any() else float("nan")
+                for ea, eb in pairs]
+        t0, per = rmse_windows({filt: a, offline: b}, width_s)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            wr = per[filt] / per[offline]
+        out["frames_better"] = dict(zip(quantities, frac))
+        out["windows"] = (t0, wr)
+        has = np.isfinite(wr).any(axis=0)
+        out["best_window"] = {q: (float(t0[np.nanargmax(wr[:, i])]), float(np.nanmax(wr[:, i]))) if has[i]
+                              else (float("nan"), float("nan")) for i, q in enumerate(quantities)}
+        out["worst_window"] = {q: (float(t0[np.nanargmin(wr[:, i])]), float(np.nanmin(wr[:, i]))) if has[i]
+                               else (float("nan"), float("nan")) for i, q in enumerate(quantities)}
+    return out
+
+
+def comparison_text(c: dict, title: str = "", filt: str = "ekf") -> str:
+    """``comparison`` as a few lines of text; every statement is read off the numbers."""
+    q = ("position", "rotation", "velocity")
+
+    def fmt(d):
+        return ", ".join(f"{k} {d[k]:.2f}x" for k in q)
+
+    lines = [title] if title else []
+    lines.append(f"{filt} RMSE / offline smoother RMSE: {fmt(c['ratio'])}")
+    lines.append(f"  = model ({filt} / online smoother, both causal): {fmt(c['model'])}")
+    lines.append(f"  x hindsight (online / offline smoother, same model): {fmt(c['hindsight'])}")
+    for k in q:
+        mo, hi = c["model"][k], c["hindsight"][k]
+        if np.isfinite(mo) and np.isfinite(hi):
+            what = "hindsight (later frames)" if hi > mo else "the estimator model"
+            lines.append(f"  {k}: the larger factor is {what} ({max(mo, hi):.2f}x against {min(mo, hi):.2f}x)")
+    if "frames_better" in c:
+        lines.append("offline smoother below the filter on " + ", ".join(
+            f"{100 * c['frames_better'][k]:.0f} % of the frames ({k})" for k in q))
+        lines.append("largest gain: " + "; ".join(
+            f"{k} {c['best_window'][k][1]:.1f}x in the window from {c['best_window'][k][0]:.1f} s" for k in q))
+        lines.append("smallest gain: " + "; ".join(
+            f"{k} {c['worst_window'][k][1]:.1f}x in the window from {c['worst_window'][k][0]:.1f} s" for k in q))
+    lines.append("mean pose NEES (6 = consistent): " + ", ".join(f"{n} {v:.1f}" for n, v in c["nees_pose_mean"].items()))
+    return "\n".join(lines)
+
+
+_POINT_STYLES = (dict(marker="o", mfc="none", ms=7, mew=1.2, color="#1f77b4"),
+                 dict(marker="+", ms=9, mew=1.4, color="#d62728"),
+                 dict(marker="x", ms=6, mew=1.2, color="#2ca02c"),
+                 dict(marker=".", ms=5, color="#ff7f0e"))
+
+
+def image_points(image, points: dict, texts=None, zoom_px=None, title: str = ""):
+    """A camera image with point sets drawn over it.
+
+    image: (H, W) uint8. points: label -> pixel array (..., 2), zero-indexed (pixel centres at
+    integers, as ``imshow`` draws them); drawn in order with distinct markers. texts: optional
+    (positions (n, 2) px, labels (n,)), e.g. tag ids at the tag centres. zoom_px: optional
+    (x, y, half_width) adds a second panel magnified around (x, y), where sub-pixel offsets show.
+    """
+    panels = 1 if zoom_px is None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 4.4), squeeze=False)
+    for j, ax in enumerate(axes[0]):
+        ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
+        for (label, px), st in zip(points.items(), _POINT_STYLES * 4):
+            px = np.asarray(px, float).reshape(-1, 2)
+            ax.plot(px[:, 0], px[:, 1], lw=0, label=label, **st)
+        if texts is not None and j == 0:
+            for (x, y), s in zip(np.asarray(texts[0], float).reshape(-1, 2), texts[1]):
+                # above the point, so that a marker drawn there stays visible
+                ax.annotate(str(s), (x, y), xytext=(0, 9), textcoords="offset points", color="yellow",
+                            fontsize=8, ha="center", va="center", bbox=dict(fc="black", alpha=0.5, lw=0, pad=1))
+        ax.set_xlim(-0.5, image.shape[1] - 0.5)
+        ax.set_ylim(image.shape[0] - 0.5, -0.5)
+    if zoom_px is not None:
+        x, y, h = zoom_px
+        axes[0, 1].set_xlim(x - h, x + h)
+        axes[0, 1].set_ylim(y + h, y - h)
+        axes[0, 1].set_title(f"around ({x:.0f}, {y:.0f}) px", fontsize=9)
+        axes[0, 0].add_patch(Rectangle((x - h, y - h), 2 * h, 2 * h, fill=False, ec="yellow", lw=1))
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    axes[0, 0].set_xlabel("u [px]")
+    axes[0, 0].set_ylabel("v [px]")
+    fig.suptitle(title or "image points")
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    return fig
+
+
+def flow_tracks(image, p0_px, p1_px, inliers=None, scale: float = 1.0, title: str = ""):
+    """KLT tracks p0 -> p1 (pixels (N, 2)) as arrows over the image of p1; arrows ``scale``
+    times their length. inliers: optional (N,) bool, inliers green, outliers red."""
+    p0 = np.asarray(p0_px, float).reshape(-1, 2)
+    d = np.asarray(p1_px, float).reshape(-1, 2) - p0
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
+    groups = [(np.ones(len(p0), bool), "#ffdd00", f"tracks ({len(p0)})")] if inliers is None else [
+        (np.asarray(inliers, bool), "#2ca02c", f"inliers ({int(np.sum(inliers))})"),
+        (~np.asarray(inliers, bool), "#d62728", f"outliers ({int(np.sum(~np.asarray(inliers, bool)))})")]
+    for sel, color, label in groups:
+        if sel.any():
+            ax.quiver(p0[sel, 0], p0[sel, 1], d[sel, 0], d[sel, 1], color=color, angles="xy",
+                      scale_units="xy", scale=1.0 / scale, width=0.004, label=label)
+            ax.plot(p0[sel, 0], p0[sel, 1], ".", ms=3, color=color)
+    ax.set_xlim(-0.5, image.shape[1] - 0.5)
+    ax.set_ylim(image.shape[0] - 0.5, -0.5)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title or f"flow tracks (arrows x{scale:g})")
+    fig.tight_layout()
+    return fig
+
+
+def imu_samples(samples, frame_times=(), reference=None, reference_label: str = "reference", title: str = ""):
+    """IMU samples (``frontends.measurements.ImuSamples``) as the zero-order hold the
+    estimators integrate: gyro and accelerometer, each sample held to the next (the last to t1).
+    frame_times: camera frame times drawn as vertical lines. reference: optional (t (M,),
+    gyro (M, 3), accel (M, 3)) drawn as dots, e.g. the true rate and specific force plus bias."""
+    fig, axes = plt.subplots(2, 3, figsize=(14, 5.5), sharex=True)
+    t = np.append(samples.t, samples.t1)
+    for r, (vals, unit, name) in enumerate(((samples.gyro, "rad/s", "gyro"), (samples.accel, "m/s²", "accel"))):
+        for i in range(3):
+            ax = axes[r, i]
+            ax.step(t, np.append(vals[:, i], vals[-1, i]), where="post", color="C0", label="samples (held)")
+            if reference is not None:
+                ax.plot(reference[0], np.asarray(reference[1 + r])[:, i], "k.", ms=6, label=reference_label)
+            for tf in frame_times:
+                ax.axvline(tf, color="0.6", lw=0.6, ls=":")
+            ax.set_ylabel(f"{name} {'xyz'[i]} [{unit}]")
+            ax.grid(alpha=0.3)
+    for i in range(3):
+        axes[1, i].set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title or f"IMU samples over [{samples.t0:.3f}, {samples.t1:.3f}) s")
+    fig.tight_layout()
+    return fig
