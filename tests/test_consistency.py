@@ -1,0 +1,181 @@
+"""Estimator quality: consistent covariances over Monte Carlo flights, accuracy against the raw
+measurements and against each other, and the real course flight (vision estimates, no IMU)."""
+import numpy as np
+import pytest
+
+from frontends import trajectory as tr
+from frontends.config import Config
+from frontends.geometry import make_T, pose_error, rotation_angle
+from frontends.simmeas import simulate_frames
+from graph.ekf import Ekf
+from graph.estimate import State, TrajectoryEstimate
+from graph.smoother import Smoother, smooth_offline
+
+N_FLIGHTS = 20
+DURATION = 8.0
+TRAJECTORIES = ("figure8", "lawnmower", "hover", "fast_yaw")
+NEES_EVERY_S = 1.0     # NEES samples 1 s apart (nearly independent), after the first 2 s
+
+
+def _raw(frames) -> TrajectoryEstimate:
+    """The raw measurements as an estimate: tag pose; velocity = the twist rotated into the world."""
+    states = []
+    for f in frames:
+        tp = f.tag_pose
+        if tp is None:
+            states.append(None)
+            continue
+        R = tp.T_world_body[:3, :3]
+        v = R @ f.twist.v_body if f.twist is not None else np.full(3, np.nan)
+        states.append(State(f.t, tp.T_world_body, v))
+    return TrajectoryEstimate.from_states("raw", [f.t for f in frames], states)
+
+
+def _rmse(est, truth_p, truth_R, truth_v):
+    ok = est.valid
+    dp = np.linalg.norm(est.p_world_body[ok] - truth_p[ok], axis=1)
+    dr = np.degrees(rotation_angle(est.R_world_body[ok], truth_R[ok]))
+    dv = np.linalg.norm(est.v_world[ok] - truth_v[ok], axis=1)
+    dv = dv[np.isfinite(dv)]
+    return np.array([np.sqrt(np.mean(dp**2)), np.sqrt(np.mean(dr**2)), np.sqrt(np.mean(dv**2))])
+
+
+def _nees(T_est, v_est, cov, T_true, v_true):
+    e = np.r_[pose_error(T_est, T_true), v_true - v_est]  # right pose error, world velocity
+    return float(e @ np.linalg.solve(cov, e)), float(e[:6] @ np.linalg.solve(cov[:6, :6], e[:6]))
+
+
+@pytest.fixture(scope="module")
+def monte_carlo():
+    cfg = Config()
+    cfg.smoother.online_cov = False  # the marginal only where NEES is sampled
+    nees = {k: [] for k in ("ekf", "smoother_online", "smoother")}
+    rmse = {k: [] for k in ("raw", "ekf", "smoother_online", "smoother")}
+    for m in range(N_FLIGHTS):
+        # biases drawn from the estimators' own priors, so the start is consistent too
+        sim = simulate_frames(tr.make(TRAJECTORIES[m % len(TRAJECTORIES)], duration=DURATION), seed=1000 + m,
+                              bias0_sigma=(cfg.smoother.prior_gyro_bias_sigma, cfg.smoother.prior_accel_bias_sigma))
+        truth = sim.truth
+        T_true = make_T(truth.R_world_body, truth.p_world_body)
+        sample = set()
+        t_next = 2.0
+        for k, t in enumerate(sim.t):
+            if t >= t_next:
+                sample.add(k)
+                t_next += NEES_EVERY_S
+        ekf, sm = Ekf(cfg), Smoother(cfg)
+        for k, f in enumerate(sim.frames):
+            ekf.add(f)
+            sm.add(f)
+            if k in sample:
+                for name, s in (("ekf", ekf.estimate()), ("smoother_online", sm.estimate(with_cov=True))):
+                    nees[name].append(_nees(s.T_world_body, s.v_world, s.cov, T_true[k], truth.v_world[k]))
+        off = smooth_offline(sim.frames, cfg)
+        for k in sample:
+            T = make_T(off.R_world_body[k], off.p_world_body[k])
+            nees["smoother"].append(_nees(T, off.v_world[k], off.cov[k], T_true[k], truth.v_world[k]))
+        for name, est in (("raw", _raw(sim.frames)), ("ekf", ekf.trajectory()),
+                          ("smoother_online", sm.online_trajectory()), ("smoother", off)):
+            rmse[name].append(_rmse(est, truth.p_world_body, truth.R_world_body, truth.v_world))
+    return {k: np.array(v) for k, v in nees.items()}, {k: np.mean(v, axis=0) for k, v in rmse.items()}
+
+
+def _chi2_interval(dof, n):
+    from scipy.stats import chi2
+    lo, hi = chi2.ppf([0.025, 0.975], dof * n)
+    return lo / n, hi / n
+
+
+@pytest.mark.parametrize("name", ["ekf", "smoother_online", "smoother"])
+def test_mean_nees_inside_chi2_interval(monte_carlo, name):
+    nees, _ = monte_carlo
+    v = nees[name]
+    n = len(v)
+    lo9, hi9 = _chi2_interval(9, n)
+    lo6, hi6 = _chi2_interval(6, n)
+    m9, m6 = v[:, 0].mean(), v[:, 1].mean()
+    print(f"{name}: mean NEES (pose+vel, 9 dof) {m9:.2f} in [{lo9:.2f}, {hi9:.2f}]; "
+          f"pose (6 dof) {m6:.2f} in [{lo6:.2f}, {hi6:.2f}]; {n} samples over {N_FLIGHTS} flights")
+    assert n >= 5 * N_FLIGHTS
+    assert lo9 <= m9 <= hi9
+    assert lo6 <= m6 <= hi6
+
+
+def test_accuracy_ranking_on_simulated_flights_with_imu(monte_carlo):
+    _, r = monte_carlo
+    for name, (p, a, v) in r.items():
+        print(f"{name}: position {1e3 * p:.2f} mm, rotation {a:.3f} deg, velocity {1e3 * v:.1f} mm/s")
+    raw, ekf, online, off = r["raw"], r["ekf"], r["smoother_online"], r["smoother"]
+    # offline smoother: position <= 0.5x and rotation <= 0.4x the raw tag poses'
+    assert off[0] <= 0.5 * raw[0] and off[1] <= 0.4 * raw[1]
+    # the EKF beats the raw measurements on all three
+    assert np.all(ekf < raw)
+    # the online smoother is at least as good as the EKF: both are near-optimal causal
+    # estimators of the same model here, so "as good" means within 2 % (measured: 0.1-2 %
+    # better on position and rotation, equal on velocity)
+    assert np.all(online <= 1.02 * ekf)
+    # and smoothing beats filtering
+    assert np.all(off < online)
+
+
+# --- the real course flight: vision estimates as measurements, no IMU ------------------------
+
+def _real_frames(rob6213, cfg):
+    vision, vicon = rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat"
+    try:
+        from frontends.pipeline import frames_list
+        from frontends.readers import read_flight
+    except ImportError:  # before the readers existed: the same frames, built here
+        return _frames_from_mat(vision, vicon, cfg)
+    flight = read_flight(vision, truth=vicon)
+    truth = flight.truth_at_packets()
+    return frames_list(flight, cfg), truth.p_world_body, truth.R_world_body, truth.v_world
+
+
+def _frames_from_mat(vision, vicon, cfg):
+    import scipy.io as sio
+
+    from frontends.calib import course_T_body_cam
+    from frontends.geometry import euler_to_R, skew
+    from frontends.measurements import Frame, TagPose, Twist
+    d = sio.loadmat(vision, squeeze_me=True)
+    g = sio.loadmat(vicon, squeeze_me=True)["vicon"]
+    nz = cfg.noise
+    T_bc = course_T_body_cam()
+    R_bc, p_bc = T_bc[:3, :3], T_bc[:3, 3]
+    J = np.zeros((6, 6))
+    J[:3, :3] = J[3:, 3:] = R_bc
+    J[3:, :3] = skew(p_bc) @ R_bc
+    C_tw = J @ np.diag([nz.vision_omega_sigma**2] * 3 + [nz.vision_vel_sigma**2] * 3) @ J.T
+    C_pose = np.diag([nz.vision_rot_sigma**2] * 3 + [nz.vision_pos_sigma**2] * 3)
+    R = euler_to_R(d["angle"])
+    frames = []
+    for k, t in enumerate(d["time"]):
+        w_b = R_bc @ d["angVel"][k]
+        v_b = R_bc @ d["linearVel"][k] - np.cross(w_b, p_bc)
+        frames.append(Frame(k, float(t), TagPose(float(t), make_T(R[k], d["position"][k]), C_pose),
+                            Twist(float(t), float(t), w_b, v_b, 0.5 * (C_tw + C_tw.T))))
+    return frames, g[:3].T, euler_to_R(g[3:6].T), g[6:9].T
+
+
+def test_real_flight_smoother_beats_raw_and_ekf(rob6213):
+    cfg = Config()
+    frames, p_true, R_true, v_true = _real_frames(rob6213, cfg)
+    ekf = Ekf(cfg, has_imu=False)
+    sm = Smoother(cfg, has_imu=False)
+    for f in frames:
+        ekf.add(f)
+        sm.add(f)
+    assert sm.stats["recovered"] == 0
+    off = smooth_offline(frames, cfg, has_imu=False)
+    assert off.valid.all() and np.all(np.isfinite(off.cov))
+    r = {name: _rmse(est, p_true, R_true, v_true) for name, est in (
+        ("raw", _raw(frames)), ("ekf", ekf.trajectory()), ("smoother_online", sm.online_trajectory()),
+        ("smoother", off))}
+    for name, (p, a, v) in r.items():
+        print(f"real flight {name}: position {1e3 * p:.2f} mm, rotation {a:.3f} deg, velocity {1e3 * v:.1f} mm/s")
+    raw, ekf_r, off_r = r["raw"], r["ekf"], r["smoother"]
+    assert off_r[2] <= 0.6 * raw[2]              # velocity <= 0.6x the raw vision twist's
+    assert off_r[0] <= raw[0] and off_r[1] <= raw[1]   # pose no worse than raw
+    assert np.all(off_r < ekf_r)                 # beats the EKF on position, rotation, velocity
+    assert np.all(np.isfinite(r["smoother_online"]))

@@ -1,0 +1,287 @@
+"""The classic EKF: analytic Jacobians against central differences, conventions of its output
+covariance, noiseless flights reproduce the truth, filter 2, gating that never locks out."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from frontends import trajectory as tr
+from frontends.config import Config
+from frontends.geometry import make_T, pose_error, rotation_angle
+from frontends.measurements import Frame, TagPose
+from frontends.simmeas import simulate_frames
+from graph import ekf as E
+
+RNG = np.random.default_rng(7)
+
+
+def num_jac(f, x, h=1e-6):
+    """Central difference of f at x (columns = components of x)."""
+    x = np.asarray(x, float)
+    f0 = np.asarray(f(x))
+    J = np.zeros((f0.size, x.size))
+    for i in range(x.size):
+        d = np.zeros_like(x)
+        d[i] = h
+        J[:, i] = (np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * h)
+    return J
+
+
+def random_state():
+    x = np.zeros(15)
+    x[E.P_] = RNG.normal(0, 1, 3)
+    x[E.Q_] = [RNG.uniform(-0.6, 0.6), RNG.uniform(-0.6, 0.6), RNG.uniform(-np.pi, np.pi)]
+    x[E.V_] = RNG.normal(0, 1, 3)
+    x[E.BG] = RNG.normal(0, 0.05, 3)
+    x[E.BA] = RNG.normal(0, 0.3, 3)
+    return x
+
+
+def so3_exp(w):
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_process_jacobian_matches_central_difference(trial):
+    x = random_state()
+    gyro, accel = RNG.normal(0, 1, 3), RNG.normal([0, 0, 9.81], 2, 3)
+    g = np.array([0.0, 0.0, -9.81])
+    A = E.A_continuous(x, gyro, accel)
+    A_num = num_jac(lambda y: E.f_continuous(y, gyro, accel, g), x)
+    np.testing.assert_allclose(A, A_num, atol=1e-6)
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_fast_transition_is_I_plus_A_dt(trial):
+    """The hot path builds F in scalar math from the cross-product identities
+    (dR/droll = R [e_x]x, ...); it must equal I + A dt."""
+    x = random_state()
+    gyro, accel, dt = RNG.normal(0, 1, 3), RNG.normal([0, 0, 9.81], 2, 3), 0.02
+    F = E.Ekf(Config())._transition(x, gyro, accel, dt)
+    np.testing.assert_allclose(F, np.eye(15) + E.A_continuous(x, gyro, accel) * dt, atol=1e-12)
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_twist_jacobian_matches_central_difference(trial):
+    x = random_state()
+    np.testing.assert_allclose(E.H_twist(x), num_jac(E.h_twist, x), atol=1e-7)
+    dR = E.euler_dR(x[E.Q_])
+    J = num_jac(lambda q: E.euler_R(q).ravel(), x[E.Q_])
+    for j in range(3):
+        np.testing.assert_allclose(dR[j], J[:, j].reshape(3, 3), atol=1e-7)
+    np.testing.assert_allclose(E.euler_G_inv_dq(x[E.Q_], x[E.BG]),
+                               num_jac(lambda q: E.euler_G_inv(q) @ x[E.BG], x[E.Q_]), atol=1e-7)
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.01])
+def test_midpoint_twist_model_jacobian(tau):
+    """The filter's twist part h(x) = Exp(w tau) R^T (v - a tau): its H against a central
+    difference (w, a held fixed, as the model says)."""
+    ekf = E.Ekf(Config(), has_imu=True)
+    ekf.x = random_state()
+    ekf.last_sample, ekf.last_hold = (RNG.normal(0, 1, 3), np.zeros(3)), 0.02
+    w, a = RNG.normal(0, 1, 3), RNG.normal(0, 1, 3)
+
+    class Tw:
+        omega_body = np.zeros(3)
+        v_body = np.zeros(3)
+        cov = np.eye(6)
+
+    def h(x):
+        ekf.x = x.copy()
+        return -ekf._twist_part(Tw, tau, w, a)[1]  # residual = z - h with z = 0
+
+    x0 = ekf.x.copy()
+    H = ekf._twist_part(Tw, tau, w, a)[2]
+    np.testing.assert_allclose(H, num_jac(h, x0), atol=1e-7)
+
+
+def test_euler_rate_matrix_is_the_right_perturbation():
+    """R(q + dq) = R(q) Exp(G(q) dq) to first order, and G^-1 really is G's inverse."""
+    for _ in range(5):
+        q = random_state()[E.Q_]
+        J = num_jac(lambda dq: Rotation.from_matrix(E.euler_R(q).T @ E.euler_R(q + dq)).as_rotvec(), np.zeros(3))
+        np.testing.assert_allclose(J, E.euler_G(q), atol=1e-7)
+        np.testing.assert_allclose(E.euler_G_inv(q) @ E.euler_G(q), np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(E.R_euler(E.euler_R(q)), q, atol=1e-12)
+
+
+def test_rodrigues_exp_and_left_jacobian():
+    for phi in [np.zeros(3), np.array([1e-7, -2e-7, 0]), RNG.normal(0, 0.5, 3), RNG.normal(0, 2, 3)]:
+        Ex, Jl = (np.array(m).reshape(3, 3) for m in E._rodrigues(*phi, True))
+        np.testing.assert_allclose(Ex, so3_exp(phi), atol=1e-12)
+        u = np.linspace(0, 1, 2001)
+        integral = np.trapezoid(np.stack([so3_exp(s * phi) for s in u]), u, axis=0)
+        np.testing.assert_allclose(Jl, integral, atol=1e-6)
+
+
+def test_pose_part_covariance_is_the_converted_one():
+    ekf = E.Ekf(Config())
+    ekf.x = random_state()
+    x = random_state()
+    C = np.diag(RNG.uniform(0.5, 2, 6)) * 1e-4
+    tp = TagPose(0.0, make_T(E.euler_R(x[E.Q_]), x[E.P_]), C)
+    kind, r, H, Rm, _ = ekf._pose_part(tp)
+    np.testing.assert_allclose(Rm, E.pose_meas_cov(E.euler_R(x[E.Q_]), x[E.Q_], C), atol=1e-15)
+    np.testing.assert_allclose(r[:3], x[E.P_] - ekf.x[E.P_])
+    np.testing.assert_allclose(r[3:], E.wrap(x[E.Q_] - ekf.x[E.Q_]), atol=1e-12)
+    assert np.all(np.abs(r[3:]) <= np.pi)
+
+
+def test_pose_measurement_covariance_conversion():
+    """TagPose [dphi_body, dp_body] -> [dp_world, dq]: the Jacobian of z(T Exp(xi)) at xi = 0."""
+    x = random_state()
+    R, p = E.euler_R(x[E.Q_]), x[E.P_]
+    q = x[E.Q_]
+
+    def z(xi):
+        T = make_T(R, p) @ _se3_exp(xi)
+        return np.r_[T[:3, 3], E.R_euler(T[:3, :3])]
+
+    J = num_jac(z, np.zeros(6))
+    C = np.diag(RNG.uniform(0.5, 2, 6)) + 0.1
+    np.testing.assert_allclose(E.pose_meas_cov(R, q, C), J @ C @ J.T, atol=1e-8)
+
+
+def test_state_covariance_is_the_project_convention():
+    """state_cov9 maps [dp_world, dq, dv] to [dphi_body, dp_body, dv_world]: the Jacobian of
+    pose_error(T(x), T(x + dx)) and of the velocity difference."""
+    x = random_state()
+
+    def err(d):
+        y = x.copy()
+        y[:9] += d
+        Ta = make_T(E.euler_R(x[E.Q_]), x[E.P_])
+        Tb = make_T(E.euler_R(y[E.Q_]), y[E.P_])
+        return np.r_[pose_error(Ta, Tb), y[E.V_] - x[E.V_]]
+
+    M = num_jac(err, np.zeros(9))
+    A = RNG.normal(0, 1, (15, 15))
+    P = A @ A.T
+    np.testing.assert_allclose(E.state_cov9(x, P), M @ P[:9, :9] @ M.T, atol=1e-7)
+
+
+def _se3_exp(xi):
+    from frontends.simmeas import se3_exp
+    return se3_exp(xi[None])[0]
+
+
+def _errors(est, sim):
+    ok = est.valid
+    dp = np.linalg.norm(est.p_world_body[ok] - sim.truth.p_world_body[ok], axis=1)
+    dr = np.degrees(rotation_angle(est.R_world_body[ok], sim.truth.R_world_body[ok]))
+    return dp, dr
+
+
+@pytest.mark.parametrize("name", ["hover", "figure8", "lawnmower", "fast_yaw"])
+def test_noiseless_flight_with_imu_reproduces_truth(name):
+    sim = simulate_frames(tr.make(name, duration=8.0), noiseless=True, seed=1)
+    ekf = E.Ekf(Config())
+    for f in sim.frames:
+        ekf.add(f)
+    dp, dr = _errors(ekf.trajectory(), sim)
+    assert dp.max() <= 1e-3 and dr.max() <= 0.05, (dp.max(), dr.max())
+    assert ekf.trajectory().valid.all()
+
+
+def test_noiseless_flight_without_imu_stays_close():
+    """Without IMU the constant-velocity model is not the truth, so a filter lags a little; on
+    a hover it is still within the noiseless bounds."""
+    sim = simulate_frames(tr.hover(duration=8.0), noiseless=True, seed=1, imu=False)
+    ekf = E.Ekf(Config(), has_imu=False)
+    for f in sim.frames:
+        ekf.add(f)
+    dp, dr = _errors(ekf.trajectory(), sim)
+    assert dp.max() <= 1e-3 and dr.max() <= 0.05, (dp.max(), dr.max())
+
+
+def test_filter2_dead_reckons_from_the_first_pose():
+    cfg = Config()
+    cfg.ekf.variant = "filter2"
+    sim = simulate_frames(tr.figure_eight(duration=10.0), seed=2)
+    f2 = E.Ekf(cfg)
+    f1 = E.Ekf(Config())
+    for f in sim.frames:
+        f2.add(f)
+        f1.add(f)
+    assert f2.name == "ekf_filter2" and f2.last_update == "twist"
+    dp2, _ = _errors(f2.trajectory(), sim)
+    dp1, _ = _errors(f1.trajectory(), sim)
+    # the first pose anchors it; velocity and IMU carry it: drift, but bounded on 10 s
+    assert dp2[0] < 0.05 and dp2.max() < 0.5
+    assert np.sqrt(np.mean(dp2**2)) > np.sqrt(np.mean(dp1**2))
+    # its covariance knows it drifts
+    c2 = f2.trajectory().cov
+    assert np.trace(c2[-1, 3:6, 3:6]) > np.trace(c2[1, 3:6, 3:6])
+
+
+def test_nis_of_consistent_measurements_is_near_its_dof():
+    sim = simulate_frames(tr.lawnmower(duration=12.0), seed=3)
+    ekf = E.Ekf(Config())
+    ekf.track_nis = True
+    for f in sim.frames:
+        ekf.add(f)
+    pose_nis = np.array(ekf.nis["pose"][50:])
+    twist_nis = np.array(ekf.nis["twist"][50:])
+    assert 5.0 < pose_nis.mean() < 7.0, pose_nis.mean()
+    assert 5.0 < twist_nis.mean() < 7.0, twist_nis.mean()
+    assert np.isfinite(ekf.last_nis) and ekf.last_innovation.shape == (12,) and ekf.last_update == "pose+twist"
+
+
+def test_gate_rejects_wrong_ids_and_never_locks_out():
+    cfg = Config()
+    cfg.ekf.gate_chi2_p = 0.001
+    sim = simulate_frames(tr.figure_eight(duration=12.0), seed=4, tagpose_outlier=0.05, outlier_m=0.3)
+    ekf = E.Ekf(cfg)
+    plain = E.Ekf(Config())
+    for f in sim.frames:
+        ekf.add(f)
+        plain.add(f)
+    n_out = int(sim.tagpose_outlier.sum())
+    assert n_out > 10
+    assert ekf.stats["rejected"]["pose"] >= 0.9 * n_out
+    assert ekf.stats["rejected"]["pose"] <= n_out + 0.01 * len(sim.frames)
+    dp_g, _ = _errors(ekf.trajectory(), sim)
+    dp_p, _ = _errors(plain.trajectory(), sim)
+    assert np.sqrt(np.mean(dp_g**2)) < 0.6 * np.sqrt(np.mean(dp_p**2))
+
+    # A filter that is wrong (here: the world jumps by 0.5 m under it, as after a wrong
+    # initialisation) rejects every pose -- and must re-initialise from them, not diverge.
+    cfg.ekf.gate_reinit_after = 5
+    jumpy = E.Ekf(cfg)
+    shift = np.eye(4)
+    shift[0, 3] = 0.5
+    for f in simulate_frames(tr.hover(duration=6.0), seed=5).frames:
+        if f.t > 3.0 and f.tag_pose is not None:
+            tp = f.tag_pose
+            f = Frame(f.k, f.t, TagPose(tp.t, shift @ tp.T_world_body, tp.cov), f.twist, f.imu)
+        jumpy.add(f)
+    assert jumpy.stats["reinit"] >= 1
+    last = jumpy.estimate()
+    assert abs(last.T_world_body[0, 3] - (tr.MAT_CENTRE[0] + 0.5)) < 0.1
+
+
+def test_gaps_missing_imu_and_start_without_tags():
+    """No tag pose for the first frames and for 3 s in flight, dropped frames and twists, a
+    missing IMU block: no exception, None before the first tag pose, bounded errors."""
+    sim = simulate_frames(tr.figure_eight(duration=12.0), seed=6, drop_tagpose=[(0.0, 0.3), (5.0, 8.0)],
+                          drop_frame=0.05, drop_twist=0.1)
+    frames = list(sim.frames)
+    k = 200
+    frames[k] = Frame(frames[k].k, frames[k].t, frames[k].tag_pose, frames[k].twist, None)  # IMU block lost
+    ekf = E.Ekf(Config())
+    states = []
+    for f in frames:
+        ekf.add(f)
+        states.append(ekf.estimate())
+    n_wait = sum(1 for f in frames if f.t < 0.3)
+    assert all(s is None for s in states[:n_wait]) and states[n_wait] is not None
+    assert ekf.stats["imu_gaps"] >= 1 and ekf.stats["waiting"] == n_wait
+    traj = ekf.trajectory()
+    dp, _ = _errors(traj, sim)
+    assert dp.max() < 0.15
+    gap = (sim.t > 5.0) & (sim.t < 8.0) & traj.valid
+    # the covariance grows while off the mat, and the errors respect it (3 sigma)
+    sig_pos = np.sqrt(np.einsum("nii->n", traj.cov[gap][:, 3:6, 3:6]))
+    err = np.linalg.norm(traj.p_world_body[gap] - sim.truth.p_world_body[gap], axis=1)
+    assert sig_pos[-1] > 2 * sig_pos[0]
+    assert np.all(err < 3 * sig_pos + 0.01)
