@@ -164,11 +164,8 @@ def cmd_run(args) -> int:
         raise FlightError(f"{name}: no frame gave a tag pose ({why or 'no tags'}): nothing written")
     m = write_run(result, args.out, config)
     if not args.quiet:
-        print(f"{'estimate':<20}{'pos RMSE [cm]':>14}{'rot RMSE [deg]':>16}{'vel RMSE [cm/s]':>17}{'frames':>8}")
-        for n, e in m["estimates"].items():
-            f = lambda v, s=1.0: f"{v * s:.2f}" if isinstance(v, float) and v == v else "-"
-            print(f"{n:<20}{f(e['position_rmse_m'], 100):>14}{f(e['rotation_rmse_deg']):>16}"
-                  f"{f(e['velocity_rmse_mps'], 100):>17}{e['frames']:>8}")
+        from .plots import metrics_table
+        print(metrics_table(m))
         t = m["timing"]
         print(f"real-time factor (online) {t['real_time_factor_online']:.1f}; outputs in {Path(args.out).resolve()}")
     return 0

@@ -173,11 +173,6 @@ def _mv(M, x, y, z):
     return (M[0] * x + M[1] * y + M[2] * z, M[3] * x + M[4] * y + M[5] * z, M[6] * x + M[7] * y + M[8] * z)
 
 
-def _mtv(M, x, y, z):
-    """M^T (x, y, z)."""
-    return (M[0] * x + M[3] * y + M[6] * z, M[1] * x + M[4] * y + M[7] * z, M[2] * x + M[5] * y + M[8] * z)
-
-
 def _mm(A, B):
     return (A[0] * B[0] + A[1] * B[3] + A[2] * B[6], A[0] * B[1] + A[1] * B[4] + A[2] * B[7], A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
             A[3] * B[0] + A[4] * B[3] + A[5] * B[6], A[3] * B[1] + A[4] * B[4] + A[5] * B[7], A[3] * B[2] + A[4] * B[5] + A[5] * B[8],
@@ -199,7 +194,6 @@ def _flat_idx(blocks):
 
 
 _F_IDX = np.concatenate([_flat_idx([(3, 3), (3, 9), (6, 3), (6, 12)]), [0 * 15 + 6, 1 * 15 + 7, 2 * 15 + 8]])
-_QQ_IDX = _flat_idx([(3, 3)])
 _HTW_IDX = _flat_idx([(3, 3), (3, 6)])       # twist H (6 x 15): rows 3-5 = velocity part
 _HTW3_IDX = _flat_idx([(0, 3), (0, 6)])      # twist H (3 x 15), velocity only
 _M_IDX = np.array([r * 6 + 3 + c for r in range(3) for c in range(3)] + [(3 + r) * 6 + c for r in range(3) for c in range(3)])
