@@ -186,6 +186,11 @@ class Flight:
             "measurement_level": self.vision is not None,
             "skipped_packets": len(self.skipped),
             "skipped_reasons": dict(reasons),
+            # what the reader dropped inside packets that it kept, and from the truth
+            "tags_dropped": {k: n for k, n in (("id not on the mat", len(self.meta.get("dropped_tags", ()))),
+                                               ("corners outside the image", len(self.meta.get("tags_outside_image", ()))))
+                             if n},
+            "truth_samples_dropped": int(self.meta.get("truth_samples_dropped", 0)),
         }
 
     def summary_text(self) -> str:
@@ -201,4 +206,9 @@ class Flight:
         if s["skipped_packets"]:
             why = ", ".join(f"{r}: {c}" for r, c in sorted(s["skipped_reasons"].items()))
             lines.append(f"  skipped {s['skipped_packets']} packets ({why})")
+        if s["tags_dropped"]:
+            why = ", ".join(f"{r}: {c}" for r, c in sorted(s["tags_dropped"].items()))
+            lines.append(f"  dropped {sum(s['tags_dropped'].values())} tag detections ({why})")
+        if s["truth_samples_dropped"]:
+            lines.append(f"  dropped {s['truth_samples_dropped']} truth samples (non-finite or repeated time stamps)")
         return "\n".join(lines)

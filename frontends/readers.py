@@ -21,13 +21,24 @@ Quirks of DATA.md handled by the course reader, and what happens to each:
 - tag ids outside the mat -> those tags dropped (the packet stays), listed in
   ``meta['dropped_tags']`` as [file packet index, id];
 - packets before the Vicon starts are kept; the truth there is NaN (``Truth.at``); counted in
-  ``meta['packets_before_truth']``.
+  ``meta['packets_before_truth']``;
+- tags with a point more than ``IMAGE_MARGIN_PX`` outside the image -> those tags dropped (they
+  were not seen in it: broken corners give a confidently wrong pose), listed in
+  ``meta['tags_outside_image']`` as [file packet index, id];
+- non-finite Vicon samples and repeated Vicon time stamps -> dropped, counted in
+  ``meta['truth_samples_dropped']``.
+The flight summary counts all of these (``skipped_reasons``, ``tags_dropped``,
+``truth_samples_dropped``).
 
 Broken files raise ``FlightError`` with one line: ``<file>: packet <k> (data(<k+1>)): <problem>``
 or ``<file>: <variable>: <problem>``. NaN/Inf in an IMU sample, a time stamp, corners or the
 on-board attitude of a ready packet is an error, not a skip: a logger that writes NaN into a
 packet it marks ready is broken, and silently dropping such packets would hide it.
-Packet indices are zero-based positions in the file (MATLAB's ``data(k+1)``).
+Packet indices are zero-based positions in the file (MATLAB's ``data(k+1)``). Also errors: a
+packet more than ``MAX_PACKET_GAP_S`` from all others (a broken clock), IMU values beyond any
+sensor's range, text or complex values in numeric fields, images of other sizes or with values
+outside 0..255, and MAT headers that claim more than the file holds or that scipy's reader would
+crash on (checked by a walk over the headers before scipy reads anything, ``_check_mat_sizes``).
 """
 from __future__ import annotations
 
@@ -55,6 +66,10 @@ TAG_FIELDS = ("p0", "p1", "p2", "p3", "p4")
 FORMAT_NAME = "tagsmooth-flight"
 FORMAT_VERSION = 1
 MAX_LOAD_BYTES = 16 * 2**30   # refuse own-format files whose arrays claim more than this
+MAX_PACKET_GAP_S = 60.0       # packets further apart than this: a broken time stamp (or two logs)
+MAX_GYRO = 100.0              # rad/s: beyond any MEMS gyroscope's range (~35 rad/s at +-2000 deg/s)
+MAX_ACC = 2000.0              # m/s² (or g): beyond any accelerometer's range
+IMAGE_MARGIN_PX = 2.0         # a tag point further outside the image than this was not seen in it
 
 
 # ---------------------------------------------------------------------------------------------
@@ -107,12 +122,188 @@ def _loadmat(path: Path, head: bytes | None = None) -> dict:
         raise FlightError(f"{path}: file: MATLAB v7.3 (HDF5) files are not supported; save it with -v7")
     if len(head) < 128 or head[126:128] not in (b"IM", b"MI"):
         raise FlightError(f"{path}: file: not a MATLAB v5 MAT file (no MAT header)")
+    _check_mat_sizes(path, "<" if head[126:128] == b"IM" else ">")
     try:
         return scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)
     except Exception as e:  # scipy raises many types on corrupt input; all mean the same here
         key = _broken_variable(path)
         where = f"variable {key!r}" if key else "file"
         raise FlightError(f"{path}: {where}: cannot read (truncated or corrupt file?): {_one_line(e)}") from None
+
+
+# MAT v5 element and array-class codes (MATLAB "MAT-File Format", tables 1-1 and 1-3)
+_MI_INT8, _MI_INT32, _MI_UINT32, _MI_MATRIX, _MI_COMPRESSED = 1, 5, 6, 14, 15
+_MI_SIZE = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 9: 8, 12: 8, 13: 8}   # numeric element types
+_MI_TEXT = {16, 17, 18}                                                     # miUTF8/16/32 (char only)
+_MX_CELL, _MX_STRUCT, _MX_OBJECT, _MX_CHAR, _MX_SPARSE = 1, 2, 3, 4, 5      # 6..15: numeric classes
+
+
+class _MatStream:
+    """Sequential reader over a MAT element stream (raw or zlib-inflated), that can skip
+    without keeping the bytes: the structure check below never holds more than one chunk."""
+
+    def __init__(self, f, nbytes: int, compressed: bool):
+        import zlib
+        self.f, self.left, self.pos, self.buf = f, nbytes, 0, bytearray()
+        self.z = zlib.decompressobj() if compressed else None
+
+    def _fill(self, n: int) -> None:
+        while len(self.buf) < n:
+            if self.z is not None and self.z.unconsumed_tail:
+                chunk = self.z.unconsumed_tail
+            else:
+                if self.left <= 0:
+                    raise EOFError("element ends early")
+                chunk = self.f.read(min(self.left, 1 << 16))
+                if not chunk:
+                    raise EOFError("file ends early")
+                self.left -= len(chunk)
+            self.buf += self.z.decompress(chunk, 1 << 20) if self.z is not None else chunk
+
+    def read(self, n: int) -> bytes:
+        self._fill(n)
+        out = bytes(self.buf[:n])
+        del self.buf[:n]
+        self.pos += n
+        return out
+
+    def skip(self, n: int) -> None:
+        while n > 0:
+            k = min(n, 1 << 20)
+            self._fill(k)
+            del self.buf[:k]
+            self.pos += k
+            n -= k
+
+
+def _check_mat_sizes(path: Path, bo: str) -> None:
+    """Walk the array headers of a MAT v5 file (nested structs and cells included) before scipy
+    reads it, and refuse what scipy cannot read safely:
+
+    - headers claiming more elements than their bytes can hold: scipy makes
+      ``np.empty(dims, object)`` for cell and struct arrays from the header alone (a 200-byte
+      file claiming a 25000x20000 cell array costs 4 GB and 4 s before it fails). Each
+      cell/struct element needs at least an 8-byte tag, each numeric element its bytes;
+    - numeric data of a wrong element type, size or count, a complex flag without its
+      imaginary part, unknown array classes: scipy 1.17 reads past the element and crashes the
+      process (a segmentation fault, found by the byte-flip property test).
+
+    Short or truncated files are left to scipy, which reports them."""
+    import struct as st
+
+    def bad(name, what):
+        raise FlightError(f"{path}: {name}: {what}: corrupt file, refused before reading it")
+
+    def head(s, end, name):
+        """(type, nbytes, inline bytes or None) of the next element, checked to end by ``end``."""
+        tag = s.read(8)
+        typ, nb = st.unpack(bo + "II", tag)
+        if typ >> 16:                              # small data element: its bytes in the tag
+            typ, nb, inline = typ & 0xFFFF, typ >> 16, tag[4:4 + (typ >> 16)]
+            if nb > 4:
+                bad(name, "small data element longer than 4 bytes")
+        else:
+            inline = None
+            if s.pos + nb > end:
+                bad(name, f"a data element of {nb} bytes runs past its array")
+        return typ, nb, inline
+
+    def payload(s, nb, inline):
+        if inline is not None:
+            return inline
+        data = s.read(nb)
+        s.skip(-nb % 8)
+        return data
+
+    def matrix(s, nbytes, name):
+        if nbytes == 0:
+            return                                 # an empty cell / struct-field element
+        end = s.pos + nbytes
+        typ, nb, inl = head(s, end, name)
+        flags = payload(s, nb, inl)
+        if typ != _MI_UINT32 or len(flags) != 8:
+            bad(name, "array flags missing")
+        word = st.unpack(bo + "I", flags[:4])[0]
+        cls, is_complex = word & 0xFF, bool(word & 0x800)
+        typ, nb, inl = head(s, end, name)
+        dims_raw = payload(s, nb, inl)
+        if typ != _MI_INT32 or len(dims_raw) < 8 or len(dims_raw) % 4:
+            bad(name, "array dimensions missing")
+        dims = st.unpack(bo + f"{len(dims_raw) // 4}i", dims_raw)
+        typ, nb, inl = head(s, end, name)
+        vname = payload(s, nb, inl)
+        if typ != _MI_INT8:
+            bad(name, "array name missing")
+        name = name or vname.decode("latin-1", "replace") or "?"
+        n = 1
+        for d in dims:
+            n *= d
+        shape = "x".join(map(str, dims))
+        if any(d < 0 for d in dims) or (cls != _MX_SPARSE and n > end - s.pos):
+            raise FlightError(f"{path}: {name}: header claims a {shape} array ({n} elements) in {nbytes} "
+                              "bytes: corrupt file, refused before allocating it")
+        if cls == _MX_CHAR or 6 <= cls <= 15:
+            for part in ("real", "imaginary")[: 1 + is_complex]:
+                typ, nb, inl = head(s, end, name)
+                if typ in _MI_SIZE:
+                    if nb != n * _MI_SIZE[typ]:
+                        bad(name, f"{part} part of a {shape} array holds {nb} bytes of {_MI_SIZE[typ]}-byte values")
+                elif not (cls == _MX_CHAR and typ in _MI_TEXT):
+                    bad(name, f"{part} part of element type {typ}")
+                if inl is None:
+                    s.skip(nb + (-nb % 8))
+        elif cls in (_MX_CELL, _MX_STRUCT, _MX_OBJECT):
+            nfields = 1
+            if cls != _MX_CELL:
+                if cls == _MX_OBJECT:
+                    payload(s, *head(s, end, name)[1:])        # class name
+                typ, nb, inl = head(s, end, name)
+                fl = payload(s, nb, inl)
+                typ2, nb2, inl2 = head(s, end, name)
+                names = payload(s, nb2, inl2)
+                if typ != _MI_INT32 or len(fl) != 4 or typ2 != _MI_INT8:
+                    bad(name, "struct field names missing")
+                flen = st.unpack(bo + "i", fl)[0]
+                if flen <= 0 or len(names) % flen:
+                    bad(name, f"struct field names of length {flen} in {len(names)} bytes")
+                nfields = len(names) // flen
+            if n * nfields * 8 > end - s.pos:
+                raise FlightError(f"{path}: {name}: header claims {n} x {nfields} cell/struct elements in "
+                                  f"{end - s.pos} bytes: corrupt file, refused before allocating it")
+            for _ in range(n * nfields):
+                typ, nb, inl = head(s, end, name)
+                if typ != _MI_MATRIX or inl is not None:
+                    bad(name, f"cell or struct element of type {typ}")
+                matrix(s, nb, name)
+        elif cls != _MX_SPARSE:
+            bad(name, f"array class {cls} is not supported")
+        if s.pos < end:
+            s.skip(end - s.pos)
+
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            f.seek(128)
+            while f.tell() + 8 <= size:
+                typ, nb = st.unpack(bo + "II", f.read(8))
+                nxt = f.tell() + nb
+                if typ in (_MI_MATRIX, _MI_COMPRESSED):
+                    s = _MatStream(f, min(nb, size - f.tell()), typ == _MI_COMPRESSED)
+                    if typ == _MI_COMPRESSED:
+                        ityp, inb = st.unpack(bo + "II", s.read(8))
+                        if ityp != _MI_MATRIX:
+                            return
+                        if inb > MAX_LOAD_BYTES:
+                            raise FlightError(f"{path}: file: a variable claims {inb} bytes uncompressed "
+                                              f"(more than {MAX_LOAD_BYTES / 2**30:.0f} GiB)")
+                        matrix(s, inb, None)
+                    else:
+                        matrix(s, nb, None)
+                f.seek(nxt)
+    except FlightError:
+        raise
+    except Exception:        # short, truncated or odd files: scipy gives the reading error
+        return
 
 
 def _broken_variable(path: Path):
@@ -132,9 +323,10 @@ def _broken_variable(path: Path):
 # ---------------------------------------------------------------------------------------------
 # truth (Vicon)
 # ---------------------------------------------------------------------------------------------
-def truth_from_vicon(time, vicon, euler: str = "ZYX", source: str = "vicon") -> Truth:
+def truth_from_vicon(time, vicon, euler: str = "ZYX", source: str = "vicon", counts: dict | None = None) -> Truth:
     """Vicon ``time`` (M,) and ``vicon`` (9 or 12, M) = x y z roll pitch yaw vx vy vz [wx wy wz]
-    -> Truth (sorted, duplicate time stamps and non-finite samples dropped)."""
+    -> Truth (sorted, duplicate time stamps and non-finite samples dropped; their number goes
+    to ``counts['truth_samples_dropped']`` when a dict is given)."""
     t = np.asarray(time, dtype=float).ravel()
     V = np.asarray(vicon, dtype=float)
     if V.ndim == 1:
@@ -159,6 +351,8 @@ def truth_from_vicon(time, vicon, euler: str = "ZYX", source: str = "vicon") -> 
     t, V = t[order], V[:, order]
     keep = np.concatenate([[True], np.diff(t) > 0])
     t, V = t[keep], V[:, keep]
+    if counts is not None:
+        counts["truth_samples_dropped"] = int(good.size - t.size)
     def rows(a, b):
         if V.shape[0] < b or np.all(np.isnan(V[a:b])):
             return None
@@ -176,51 +370,53 @@ def _vicon_arrays(path: Path):
     return mat["time"], mat["vicon"]
 
 
-def read_vicon(path, euler: str = "ZYX") -> Truth:
+def read_vicon(path, euler: str = "ZYX", counts: dict | None = None) -> Truth:
     """A Vicon file (``time`` 1xM, ``vicon`` 9xM or 12xM; a studentdata file works too)."""
     path = Path(path)
     t, V = _vicon_arrays(path)
-    return truth_from_vicon(t, V, euler, str(path))
+    return truth_from_vicon(t, V, euler, str(path), counts)
 
 
-def _resolve_truth(truth, euler):
+def _resolve_truth(truth, euler, counts: dict | None = None):
     if truth is None or isinstance(truth, Truth):
         return truth
-    return read_vicon(truth, euler)
+    return read_vicon(truth, euler, counts)
 
 
 # ---------------------------------------------------------------------------------------------
 # course studentdata logs
 # ---------------------------------------------------------------------------------------------
+def _real(v, what: str, where: str) -> np.ndarray:
+    """A numeric field as float; text ('1.5' would convert), complex (its imaginary part would
+    be dropped), cells and structs are refused."""
+    a = np.asarray(v)
+    if a.dtype.kind not in "biuf":
+        raise FlightError(f"{where}: {what} is not numeric (dtype {a.dtype})")
+    return a.astype(float)
+
+
 def _scalar(v, what: str, where: str) -> float:
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise FlightError(f"{where}: {what} is not numeric") from None
+    a = _real(v, what, where)
     if a.size != 1:
         raise FlightError(f"{where}: {what} must be a scalar, got shape {a.shape}")
     return float(a.ravel()[0])
 
 
-def _vec3(v, what: str, where: str) -> np.ndarray:
-    try:
-        a = np.asarray(v, dtype=float).ravel()
-    except (TypeError, ValueError):
-        raise FlightError(f"{where}: {what} is not numeric") from None
+def _vec3(v, what: str, where: str, limit: float | None = None) -> np.ndarray:
+    a = _real(v, what, where).ravel()
     if a.size != 3:
         raise FlightError(f"{where}: {what} must have 3 elements, got shape {np.shape(v)}")
     if not np.all(np.isfinite(a)):
         raise FlightError(f"{where}: {what} is not finite ({a.tolist()})")
+    if limit is not None and np.max(np.abs(a)) > limit:
+        raise FlightError(f"{where}: {what} = {np.round(a, 3).tolist()} is beyond any sensor's range (|value| > {limit:g})")
     return a
 
 
 def _packet_tags(pk, where: str):
     """(ids (n,) int, corners (n, 5, 2)) of one packet, every squeeze_me shape accepted."""
-    try:
-        ids = np.asarray(pk.id, dtype=float).ravel()
-        ps = [np.asarray(getattr(pk, f), dtype=float) for f in TAG_FIELDS]
-    except (TypeError, ValueError):
-        raise FlightError(f"{where}: id or p0..p4 are not numeric") from None
+    ids = _real(pk.id, "id", where).ravel()
+    ps = [_real(getattr(pk, f), f, where) for f in TAG_FIELDS]
     n = ids.size
     if n == 0:
         for f, p in zip(TAG_FIELDS, ps):
@@ -250,9 +446,11 @@ def _packet_image(img, cam: Camera, where: str):
         if a.dtype.kind == "f":
             if not np.all(np.isfinite(a)):
                 raise FlightError(f"{where}: img is not finite")
+            if a.min() < 0 or a.max() > 255:
+                raise FlightError(f"{where}: img has {a.dtype} values outside 0..255 ({a.min():.3g}..{a.max():.3g})")
             scale = 255.0 if a.max(initial=0.0) <= 1.0 else 1.0
             a = np.clip(np.rint(a * scale), 0, 255).astype(np.uint8)
-        elif a.dtype.kind in "iub" and a.size and a.min() >= 0 and a.max() <= 255:
+        elif a.dtype.kind in "iu" and a.size and a.min() >= 0 and a.max() <= 255:
             a = a.astype(np.uint8)
         else:
             raise FlightError(f"{where}: img has dtype {a.dtype} with values outside 0..255")
@@ -292,7 +490,7 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
     cam, tagmap = calib.camera, calib.tagmap
 
     file_idx, ts, tag_list, imgs, gyro, acc, rpy = [], [], [], [], [], [], []
-    skipped, dropped_tags, img_modes = [], [], set()
+    skipped, dropped_tags, outside_tags, img_modes = [], [], [], set()
     for k, pk in enumerate(data):
         where = f"{path}: packet {k} (data({k + 1}))"
         if not isinstance(pk, scipy.io.matlab.mat_struct):
@@ -313,9 +511,15 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
             if not np.all(on):
                 dropped_tags.extend([k, int(i)] for i in ids[~on])
                 ids, corners = ids[on], corners[on]
+            # a tag with a point outside the image cannot have been detected in it: its corners
+            # are broken (and would give a confidently wrong pose), the packet stays
+            inside = cam.in_image(corners.reshape(-1, 2), -IMAGE_MARGIN_PX).reshape(-1, 5).all(axis=1)
+            if not np.all(inside):
+                outside_tags.extend([k, int(i)] for i in ids[~inside])
+                ids, corners = ids[inside], corners[inside]
         if gyro_field is not None:
-            gyro.append(_vec3(getattr(pk, gyro_field), gyro_field, where))
-            acc.append(_vec3(pk.acc, "acc", where))
+            gyro.append(_vec3(getattr(pk, gyro_field), gyro_field, where, MAX_GYRO))
+            acc.append(_vec3(pk.acc, "acc", where, MAX_ACC))
         if has_rpy:
             rpy.append(_vec3(pk.rpy, "rpy", where))
         if has_img:
@@ -334,6 +538,7 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
     file_idx = np.asarray(file_idx)
     order = np.argsort(t, kind="stable")
     was_sorted = bool(np.all(order == np.arange(t.size)))
+    _check_gaps(t[order], file_idx[order], lambda i: f"{path}: packet {i} (data({i + 1}))")
     if not was_sorted:
         log.info("%s: packet time stamps out of order: sorted", path)
     t_sorted = t[order]
@@ -342,6 +547,8 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
     sel = order[~dup]
     if dropped_tags:
         log.info("%s: %d tag detections with ids outside the mat dropped", path, len(dropped_tags))
+    if outside_tags:
+        log.info("%s: %d tag detections with corners outside the image dropped", path, len(outside_tags))
 
     gyro_a = acc_a = None
     unit = None
@@ -352,18 +559,18 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
         "format": "studentdata", "path": str(path), "gyro_field": gyro_field,
         "accel_unit_in_file": unit, "euler": cfg.euler, "time_sorted_in_file": was_sorted,
         "image_mode": "+".join(sorted(img_modes)) if img_modes else "none",
-        "dropped_tags": dropped_tags,
+        "dropped_tags": dropped_tags, "tags_outside_image": outside_tags,
     }
     images = None
     if has_img and any(im is not None for im in imgs):
         images = [imgs[i] for i in sel]
 
     if truth is not None:
-        truth_obj = _resolve_truth(truth, cfg.euler)
+        truth_obj = _resolve_truth(truth, cfg.euler, meta)
     elif vicon_vars[1] is not None:
         if vicon_vars[0] is None:
             raise FlightError(f"{path}: time: missing ('vicon' needs its 'time' stamps)")
-        truth_obj = truth_from_vicon(vicon_vars[0], vicon_vars[1], cfg.euler, str(path))
+        truth_obj = truth_from_vicon(vicon_vars[0], vicon_vars[1], cfg.euler, str(path), meta)
     else:
         truth_obj = None
     if truth_obj is not None:
@@ -377,6 +584,17 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
         truth=truth_obj, skipped=sorted(skipped), meta=meta,
     )
     return flight
+
+
+def _check_gaps(t_sorted: np.ndarray, file_idx: np.ndarray, where) -> None:
+    """Refuse packets more than MAX_PACKET_GAP_S away from the others (a broken time stamp:
+    estimators would integrate over it); the packet named is the first of the smaller side."""
+    gaps = np.diff(t_sorted)
+    if gaps.size and gaps.max() > MAX_PACKET_GAP_S:
+        j = int(np.argmax(gaps))
+        i = 0 if j + 1 <= t_sorted.size - j - 1 else j + 1
+        raise FlightError(f"{where(int(file_idx[i]))}: t = {t_sorted[i]:.6g} s is {gaps[j]:.3g} s away from the "
+                          f"other packets (more than {MAX_PACKET_GAP_S:g} s): a broken time stamp?")
 
 
 def _accel_to_mps2(acc: np.ndarray, cfg: Config, source: str):
@@ -442,10 +660,11 @@ def read_vision(path, vicon_path=None, calib: Calibration | None = None, config:
     dup = np.concatenate([[False], np.diff(t[order]) == 0])
     skipped = sorted((int(i), "duplicate time stamp") for i in order[dup])
     sel = order[~dup]
+    _check_gaps(t[order], order, lambda i: f"{path}: packet {i}")
     if not np.array_equal(order, np.arange(n)):
         log.info("%s: time stamps out of order: sorted", path)
 
-    truth = None
+    truth, counts = None, {}
     if isinstance(vicon_path, Truth):
         truth = vicon_path
     elif vicon_path is not None:
@@ -460,7 +679,7 @@ def read_vision(path, vicon_path=None, calib: Calibration | None = None, config:
             off = np.max(np.abs(np.sort(vt) - np.sort(t)))
             if off > 1e-3:
                 raise FlightError(f"{vp}: time: Vicon time stamps differ from those of {path} by up to {off:.3g} s")
-        truth = truth_from_vicon(vt, V, cfg.euler, str(vp))
+        truth = truth_from_vicon(vt, V, cfg.euler, str(vp), counts)
 
     t_s = t[sel]
     T = make_T(euler_to_R(ang[sel], cfg.euler), pos[sel])
@@ -468,7 +687,8 @@ def read_vision(path, vicon_path=None, calib: Calibration | None = None, config:
         name=path.stem, t=t_s, tags=[Tags.empty() for _ in range(sel.size)], calib=calib,
         truth=truth, vision=VisionEstimates(T, vel[sel].copy(), omg[sel].copy()), skipped=skipped,
         meta={"format": "vision", "path": str(path), "euler": cfg.euler,
-              "vicon_path": None if vicon_path is None or isinstance(vicon_path, Truth) else str(vicon_path)},
+              "vicon_path": None if vicon_path is None or isinstance(vicon_path, Truth) else str(vicon_path),
+              **counts},
     )
 
 
@@ -621,10 +841,15 @@ def load_flight(path) -> Flight:
         zf = zipfile.ZipFile(path)
     except FileNotFoundError:
         raise FlightError(f"{path}: file: no such file") from None
-    except (zipfile.BadZipFile, OSError) as e:
+    except Exception as e:   # zipfile raises many types on a corrupt directory (struct, Unicode, ...)
         raise FlightError(f"{path}: file: not a tagsmooth flight (.npz): {_one_line(e)}") from None
     with zf:
-        hdr = _npz_headers(path, zf)
+        try:
+            hdr = _npz_headers(path, zf)
+        except FlightError:
+            raise
+        except Exception as e:
+            raise FlightError(f"{path}: file: corrupt zip member headers: {_one_line(e)}") from None
     for k in ("format", "version", "t", "tag_counts", "tag_ids", "tag_corners_px", "calib_K", "meta"):
         if k not in hdr:
             raise FlightError(f"{path}: {k}: missing (not a tagsmooth flight file)")
@@ -650,7 +875,12 @@ def load_flight(path) -> Flight:
         raise
     except Exception as e:
         raise FlightError(f"{path}: file: cannot read (truncated or corrupt?): {_one_line(e)}") from None
-    return _flight_from_arrays(path, d, n)
+    try:
+        return _flight_from_arrays(path, d, n)
+    except FlightError:
+        raise
+    except Exception as e:   # arrays of the right shapes but inconsistent content or dtypes
+        raise FlightError(f"{path}: file: inconsistent content: {_one_line(e)}") from None
 
 
 def _flight_from_arrays(path: Path, d: dict, n: int) -> Flight:

@@ -25,6 +25,15 @@ CSV_HEADER = "t,x,y,z,qw,qx,qy,qz,vx,vy,vz"
 OWNED = ("trajectories", "figures", "metrics.json", "report.html", "config.json", "summary.json")
 
 
+class InterruptedAfterCommit(KeyboardInterrupt):
+    """Ctrl-C arrived while a commit was moving files into place: the commit finished first,
+    so the outputs in ``root`` are this run's, complete (the CLI says so)."""
+
+    def __init__(self, root):
+        super().__init__(str(root))
+        self.root = root
+
+
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write a file through a temporary sibling and a rename."""
     path = Path(path)
@@ -93,8 +102,16 @@ class OutputDir:
     def __init__(self, root):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        self.stage = Path(tempfile.mkdtemp(prefix=".tagsmooth-staging-", dir=self.root))
-        self.committed = False
+        self.stage, self.committed = None, False
+        # a Ctrl-C between mkdtemp and the end of __init__ would leave the folder behind (no
+        # __exit__ runs for an object never built): held, and the folder removed if it came
+        try:
+            with _sigint_held():
+                self.stage = Path(tempfile.mkdtemp(prefix=".tagsmooth-staging-", dir=self.root))
+        except KeyboardInterrupt:
+            if self.stage is not None:
+                shutil.rmtree(self.stage, ignore_errors=True)
+            raise
 
     def path(self, rel: str) -> Path:
         p = self.stage / rel
@@ -113,7 +130,7 @@ class OutputDir:
 
     def commit(self) -> None:
         """Move every staged file into place; drop owned files of an earlier run not produced now."""
-        with _sigint_held():
+        with _sigint_held(self.root):
             new = {p.relative_to(self.stage) for p in self.stage.rglob("*") if p.is_file()}
             for name in OWNED:
                 old = self.root / name
@@ -131,7 +148,8 @@ class OutputDir:
             shutil.rmtree(self.stage, ignore_errors=True)
 
     def discard(self) -> None:
-        shutil.rmtree(self.stage, ignore_errors=True)
+        with _sigint_held():             # a second Ctrl-C must not leave half a staging folder
+            shutil.rmtree(self.stage, ignore_errors=True)
 
     def __enter__(self):
         return self
@@ -143,16 +161,19 @@ class OutputDir:
 
 
 @contextlib.contextmanager
-def _sigint_held():
-    """Defer SIGINT while files are being moved into place (main thread only)."""
+def _sigint_held(root=None):
+    """Defer SIGINT while files are being moved into place (main thread only); a deferred
+    SIGINT is raised afterwards as ``InterruptedAfterCommit`` when the block completed."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     pending = []
     old = signal.signal(signal.SIGINT, lambda s, f: pending.append(s))
+    done = False
     try:
         yield
+        done = True
     finally:
         signal.signal(signal.SIGINT, old)
         if pending:
-            raise KeyboardInterrupt
+            raise InterruptedAfterCommit(root) if done and root is not None else KeyboardInterrupt

@@ -8,6 +8,8 @@ from __future__ import annotations
 import base64
 import html
 import platform
+import re
+from collections import Counter
 from importlib import metadata
 
 import numpy as np
@@ -37,10 +39,19 @@ def compute_metrics(result) -> tuple[dict, dict, object]:
                          "frames_estimated": int(np.sum(est.valid)), "frames_total": len(est)}
         if name in result.stats:
             per[name]["stats"] = {k: v for k, v in result.stats[name].items() if np.isscalar(v)}
+    summary = flight.summary()
+    summary["measurements_skipped"] = measurement_skips(result.frames)
     m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
-         "timing": result.timing, "summary": flight.summary(),
+         "timing": result.timing, "summary": summary,
          "versions": _versions()}
     return m, errs, truth
+
+
+def measurement_skips(frames) -> dict:
+    """Why frames lack (or flag) a measurement, by kind: the frames' ``skipped`` notes with
+    numbers and id lists blanked out ("tagpose: degenerate points ...": 5)."""
+    c = Counter(re.sub(r"\[[^\]]*\]|-?\d+(\.\d+)?", "#", s) for f in frames for s in f.skipped)
+    return dict(sorted(c.items()))
 
 
 def _versions() -> dict:
@@ -111,11 +122,13 @@ def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
         rows.append("<tr>" + "".join(cells) + "</tr>")
     s = m["summary"]
     summary_rows = "".join(f"<tr><th>{html.escape(k.replace('_', ' '))}</th><td>{_fmt(v)}</td></tr>" for k, v in s.items()
-                           if k != "skipped_reasons")
-    reasons = s.get("skipped_reasons") or {}
-    if reasons:
-        summary_rows += "<tr><th>skipped, why</th><td>" + ", ".join(
-            f"{html.escape(str(k))}: {v}" for k, v in sorted(reasons.items())) + "</td></tr>"
+                           if not isinstance(v, dict))
+    for key, title in (("skipped_reasons", "skipped, why"), ("tags_dropped", "tag detections dropped, why"),
+                       ("measurements_skipped", "frames without a measurement, why")):
+        reasons = s.get(key) or {}
+        if reasons:
+            summary_rows += f"<tr><th>{title}</th><td>" + "<br>".join(
+                f"{html.escape(str(k))}: {v}" for k, v in sorted(reasons.items())) + "</td></tr>"
     timing_rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{_fmt(v)}</td></tr>" for k, v in m["timing"].items())
     imgs = "".join(
         f"<figure><img alt='{html.escape(name)}' src='data:image/png;base64,{base64.b64encode(data).decode()}'>"
