@@ -24,6 +24,7 @@ def check_keys(d: dict, allowed, where: str) -> None:
 @dataclass
 class TagPoseConfig:
     pixel_sigma_px: float = 0.5        # corner noise assumed when the residual is uninformative
+    detected_pixel_sigma_px: float = 0.15  # the same for corners our aruco detector finds in the images
     refine: bool = True                 # nonlinear refinement of the reprojection error
     outlier_px: float = 4.0             # a tag whose corners miss by more than this is a wrong id
     min_tags: int = 1
@@ -179,7 +180,7 @@ class Config:
                 if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
                     raise FlightError(f"{source}: {section}.{n}: must be > 0 and finite, got {v!r}")
         positive("imu", "gyro_sigma", "accel_sigma", "gyro_bias_walk", "accel_bias_walk", "gravity")
-        positive("tagpose", "pixel_sigma_px", "outlier_px", "hypothesis_gate_px")
+        positive("tagpose", "pixel_sigma_px", "detected_pixel_sigma_px", "outlier_px", "hypothesis_gate_px")
         positive("flow", "max_corners", "klt_win_px", "fb_max_px", "ransac_threshold_px", "min_inliers",
                  "klt_iters", "klt_eps", "ransac_max_iters", "min_sigma_px", "min_inv_depth", "max_dt")
         if not self.tagpose.sigma_prior_dof >= 0 or not 0 <= self.flow.redetect_fraction <= 1:

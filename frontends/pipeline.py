@@ -22,6 +22,7 @@ vision) to the list of its per-frame times (s), one entry per frame where the st
 from __future__ import annotations
 
 import re
+import dataclasses
 import time
 from collections import Counter
 
@@ -65,6 +66,10 @@ class FramePipeline:
             use_detection = bool(flight.vision is None and flight.has_images
                                  and not any(len(g) for g in flight.tags))
         self.use_detection = bool(use_detection) and flight.has_images
+        # Corners found by our detector are more accurate than the logged ones the default
+        # pixel sigma describes (measured: 0.12 px median against 0.5 px): use its own prior.
+        tp = self.config.tagpose
+        self._tagpose_cfg = dataclasses.replace(tp, pixel_sigma_px=tp.detected_pixel_sigma_px) if self.use_detection else tp
         self.timings = {s: [] for s in STAGES}
         self.stats = Counter()
         self.reasons = Counter()
@@ -121,7 +126,7 @@ class FramePipeline:
         tag_pose = None
         if len(tags):
             t0 = self._clock()
-            tag_pose, why = estimate_tag_pose(t, tags.ids, tags.corners_px, self.calib, cfg.tagpose)
+            tag_pose, why = estimate_tag_pose(t, tags.ids, tags.corners_px, self.calib, self._tagpose_cfg)
             self.timings["tagpose"].append(self._clock() - t0)
             if tag_pose is None:
                 skipped.append(f"tagpose: {why}")

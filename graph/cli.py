@@ -1,10 +1,12 @@
 """The command line: parse, call the library, print. Exit codes: 0 success, 1 bad input (one line,
-no traceback), 2 usage error, 130 interrupted."""
+no traceback), 2 usage error, 3 internal error (one line; TAGSMOOTH_DEBUG=1 shows the traceback),
+130 interrupted."""
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from importlib import metadata
@@ -218,6 +220,16 @@ def main(argv=None) -> int:
         else:
             print("tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)", file=sys.stderr)
         return 130
+    except OSError as e:
+        # disk full, permission denied, a path that is a directory: the user's to fix, in one line
+        print(f"tagsmooth: error: {e.filename or ''}: {e.strerror or e}".replace(": : ", ": "), file=sys.stderr)
+        return 1
+    except Exception as e:  # a bug of ours: one line by default, the traceback on request
+        if os.environ.get("TAGSMOOTH_DEBUG"):
+            raise
+        print(f"tagsmooth: internal error: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+              "(set TAGSMOOTH_DEBUG=1 for the traceback, and please report it)", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

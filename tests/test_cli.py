@@ -1,0 +1,136 @@
+"""The main job end to end: `tagsmooth run` writes exactly the output contract, and its metrics
+agree with an independent computation from the CSVs and the raw truth files."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.io
+from scipy.spatial.transform import Rotation
+
+from graph import cli
+from graph.io import CSV_HEADER
+
+CONTRACT = ("vision", "ekf", "smoother_online", "smoother")
+
+
+def _check_contract(out, names=CONTRACT):
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m) >= {"flight", "has_truth", "estimates", "timing"}
+    assert isinstance(m["flight"], str) and isinstance(m["has_truth"], bool)
+    for n in names:
+        e = m["estimates"][n]
+        for k in ("position_rmse_m", "rotation_rmse_deg", "velocity_rmse_mps"):
+            assert isinstance(e[k], float)
+        assert isinstance(e["frames"], int)
+        lines = (out / "trajectories" / f"{n}.csv").read_text().splitlines()
+        assert lines[0] == CSV_HEADER
+    html = (out / "report.html").read_text()
+    assert "<img" in html and "smoother_online" in html
+    assert (out / "figures").is_dir() and any((out / "figures").glob("*.png"))
+    return m
+
+
+def _csv(path):
+    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return a[:, 0], a[:, 1:4], a[:, 4:8], a[:, 8:11]
+
+
+def test_real_flight_metrics_agree_with_an_independent_computation(rob6213, tmp_path):
+    out = tmp_path / "real"
+    rc = cli.main(["-q", "run", str(rob6213 / "dataset1_vision.mat"), "--truth", str(rob6213 / "dataset1_vicon.mat"),
+                   "--out", str(out)])
+    assert rc == 0
+    m = _check_contract(out)
+    assert m["has_truth"] is True
+    # Independent truth: the Vicon file as scipy reads it, x y z roll pitch yaw vx vy vz (ZYX)
+    vicon = scipy.io.loadmat(rob6213 / "dataset1_vicon.mat")
+    tv, vv = vicon["time"].ravel(), vicon["vicon"]
+    R_true = Rotation.from_euler("ZYX", vv[5::-1][:3].T)  # rows yaw, pitch, roll
+    for n in CONTRACT:
+        t, p, q, v = _csv(out / "trajectories" / f"{n}.csv")
+        assert len(t) == len(tv) == 864
+        np.testing.assert_allclose(t, tv, atol=1e-9)
+        ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
+        pos = np.sqrt(np.mean(np.sum((p[ok] - vv[0:3].T[ok]) ** 2, axis=1)))
+        ang = (Rotation.from_quat(q[ok], scalar_first=True).inv() * R_true[ok]).magnitude()
+        rot = np.degrees(np.sqrt(np.mean(ang**2)))
+        okv = ok & np.all(np.isfinite(v), axis=1)
+        vel = np.sqrt(np.mean(np.sum((v[okv] - vv[6:9].T[okv]) ** 2, axis=1)))
+        e = m["estimates"][n]
+        assert e["frames"] == int(ok.sum())
+        assert e["position_rmse_m"] == pytest.approx(pos, rel=1e-6)
+        assert e["rotation_rmse_deg"] == pytest.approx(rot, rel=1e-5)
+        assert e["velocity_rmse_mps"] == pytest.approx(vel, rel=1e-6)
+    # what issue 4 asks of the real flight (no IMU)
+    E = m["estimates"]
+    assert E["smoother"]["velocity_rmse_mps"] <= 0.6 * E["vision"]["velocity_rmse_mps"]
+    assert E["smoother"]["position_rmse_m"] <= E["vision"]["position_rmse_m"]
+    assert E["smoother"]["rotation_rmse_deg"] <= E["vision"]["rotation_rmse_deg"]
+    for k in ("position_rmse_m", "rotation_rmse_deg", "velocity_rmse_mps"):
+        assert E["smoother"][k] < E["ekf"][k]
+
+
+@pytest.mark.parametrize("detect", [False, True], ids=["given-corners", "detected-from-images"])
+def test_simulated_studentdata_log_with_images_through_the_whole_pipeline(tmp_path, detect):
+    log = tmp_path / "sim.mat"
+    assert cli.main(["-q", "simulate", str(log), "--trajectory", "figure8", "--duration", "4", "--seed", "3"]) == 0
+    if detect:
+        # the same log with its detections removed: the pipeline must find the tags in the images
+        d = scipy.io.loadmat(log, squeeze_me=False)
+        for k in range(d["data"].shape[1]):
+            for f in ("id", "p0", "p1", "p2", "p3", "p4"):
+                d["data"][0, k][f] = np.zeros((0, 0))
+        scipy.io.savemat(log, {k: v for k, v in d.items() if not k.startswith("__")})
+    out = tmp_path / "out"
+    assert cli.main(["-q", "run", str(log), "--out", str(out)]) == 0
+    m = _check_contract(out)
+    E = m["estimates"]
+    assert all(E[n]["frames"] > 150 for n in CONTRACT)
+    assert E["vision"]["position_rmse_m"] < 0.03
+    assert E["smoother"]["position_rmse_m"] < E["vision"]["position_rmse_m"]
+    assert E["smoother"]["rotation_rmse_deg"] < E["vision"]["rotation_rmse_deg"]
+    assert np.isfinite(E["vision"]["velocity_rmse_mps"])    # the flow twist ran
+
+
+def test_demo_flight_is_the_default(tmp_path):
+    out = tmp_path / "demo"
+    assert cli.main(["-q", "run", "--t1", "3", "--out", str(out)]) == 0
+    m = _check_contract(out)
+    assert m["flight"].startswith("demo")
+
+
+def test_usage_errors_exit_2_and_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["run", "--mode", "sideways"])
+    assert e.value.code == 2
+    assert cli.main(["-q", "run", "--estimators", "kalman"]) == 2
+    assert "unknown estimator 'kalman'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0 and "tagsmooth" in capsys.readouterr().out
+    for sub in ("run", "simulate", "bench", "sweep"):
+        with pytest.raises(SystemExit) as e:
+            cli.main([sub, "--help"])
+        assert e.value.code == 0
+        assert "usage: tagsmooth " + sub in capsys.readouterr().out
+
+
+def test_internal_error_is_one_line_with_exit_3(monkeypatch, capsys, tmp_path):
+    import graph.runner
+
+    def boom(*a, **k):
+        raise RuntimeError("something we did not foresee\nsecond line")
+
+    monkeypatch.setattr(graph.runner, "run", boom)
+    monkeypatch.delenv("TAGSMOOTH_DEBUG", raising=False)
+    assert cli.main(["-q", "run", "--out", str(tmp_path / "o")]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "internal error: RuntimeError: something we did not foresee" in err[0]
+    assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_console_script_is_installed():
+    r = subprocess.run([sys.executable, "-m", "graph.cli", "--version"], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.startswith("tagsmooth ")
