@@ -480,7 +480,12 @@ def _rewrite(src, dst, replace):
 
 def _npy(arr, header_shape=None):
     buf = io.BytesIO()
-    np.lib.format.write_array(buf, arr, allow_pickle=True)
+    if arr.dtype.hasobject:
+        # an object-array member as an attacker would write it: the header says '|O' and the
+        # payload is whatever; no pickle is made here, and the reader must refuse it unread
+        np.lib.format.write_array_header_1_0(buf, {"descr": "|O", "fortran_order": False, "shape": arr.shape})
+        return buf.getvalue() + b"\x80\x04not a pickle the reader may ever load."
+    np.lib.format.write_array(buf, arr, allow_pickle=False)
     raw = buf.getvalue()
     if header_shape is not None:
         hdr = {"descr": np.lib.format.dtype_to_descr(arr.dtype), "fortran_order": False, "shape": header_shape}
