@@ -31,7 +31,7 @@ import numpy as np
 
 from .config import Config
 from .detect import detect_tags
-from .flow import FlowTracker, adjoint_body_cam, twist_cam_to_body
+from .flow import FlowTracker, adjoint_body_cam
 from .imu import ImuStream
 from .measurements import Frame, TagPose, Twist
 from .tagpose import estimate_tag_pose
@@ -83,6 +83,7 @@ class FramePipeline:
         imu = ImuStream.from_flight(fl)
         if fl.vision is not None:
             make = self._vision_frame
+            self._vision_constants()
         else:
             make = self._image_frame
             self._tracker = FlowTracker(self.calib, cfg.flow, clock=self._clock) if fl.has_images else None
@@ -179,28 +180,37 @@ class FramePipeline:
         return T
 
     # ------------------------------------------------------------------------------------------
+    def _vision_constants(self):
+        """What every measurement-level frame shares (one calibration and one set of sigmas per
+        flight): the pose covariance, the camera-to-body adjoint and the body twist covariance,
+        computed once instead of per frame (they were most of a vision frame's cost)."""
+        nz = self.config.noise
+        self._vis_pose_cov = (np.diag([nz.vision_rot_sigma**2] * 3 + [nz.vision_pos_sigma**2] * 3)
+                              * nz.cov_scale_tagpose)
+        Ad = adjoint_body_cam(self.calib.T_body_cam)
+        C = np.diag([nz.vision_omega_sigma**2] * 3 + [nz.vision_vel_sigma**2] * 3)
+        cov = Ad @ C @ Ad.T * nz.cov_scale_twist
+        self._vis_Ad = Ad
+        self._vis_twist_cov = 0.5 * (cov + cov.T)
+
     def _vision_frame(self, k, t, skipped):
         """Measurement-level flight: the given pose and camera-frame twist (course vision files)."""
         t0 = self._clock()
-        v, nz = self.flight.vision, self.config.noise
+        v = self.flight.vision
         T = v.T_world_body[k]
         tag_pose = twist = None
         if np.all(np.isfinite(T)):
-            cov = np.diag([nz.vision_rot_sigma**2] * 3 + [nz.vision_pos_sigma**2] * 3) * nz.cov_scale_tagpose
             try:
-                tag_pose = TagPose(t, T, cov)
+                tag_pose = TagPose(t, T, self._vis_pose_cov)
             except ValueError as e:
                 skipped.append(f"tagpose: {e}")
         else:
             skipped.append("tagpose: vision pose not finite")
-        w_c, v_c = v.omega_cam[k], v.v_cam[k]
-        if np.all(np.isfinite(w_c)) and np.all(np.isfinite(v_c)):
-            T_bc = self.calib.T_body_cam
-            w_b, v_b = twist_cam_to_body(w_c, v_c, T_bc)
-            Ad = adjoint_body_cam(T_bc)
-            C = np.diag([nz.vision_omega_sigma**2] * 3 + [nz.vision_vel_sigma**2] * 3)
-            cov = Ad @ C @ Ad.T * nz.cov_scale_twist
-            twist = Twist(t, t, w_b, v_b, 0.5 * (cov + cov.T))
+        xi_c = np.concatenate((v.omega_cam[k], v.v_cam[k]))
+        if np.all(np.isfinite(xi_c)):
+            # the adjoint of T_body_cam: the same map as twist_cam_to_body, one product
+            xi_b = self._vis_Ad @ xi_c
+            twist = Twist(t, t, xi_b[:3], xi_b[3:], self._vis_twist_cov)
         else:
             skipped.append("twist: vision velocity not finite")
         self.timings["vision"].append(self._clock() - t0)

@@ -1,0 +1,101 @@
+"""Smoke test of ``tagsmooth bench --quick`` (issue 6): it runs end to end through the CLI and
+writes valid JSON with every figure the issue asks for. No timing asserts: speed lives in the
+benchmark itself, on a shared machine the numbers are whatever the load makes them."""
+import json
+import math
+
+from graph.cli import main
+
+
+def _finite_pos(x):
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_bench_quick_writes_all_figures(tmp_path, capsys):
+    assert main(["bench", "--quick", "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    r = json.loads((tmp_path / "bench.json").read_text())
+    assert json.loads(printed) == r            # stdout is the same JSON
+    assert r["quick"] is True
+    assert len(r["machine"]["load_before"]) == 3 and len(r["machine"]["load_after"]) == 3
+
+    for key in ("given_corners", "detection"):
+        b = r[key]
+        assert b["frames"] > 10
+        assert b["use_detection"] is (key == "detection")
+        for what in ("frontends", "frontends_ekf", "frontends_ekf_isam2"):
+            assert _finite_pos(b["real_time_factor"][what])
+        # adding work can only lower the real-time factor
+        rt = b["real_time_factor"]
+        assert rt["frontends"] >= rt["frontends_ekf"] >= rt["frontends_ekf_isam2"]
+        stages = b["stages"]
+        for s in ("tagpose", "flow_corners", "flow_klt", "flow_ransac", "imu", "ekf_step",
+                  "smoother_update", "smoother_cov", "frontends_per_frame"):
+            st = stages[s]
+            assert st["n"] > 0, s
+            assert 0 < st["median_ms"] <= st["p90_ms"] <= st["p99_ms"], s
+        assert ("detection" in stages) is (key == "detection")
+        # KLT runs on every frame after the first (the pipeline also logs the first, as 0)
+        assert stages["flow_klt"]["n"] >= b["frames"] - 1
+
+    assert r["opencv_floor"]["n"] == r["given_corners"]["frames"] - 1
+    for what in ("frontends", "frontends_ekf_isam2", "frontends_mean"):
+        assert _finite_pos(r["pipeline_over_floor"][what])
+
+    ivb = r["incremental_vs_batch"]
+    assert set(ivb) == {"200", "500"}
+    for row in ivb.values():
+        assert _finite_pos(row["isam2_per_frame_ms"]) and _finite_pos(row["batch_resolve_ms"])
+        assert math.isclose(row["ratio"], row["batch_resolve_ms"] / row["isam2_per_frame_ms"], rel_tol=1e-9)
+        assert row["max_position_diff_m"] <= 1e-3      # the same estimate (an accuracy, not a time)
+
+    sc = r["scaling"]
+    for m in ("0.1min", "0.2min"):
+        for mode in ("fixed_lag", "online_isam2"):
+            row = sc[m][mode]
+            assert _finite_pos(row["total_s"]) and _finite_pos(row["last_over_first_median"])
+            assert row["first_frames"]["n"] == row["last_frames"]["n"] > 0
+    assert _finite_pos(sc["fixed_lag_longest_over_shortest"]["last_frames_median"])
+    assert _finite_pos(sc["fixed_lag_longest_over_shortest"]["mean_per_frame"])
+    off = sc["offline"]["0.1min"]
+    assert off["frames"] == sc["0.1min"]["frames"]
+    assert _finite_pos(off["offline_s"]) and off["peak_rss_mb"] >= off["peak_rss_mb_frames_only"] > 0
+    assert _finite_pos(r["peak_rss_mb"])
+
+
+def test_offline_chain_marginals_equal_gtsam_marginals():
+    """The O(n) block-tridiagonal marginals of smooth_offline (the speed-up of issue 6) are the
+    covariances gtsam.Marginals gives on the same graph, at the same linearisation point.
+    (Belongs with tests/test_smoother.py; kept here with the benchmark that motivated it.)"""
+    import gtsam
+    import numpy as np
+
+    import graph.smoother as S
+    from frontends import trajectory
+    from frontends.config import Config
+    from frontends.simmeas import simulate_frames
+
+    frames = simulate_frames(trajectory.figure_eight(duration=8.0), seed=3, drop_tagpose=0.2).frames
+    b = S._Builder(Config(), True)
+    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    n, prev, t_prev = 0, None, None
+    for f in frames:
+        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
+        if built is None:
+            continue
+        g, vals, prev = built
+        graph.push_back(g)
+        init.insert(vals)
+        t_prev, n = f.t, n + 1
+    result = gtsam.LevenbergMarquardtOptimizer(graph, init, gtsam.LevenbergMarquardtParams()).optimize()
+    fast = S._chain_marginals(graph, result, n)
+    assert fast is not None and fast.shape == (n, 9, 9)
+    marg = gtsam.Marginals(graph, result)
+    for i in sorted({0, 1, n // 3, n // 2, n - 2, n - 1}):
+        ref = S._joint_cov(marg, i)
+        sd = np.sqrt(np.diag(ref))
+        assert np.max(np.abs(fast[i] - ref) / np.outer(sd, sd)) < 1e-8, i
+    # and smooth_offline hands them out
+    est = S.smooth_offline(frames, Config(), with_cov=True)
+    rows = np.flatnonzero(np.isfinite(est.p_world_body[:, 0]))
+    assert np.isfinite(est.cov[rows]).all()
