@@ -199,6 +199,20 @@ def _joint_cov(marg, i: int) -> np.ndarray:
     return C
 
 
+def _try_joint_cov(marg, i: int) -> np.ndarray | None:
+    """``_joint_cov``, or None where gtsam cannot give it (an ill-conditioned system)."""
+    try:
+        return _joint_cov(marg, i)
+    except RuntimeError:
+        return None
+
+
+def _state_at(values, i: int, t: float, has_imu: bool, cov=None) -> State:
+    """Frame i's X/V/B out of a gtsam Values as a State."""
+    bias = noise.from_gtsam_bias(values.atConstantBias(B(i))) if has_imu else None
+    return State(t, values.atPose3(X(i)).matrix(), np.asarray(values.atVector(V(i)), float), bias, cov)
+
+
 class Smoother:
     """Online (iSAM2) or fixed-lag smoother; see the module docstring.
 
@@ -349,16 +363,12 @@ class Smoother:
             elif i in self._frozen:
                 states.append(self._frozen[i])
             elif est is not None and est.exists(X(i)):
-                b = noise.from_gtsam_bias(est.atConstantBias(B(i))) if self.has_imu else None
                 cov = None
                 if marg is not None:
-                    try:
-                        cov = _joint_cov(marg, i)
-                    except RuntimeError:
-                        cov = None
+                    cov = _try_joint_cov(marg, i)
                 elif with_cov and self.mode == "fixed_lag":
                     cov = self._cov(i)
-                states.append(State(self._t[row], est.atPose3(X(i)).matrix(), np.asarray(est.atVector(V(i)), float), b, cov))
+                states.append(_state_at(est, i, self._t[row], self.has_imu, cov))
             else:
                 states.append(self._online[row])
         return TrajectoryEstimate.from_states(name, self._t, states)
@@ -413,9 +423,7 @@ class Smoother:
                 est = old.calculateEstimate()
                 for j in range(self._n):
                     if j not in self._frozen and est.exists(X(j)):
-                        b = noise.from_gtsam_bias(est.atConstantBias(B(j))) if self.has_imu else None
-                        self._frozen[j] = State(self._t[self._row_of(j)], est.atPose3(X(j)).matrix(),
-                                                np.asarray(est.atVector(V(j)), float), b, None)
+                        self._frozen[j] = _state_at(est, j, self._t[self._row_of(j)], self.has_imu)
             except RuntimeError:
                 pass
         for j in range(self._n):
@@ -606,14 +614,6 @@ def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bo
                 marg = None
     for row in np.flatnonzero(key >= 0):
         i = int(key[row])
-        cov = None
-        if chain is not None:
-            cov = chain[i]
-        elif marg is not None:
-            try:
-                cov = _joint_cov(marg, i)
-            except RuntimeError:
-                cov = None
-        bias = noise.from_gtsam_bias(result.atConstantBias(B(i))) if has_imu else None
-        out.set(row, State(t[row], result.atPose3(X(i)).matrix(), np.asarray(result.atVector(V(i)), float), bias, cov))
+        cov = chain[i] if chain is not None else _try_joint_cov(marg, i) if marg is not None else None
+        out.set(row, _state_at(result, i, t[row], has_imu, cov))
     return out
