@@ -134,3 +134,19 @@ def test_internal_error_is_one_line_with_exit_3(monkeypatch, capsys, tmp_path):
 def test_console_script_is_installed():
     r = subprocess.run([sys.executable, "-m", "graph.cli", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.startswith("tagsmooth ")
+
+
+def test_readme_config_example_is_valid(rob6213, monkeypatch, tmp_path):
+    """The TOML example in the README parses, and the config it describes is the one used."""
+    import re
+
+    from frontends.config import Config
+    from tests.conftest import ROOT
+
+    toml = re.search(r"```toml\n(.*?)```", (ROOT / "README.md").read_text(), re.S).group(1)
+    (tmp_path / "ex.toml").write_text(toml)
+    monkeypatch.chdir(ROOT)       # its parameters_txt path is relative to the repository
+    c = Config.load(tmp_path / "ex.toml")
+    assert c.ekf.variant == "filter1" and c.smoother.lag_s == 2.0
+    cal = c.calibration_obj()
+    assert cal.camera.has_distortion and cal.tagmap.n_tags == 108
