@@ -19,6 +19,17 @@ log = logging.getLogger(__name__)
 
 DEMO_VERSION = "demo-v1"
 _MEMO: dict = {}
+# The demo is whatever these modules make: a cache made by other code is stale, even when
+# nobody remembered to bump a version.
+_SOURCES = ("demo.py", "simulate.py", "render.py", "trajectory.py", "calib.py", "config.py", "geometry.py")
+
+
+def source_key() -> str:
+    import hashlib
+    h = hashlib.sha256()
+    for name in _SOURCES:
+        h.update((Path(__file__).parent / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def cache_path() -> Path:
@@ -34,6 +45,7 @@ def generate_demo_flight() -> Flight:
     flight = simulate(figure_eight(duration=25.0, height=1.0), opts=SimOptions(seed=2024))
     flight.name = "demo-figure8"
     flight.meta["demo_version"] = DEMO_VERSION
+    flight.meta["demo_source"] = source_key()
     return flight
 
 
@@ -50,7 +62,8 @@ def demo_flight(use_cache: bool = True) -> Flight:
         try:
             flight = load_flight(path)
             from .simulate import SIM_VERSION
-            if flight.meta.get("demo_version") != DEMO_VERSION or flight.meta.get("sim_version") != SIM_VERSION:
+            if (flight.meta.get("demo_version") != DEMO_VERSION or flight.meta.get("sim_version") != SIM_VERSION
+                    or flight.meta.get("demo_source") != source_key()):
                 log.info("demo cache %s is stale: regenerating", path)
                 flight = None
         except FlightError as e:

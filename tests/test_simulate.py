@@ -458,6 +458,7 @@ def test_demo_flight_cache(tmp_path, monkeypatch):
         calls.append(1)
         f = simulate(hover(duration=1.0), opts=SimOptions(images=True, seed=1))
         f.meta["demo_version"] = demo_mod.DEMO_VERSION
+        f.meta["demo_source"] = demo_mod.source_key()
         f.meta["n_call"] = len(calls)
         return f
 
@@ -486,13 +487,17 @@ def test_demo_flight_cache(tmp_path, monkeypatch):
     s = demo_mod.demo_flight()
     assert len(calls) == 3 and s.meta["n_call"] == 3
     demo_mod._MEMO.clear()
+    monkeypatch.setattr(demo_mod, "source_key", lambda: "other-code")   # made by other code: stale
+    s2 = demo_mod.demo_flight()
+    assert len(calls) == 4 and s2.meta["n_call"] == 4
+    demo_mod._MEMO.clear()
     ro = tmp_path / "readonly"
     ro.write_text("a file where the cache directory should be")
     monkeypatch.setenv("XDG_CACHE_HOME", str(ro))    # cannot write: in memory only
     d = demo_mod.demo_flight()
-    assert len(calls) == 4 and len(d) == len(a)
+    assert len(calls) == 5 and len(d) == len(a)
     e = demo_mod.demo_flight()                       # memoised in the process
-    assert len(calls) == 4 and e is not d
+    assert len(calls) == 5 and e is not d
 
 
 def test_demo_flight_content(tmp_path, monkeypatch):
