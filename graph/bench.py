@@ -97,47 +97,23 @@ def opencv_floor(flight, flow_cfg) -> list:
 
 
 def pipeline_bench(flight, config, label: str, use_detection="auto") -> dict:
-    """Frontends frame by frame (FramePipeline), each Frame fed to the EKF and online iSAM2;
-    every part timed on its own, per frame."""
-    import dataclasses
+    """The online path of ``tagsmooth run`` (graph.runner.run): frontends frame by frame, each
+    Frame fed to the EKF and online iSAM2; every part timed on its own, per frame."""
+    from .runner import run
 
-    from frontends.pipeline import FramePipeline
-
-    from .ekf import Ekf
-    from .smoother import Smoother
-
-    ekf = Ekf(dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant="filter1")),
-              calib=flight.calib, has_imu=flight.has_imu)
-    sm = Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode="online")
-    pipe = FramePipeline(flight, config, use_detection=use_detection)
-    front, t_ekf, t_sm = [], [], []
-    it = iter(pipe.frames())
-    while True:
-        t0 = time.perf_counter()
-        try:
-            frame = next(it)
-        except StopIteration:
-            break
-        t1 = time.perf_counter()
-        ekf.add(frame)
-        ekf.estimate()
-        t2 = time.perf_counter()
-        sm.add(frame)
-        sm.estimate()
-        t3 = time.perf_counter()
-        front.append(t1 - t0)
-        t_ekf.append(t2 - t1)
-        t_sm.append(t3 - t2)
+    result = run(flight, config, estimators=("ekf", "smoother_online"), mode="online", use_detection=use_detection)
+    front, t_ekf, t_sm = result.frontend_frame_s, result.latencies["ekf"], result.latencies["smoother_online"]
+    sm_stats = result.stats["smoother_online"]
     dur = float(flight.duration)
     n = len(front)
     tf, te, ts = float(np.sum(front)), float(np.sum(t_ekf)), float(np.sum(t_sm))
-    stages = {k: _stats(v) for k, v in pipe.timings.items() if v}
+    stages = {k: _stats(v) for k, v in result.frontend_timings.items() if v}
     stages["frontends_per_frame"] = _stats(front)
     stages["ekf_step"] = _stats(t_ekf)
     stages["smoother_online_step"] = _stats(t_sm)          # update + estimate, cov included
-    stages["smoother_update"] = _stats(sm.stats["latency_s"])
-    stages["smoother_cov"] = _stats(sm.stats["cov_s"])
-    return {"label": label, "frames": n, "duration_s": dur, "use_detection": bool(pipe.use_detection),
+    stages["smoother_update"] = _stats(sm_stats["latency_s"])
+    stages["smoother_cov"] = _stats(sm_stats["cov_s"])
+    return {"label": label, "frames": n, "duration_s": dur, "use_detection": result.use_detection,
             "frontends_s": tf, "ekf_s": te, "smoother_online_s": ts,
             "real_time_factor": {"frontends": dur / tf, "frontends_ekf": dur / (tf + te),
                                  "frontends_ekf_isam2": dur / (tf + te + ts)},

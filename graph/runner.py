@@ -41,7 +41,9 @@ class RunResult:
     timing: dict = field(default_factory=dict)
     latencies: dict = field(default_factory=dict)   # name -> per-frame seconds
     stats: dict = field(default_factory=dict)       # name -> estimator stats
-    frontend_timings: dict = field(default_factory=dict)
+    frontend_timings: dict = field(default_factory=dict)   # stage -> per-frame seconds
+    frontend_frame_s: list = field(default_factory=list)   # all frontends, per frame
+    use_detection: bool = False                             # tags were detected in the images
 
 
 def select(estimators=None, mode: str = "both") -> tuple:
@@ -95,7 +97,7 @@ def _make_online(name: str, config: Config, flight: Flight):
 
 
 def run(flight: Flight, config: Config | None = None, estimators=None, mode: str = "both",
-        progress=None, trace_memory: bool = False, frames=None) -> RunResult:
+        progress=None, trace_memory: bool = False, frames=None, use_detection="auto") -> RunResult:
     """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
 
     progress: optional callable ``progress(stage, done, total)``.
@@ -116,19 +118,19 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     t_start = time.perf_counter()
     if given is None:
         from frontends.pipeline import FramePipeline
-        pipe = FramePipeline(flight, config)
+        pipe = FramePipeline(flight, config, use_detection=use_detection)
         it = iter(pipe.frames())
     else:
         pipe, it = None, iter(given)
     n_total = len(flight) if given is None else len(given)
-    t_front = 0.0
+    front_s = []
     while True:
         t0 = time.perf_counter()
         try:
             frame = next(it)
         except StopIteration:
             break
-        t_front += time.perf_counter() - t0
+        front_s.append(time.perf_counter() - t0)
         frames.append(frame)
         vision.append(vision_state(frame))
         for n, est in online.items():
@@ -146,7 +148,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         estimates["vision"] = TrajectoryEstimate.from_states("vision", t, vision)
     for n in online:
         estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
-    timing = {"frontends_s": t_front, "online_total_s": t_online}
+    timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online}
     if "smoother" in names:
         from .smoother import smooth_offline
 
@@ -170,4 +172,5 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     ordered = {n: estimates[n] for n in ALL if n in estimates}
     return RunResult(flight, ordered, frames, timing, lat,
                      {n: getattr(e, "stats", {}) for n, e in online.items()},
-                     {k: list(v) for k, v in getattr(pipe, "timings", {}).items()})
+                     {k: list(v) for k, v in getattr(pipe, "timings", {}).items()},
+                     front_s, bool(getattr(pipe, "use_detection", False)))
