@@ -6,7 +6,7 @@ named python3 whose argv is ``sys.executable``, put first on JUPYTER_PATH (an in
 kernel of another environment would otherwise win); every execution also asks the kernel for its
 ``sys.executable`` and ``sys.prefix`` and the tests compare them with ours.
 
-Also here: the plot-module helpers the notebooks call (``graph.plots.rmse_windows``,
+Also here: the helpers the notebooks call (``graph.evaluate.rmse_windows``,
 ``comparison``, ``metrics_table``) against independent computations.
 """
 import ast
@@ -25,7 +25,7 @@ pytest.importorskip("ipykernel")
 
 from frontends.flight import Truth  # noqa: E402
 from frontends.geometry import so3_exp  # noqa: E402
-from graph import plots  # noqa: E402
+from graph import evaluate, plots  # noqa: E402
 from graph.estimate import TrajectoryEstimate  # noqa: E402
 from graph.evaluate import errors, metrics  # noqa: E402
 
@@ -208,7 +208,7 @@ def test_rmse_windows_match_a_direct_computation():
     est = _estimate(tr, "a", dp, ang, dv)
     est.p_world_body[40:50] = np.nan           # frames without an estimate are left out
     err = errors(est, tr)
-    t0, per = plots.rmse_windows({"a": err}, width_s=0.5)
+    t0, per = evaluate.rmse_windows({"a": err}, width_s=0.5)
     assert len(t0) == 7 and per["a"].shape == (7, 3)       # 3 s in 0.5 s windows, the last holds t = 3
     w = np.floor((tr.t - tr.t[0]) / 0.5).astype(int)
     for i in range(7):
@@ -231,7 +231,7 @@ def test_comparison_reads_the_ratios_off_the_metrics():
             "smoother": _estimate(tr, "smoother", base[0] * f[:, None], base[1] * f, base[2] * f[:, None])}
     errs = {k: errors(e, tr) for k, e in ests.items()}
     m = {"estimates": {k: metrics(e, tr, errs[k]) for k, e in ests.items()}}
-    c = plots.comparison(m, errs, width_s=1.0)
+    c = evaluate.comparison(m, errs, width_s=1.0)
     keys = {"position": "position_rmse_m", "rotation": "rotation_rmse_deg", "velocity": "velocity_rmse_mps"}
     for q, key in keys.items():
         e = m["estimates"]
@@ -241,7 +241,7 @@ def test_comparison_reads_the_ratios_off_the_metrics():
         assert c["frames_better"][q] == pytest.approx(120 / n)
         assert c["best_window"][q][1] == pytest.approx(2.0, rel=1e-6)      # first window: 1 / 0.5
         assert c["worst_window"][q][1] == pytest.approx(1 / 1.5, rel=1e-6)
-    text = plots.comparison_text(c, "x")
+    text = evaluate.comparison_text(c, "x")
     assert f"{c['ratio']['velocity']:.2f}x" in text
     table = plots.metrics_table(m)
     assert all(re.search(rf"^{k}\s", table, re.M) for k in ests)
