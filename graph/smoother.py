@@ -560,6 +560,25 @@ def _inv_spd(S: np.ndarray):
     return True, Li.T @ Li
 
 
+def batch_graph(frames, config: Config, has_imu: bool = True):
+    """The whole flight's factor graph and initial values, as the online smoother would build
+    it frame by frame: ``(graph, initial, key, n)`` with ``key[row]`` the state index of each
+    frame (-1 before the first tag pose) and n states."""
+    b = _Builder(config, has_imu)
+    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    key = np.full(len(frames), -1)
+    n, prev, t_prev = 0, None, None
+    for row, f in enumerate(frames):
+        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
+        if built is None:
+            continue
+        g, vals, prev = built
+        graph.push_back(g)
+        init.insert(vals)
+        key[row], t_prev, n = n, f.t, n + 1
+    return graph, init, key, n
+
+
 def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bool = True,
                    method: str = "batch", with_cov: bool = True) -> TrajectoryEstimate:
     """Smooth a whole recorded flight: ``method='batch'`` (Levenberg-Marquardt on the full graph,
@@ -576,19 +595,8 @@ def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bo
         return sm.trajectory(with_cov=with_cov)
     if method != "batch":
         raise ValueError(f"smooth_offline: method must be 'batch' or 'isam2', got {method!r}")
-    b = _Builder(config, has_imu)
-    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph, init, key, n = batch_graph(frames, config, has_imu)
     t = np.array([f.t for f in frames], float)
-    key = np.full(len(frames), -1)
-    n, prev, t_prev = 0, None, None
-    for row, f in enumerate(frames):
-        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
-        if built is None:
-            continue
-        g, vals, prev = built
-        graph.push_back(g)
-        init.insert(vals)
-        key[row], t_prev, n = n, f.t, n + 1
     out = TrajectoryEstimate.empty("smoother", t, with_cov=with_cov, with_bias=has_imu)
     if n == 0:
         return out

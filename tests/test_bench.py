@@ -76,17 +76,7 @@ def test_offline_chain_marginals_equal_gtsam_marginals():
     from frontends.simmeas import simulate_frames
 
     frames = simulate_frames(trajectory.figure_eight(duration=8.0), seed=3, drop_tagpose=0.2).frames
-    b = S._Builder(Config(), True)
-    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    n, prev, t_prev = 0, None, None
-    for f in frames:
-        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
-        if built is None:
-            continue
-        g, vals, prev = built
-        graph.push_back(g)
-        init.insert(vals)
-        t_prev, n = f.t, n + 1
+    graph, init, _, n = S.batch_graph(frames, Config(), True)
     result = gtsam.LevenbergMarquardtOptimizer(graph, init, gtsam.LevenbergMarquardtParams()).optimize()
     fast = S._chain_marginals(graph, result, n)
     assert fast is not None and fast.shape == (n, 9, 9)
