@@ -18,7 +18,6 @@ from . import plots
 from .evaluate import chi2_interval, errors, metrics
 from .io import OutputDir, to_json, trajectory_csv
 
-CONTRACT = ("vision", "ekf", "smoother_online", "smoother")
 
 
 def compute_metrics(result) -> tuple[dict, dict, object]:

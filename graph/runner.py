@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-import tracemalloc
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -97,7 +96,7 @@ def _make_online(name: str, config: Config, flight: Flight):
 
 
 def run(flight: Flight, config: Config | None = None, estimators=None, mode: str = "both",
-        progress=None, trace_memory: bool = False, frames=None, use_detection="auto") -> RunResult:
+        progress=None, frames=None, use_detection="auto") -> RunResult:
     """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
 
     progress: optional callable ``progress(stage, done, total)``.
@@ -113,8 +112,6 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     lat = {n: [] for n in online}
     vision = []
     frames = []
-    if trace_memory:
-        tracemalloc.start()
     t_start = time.perf_counter()
     if given is None:
         from frontends.pipeline import FramePipeline
@@ -166,9 +163,6 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     dur = flight.duration
     timing["flight_duration_s"] = dur
     timing["real_time_factor_online"] = dur / t_online if t_online > 0 else float("inf")
-    if trace_memory:
-        timing["peak_memory_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
-        tracemalloc.stop()
     ordered = {n: estimates[n] for n in ALL if n in estimates}
     return RunResult(flight, ordered, frames, timing, lat,
                      {n: getattr(e, "stats", {}) for n, e in online.items()},
