@@ -19,7 +19,6 @@ from .evaluate import chi2_interval, errors, metrics
 from .io import OutputDir, to_json, trajectory_csv
 
 
-
 def compute_metrics(result) -> tuple[dict, dict, object]:
     """metrics.json content, per-estimate Errors, and the truth at the frame times (or None)."""
     flight = result.flight
