@@ -44,7 +44,12 @@ class FlowConfig:
     klt_win_px: int = 13
     klt_levels: int = 3                 # OpenCV maxLevel: 3 = four pyramid images
     klt_levels_predicted: int = 1       # maxLevel when KLT starts from the twist's prediction
-    fb_max_px: float = 1.0              # forward-backward check
+    # Forward-backward check (KLT back again, keep the tracks that return within fb_max_px): off
+    # by default. It doubles the KLT cost and, behind the 3-point RANSAC on the motion field,
+    # changed nothing measurable: the same twist error to 0.1 mm/s on figure-eight, lawnmower and
+    # fast-yaw flights (issue 6: tests/bench_frontends.py with and without --fb-check).
+    fb_check: bool = False
+    fb_max_px: float = 1.0
     ransac_p_success: float = 0.99
     ransac_eps: float = 0.7             # assumed inlier ratio (course: 0.7)
     ransac_threshold_px: float = 1.5    # inlier residual threshold on flow displacement (px)

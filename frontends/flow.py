@@ -1,8 +1,8 @@
 """Body twist from the optical flow between consecutive camera frames (course Project 2, part 2).
 
 Pipeline of ``FlowTracker.step``: corners (FAST or Shi-Tomasi) spread over the image by a grid
-in frame k-1 -> pyramidal KLT into frame k and back (forward-backward check) -> normalised
-coordinates -> inverse depth of every track from its ray's intersection with the mat plane z = 0
+in frame k-1 -> pyramidal KLT into frame k (and back, a forward-backward check, if
+``FlowConfig.fb_check``) -> normalised coordinates -> inverse depth of every track from its ray's intersection with the mat plane z = 0
 under the camera pose (roll and pitch included) -> the motion-field least squares
 ``[B(p) A(p)/Z] [omega; v] = pdot`` with a vectorised 3-point RANSAC -> refit on the inliers ->
 the adjoint that moves the camera twist into the body frame. The inlier tracks are tracked on
@@ -409,20 +409,22 @@ class FlowTracker:
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_img, img, p0.reshape(-1, 1, 2), g1,
                                               winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags)
         p1 = p1.reshape(-1, 2)
+        h, w = img.shape[:2]
+        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        if not self.cfg.fb_check:
+            return p1, (st1.ravel() == 1) & inside
         # backward from p1, started where the same predicted displacement leads back: the check
         # must not be told where p0 is
         g0 = None if guess is None else (p1 - (guess - p0)).reshape(-1, 1, 2).astype(np.float32)
         p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev_img, p1.reshape(-1, 1, 2), g0,
                                                winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags)
         fb = np.sqrt(np.sum((p0b.reshape(-1, 2) - p0) ** 2, axis=1))
-        h, w = img.shape[:2]
-        ok = ((st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.fb_max_px)
-              & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1))
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.fb_max_px) & inside
         return p1, ok
 
     def track(self, img: np.ndarray, dt: float | None = None, T_world_body_prev=None):
-        """KLT of the previous corners into img, forward and backward -> (p0, p1) pixels of the
-        tracks that pass the forward-backward check and stay in the image.
+        """KLT of the previous corners into img (and back, with ``fb_check``) -> (p0, p1) pixels of
+        the tracks KLT found (that pass the forward-backward check) and that stay in the image.
 
         With a prediction (the latest twist, dt and the previous pose known) both passes start
         at the predicted positions and search only ``klt_levels_predicted`` pyramid levels (~40 %

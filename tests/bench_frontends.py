@@ -96,6 +96,7 @@ def main(argv=None):
     ap.add_argument("--detect", action="store_true", help="detect tags in the images instead of the given corners")
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fb-check", action="store_true", help="KLT forward-backward check on (FlowConfig.fb_check)")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
     a = ap.parse_args(argv)
     if a.threads is not None:
@@ -110,9 +111,11 @@ def main(argv=None):
     # Run 1 (wall clock): accuracy and wall time per stage. Run 2 (CPU clock): the same work timed
     # with time.process_time, which a machine shared with other jobs does not inflate (wall
     # time counts the time the process waits for a core; CPU time counts every OpenCV thread).
-    pipe = FramePipeline(fl, Config(), use_detection=det)
+    cfg = Config()
+    cfg.flow.fb_check = a.fb_check
+    pipe = FramePipeline(fl, cfg, use_detection=det)
     per_frame, gen_times = _run(pipe)
-    cpu_pipe = FramePipeline(fl, Config(), use_detection=det, clock=time.process_time)
+    cpu_pipe = FramePipeline(fl, cfg, use_detection=det, clock=time.process_time)
     cpu_per_frame, _ = _run(cpu_pipe, accuracy=False)
     pos_e, rot_e, pose_nees, v_e, w_e, tw_nees = gen_times
     t_run = per_frame.pop("_total_s")

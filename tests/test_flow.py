@@ -231,10 +231,11 @@ def interval_twist(T0, T1, dt):
     return w, Rm.T @ (T1[:3, 3] - T0[:3, 3]) / dt
 
 
-def test_tracker_on_simulated_images(sim_flight):
+@pytest.mark.parametrize("fb_check", [False, True], ids=["one-way", "forward-backward"])
+def test_tracker_on_simulated_images(sim_flight, fb_check):
     fl = sim_flight
     T = make_T(fl.meta["true_R_world_body"], fl.meta["true_p_world_body"])
-    tr = FlowTracker(fl.calib)
+    tr = FlowTracker(fl.calib, FlowConfig(fb_check=fb_check))
     errs, nees, n_none = [], [], 0
     for k in range(len(fl)):
         tw, info = tr.step(fl.t[k], fl.images[k], T[k - 1] if k else None, T[k])
