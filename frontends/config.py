@@ -43,7 +43,14 @@ class FlowConfig:
     grid: tuple = (4, 6)                # corner detection grid (rows, cols)
     klt_win_px: int = 13
     klt_levels: int = 3                 # OpenCV maxLevel: 3 = four pyramid images
-    klt_levels_predicted: int = 1       # maxLevel when KLT starts from the twist's prediction
+    # maxLevel when KLT starts from the twist's prediction: 0, no pyramid (the prediction is good
+    # to a pixel or two at 50 Hz): 43 % less KLT than 1 for +0.1-0.7 mm/s of twist error on
+    # figure-eight, lawnmower and fast-yaw flights (issue 6); a failed prediction falls back to
+    # the full pyramid
+    klt_levels_predicted: int = 0
+    # A predicted KLT whose median patch difference exceeds this times the previous frame's has
+    # failed (measured on rendered flights: ~3 grey levels when tracked, ~85 after a wrong one)
+    klt_err_jump: float = 3.0
     # Forward-backward check (KLT back again, keep the tracks that return within fb_max_px): off
     # by default. It doubles the KLT cost and, behind the 3-point RANSAC on the motion field,
     # changed nothing measurable: the same twist error to 0.1 mm/s on figure-eight, lawnmower and
@@ -186,7 +193,7 @@ class Config:
                     raise FlightError(f"{source}: {section}.{n}: must be > 0 and finite, got {v!r}")
         positive("imu", "gyro_sigma", "accel_sigma", "gyro_bias_walk", "accel_bias_walk", "gravity")
         positive("tagpose", "pixel_sigma_px", "detected_pixel_sigma_px", "outlier_px", "hypothesis_gate_px")
-        positive("flow", "max_corners", "klt_win_px", "fb_max_px", "ransac_threshold_px", "min_inliers",
+        positive("flow", "max_corners", "klt_win_px", "fb_max_px", "klt_err_jump", "ransac_threshold_px", "min_inliers",
                  "klt_iters", "klt_eps", "ransac_max_iters", "min_sigma_px", "min_inv_depth", "max_dt")
         if not self.tagpose.sigma_prior_dof >= 0 or not 0 <= self.flow.redetect_fraction <= 1:
             raise FlightError(f"{source}: tagpose.sigma_prior_dof must be >= 0 and flow.redetect_fraction in [0, 1]")
@@ -211,7 +218,8 @@ class Config:
             raise FlightError(f"{source}: ekf.variant: must be 'filter1' or 'filter2', got {self.ekf.variant!r}")
         if self.flow.detector not in ("fast", "shi-tomasi"):
             raise FlightError(f"{source}: flow.detector: must be 'fast' or 'shi-tomasi', got {self.flow.detector!r}")
-        for key, v, lo in (("flow.klt_levels", self.flow.klt_levels, 0), ("flow.border_px", self.flow.border_px, 0),
+        for key, v, lo in (("flow.klt_levels", self.flow.klt_levels, 0),
+                           ("flow.klt_levels_predicted", self.flow.klt_levels_predicted, 0), ("flow.border_px", self.flow.border_px, 0),
                            ("flow.fast_threshold", self.flow.fast_threshold, 0), ("tagpose.min_tags", self.tagpose.min_tags, 1)):
             if not v >= lo:
                 raise FlightError(f"{source}: {key}: must be >= {lo}, got {v!r}")

@@ -7,7 +7,7 @@ under the camera pose (roll and pitch included) -> the motion-field least square
 ``[B(p) A(p)/Z] [omega; v] = pdot`` with a vectorised 3-point RANSAC -> refit on the inliers ->
 the adjoint that moves the camera twist into the body frame. The inlier tracks are tracked on
 into the next frame (fresh corners only when fewer than ``redetect_fraction`` of them are left),
-and KLT starts from where the latest twist predicts them, searching fewer pyramid levels (with a
+and KLT starts from where the latest twist predicts them, on fewer pyramid levels (with a
 full-pyramid retry when the prediction fails).
 
 Motion field (course reports 000-003; camera moving with velocity v and angular velocity omega,
@@ -40,6 +40,7 @@ __all__ = ["motion_field_matrix", "solve_twist", "ransac_twist", "ransac_iterati
            "detect_corners", "FlowTracker"]
 
 _CHI2_2_999 = 13.815510557964274   # chi-square, 2 dof, 0.999 quantile: the final inlier gate
+RANSAC_BATCH_MIN = 16              # hypotheses per batch at least (one batch is usually all)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -98,9 +99,49 @@ def ransac_iterations(p_success: float, inlier_ratio: float, sample_size: int = 
     return int(min(max_iters, math.ceil(math.log(1.0 - p_success) / math.log1p(-w))))
 
 
+def _sq_norms(r: np.ndarray) -> np.ndarray:
+    """|r_i|^2 over the last axis of size 2 (…, 2) -> (…,): two strided adds, several times
+    cheaper than ``(r * r).sum(axis=-1)`` at these sizes."""
+    q = r * r
+    return q[..., 0] + q[..., 1]
+
+
+def _ransac_best(M, A, b, th2, rng, p_success, eps, max_iters, batch_min):
+    """The hypothesis loop of ``ransac_twist`` on a prepared system (M (N, 2, 6), A = M as
+    (2N, 6), b = flow as (2N,)): ``(best xi (6,) | None, its squared residuals (N,), hypotheses)``."""
+    n = len(M)
+    flow = b.reshape(n, 2)
+    k_needed = ransac_iterations(p_success, eps, 3, max_iters)
+    done = 0
+    best_cost, best_xi, best_e2 = np.inf, None, None
+    while done < min(k_needed, max_iters):
+        k = int(min(max(k_needed - done, batch_min), max_iters - done))
+        idx = rng.integers(0, n, size=(k, 3))
+        done += k
+        # Samples with a repeated track, or near-singular ones (collinear or clustered tracks),
+        # are dropped rather than solved.
+        idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])]
+        if len(idx) == 0:
+            continue
+        Hs = M[idx].reshape(-1, 6, 6)
+        good = np.abs(np.linalg.det(Hs)) > 1e-12
+        if not good.all():
+            if not good.any():
+                continue
+            Hs, idx = Hs[good], idx[good]
+        xis = np.linalg.solve(Hs, flow[idx].reshape(-1, 6, 1))[..., 0]     # (k, 6)
+        e2 = _sq_norms((xis @ A.T - b).reshape(len(xis), n, 2))           # (k, N)
+        cost = np.minimum(e2, th2).sum(axis=1)
+        j = int(np.argmin(cost))
+        if cost[j] < best_cost:
+            best_cost, best_xi, best_e2 = cost[j], xis[j], e2[j]
+            k_needed = ransac_iterations(p_success, np.count_nonzero(best_e2 < th2) / n, 3, max_iters)
+    return best_xi, best_e2, done
+
+
 def ransac_twist(xy: np.ndarray, flow: np.ndarray, inv_depth: np.ndarray, threshold: float,
                  rng: np.random.Generator, p_success: float = 0.99, eps: float = 0.7,
-                 max_iters: int = 300, batch_min: int = 16):
+                 max_iters: int = 300, batch_min: int = RANSAC_BATCH_MIN):
     """3-point RANSAC for the twist: every hypothesis is the exact solve of the 6x6 system of
     three tracks; hypotheses are drawn, solved and scored in batches (batched 6x6 solves, one
     (k, 2N) residual product per batch), with the batch size set by the adaptive count
@@ -118,45 +159,19 @@ def ransac_twist(xy: np.ndarray, flow: np.ndarray, inv_depth: np.ndarray, thresh
     A = M.reshape(-1, 6)
     b = flow.reshape(-1)
     th2 = threshold * threshold
-    k_needed = ransac_iterations(p_success, eps, 3, max_iters)
-    done = 0
-    best_cost, best_xi = np.inf, None
-    while done < min(k_needed, max_iters):
-        k = int(min(max(k_needed - done, batch_min), max_iters - done))
-        idx = rng.integers(0, n, size=(k, 3))
-        done += k
-        # Samples with a repeated track, or near-singular ones (collinear or clustered tracks),
-        # are dropped rather than solved.
-        distinct = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
-        Hs = M[idx[distinct]].reshape(-1, 6, 6)
-        if len(Hs) == 0:
-            continue
-        good = np.abs(np.linalg.det(Hs)) > 1e-12
-        if not good.any():
-            continue
-        bs = flow[idx[distinct][good]].reshape(-1, 6, 1)
-        xis = np.linalg.solve(Hs[good], bs)[..., 0]                        # (k, 6)
-        r = (xis @ A.T - b).reshape(len(xis), n, 2)
-        e2 = (r * r).sum(axis=2)                                          # (k, N)
-        cost = np.minimum(e2, th2).sum(axis=1)
-        j = int(np.argmin(cost))
-        if cost[j] < best_cost:
-            best_cost, best_xi = cost[j], xis[j]
-            k_needed = ransac_iterations(p_success, np.count_nonzero(e2[j] < th2) / n, 3, max_iters)
-    if best_xi is None:
+    xi, e2, done = _ransac_best(M, A, b, th2, rng, p_success, eps, max_iters, batch_min)
+    if xi is None:
         return np.full(6, np.nan), np.zeros(n, bool), done
-    xi = best_xi
     for _ in range(2):   # refit on the inliers, then re-select them with the refit
-        r = (A @ xi - b).reshape(n, 2)
-        inliers = (r * r).sum(axis=1) < th2
+        inliers = e2 < th2
         if inliers.sum() < 3:
             break
         xr = _lstsq6(M[inliers].reshape(-1, 6), flow[inliers])
         if xr is None:
             break
         xi = xr
-    r = (A @ xi - b).reshape(n, 2)
-    return xi, (r * r).sum(axis=1) < th2, done
+        e2 = _sq_norms((A @ xi - b).reshape(n, 2))
+    return xi, e2 < th2, done
 
 
 def inverse_depth(xy: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
@@ -241,30 +256,34 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     idx = np.flatnonzero(valid)
     if len(idx) < max(cfg.min_inliers, 3):
         return None, None, np.zeros(len(xy0), bool), {**info, "reason": f"only {len(idx)} tracks see the mat"}
-    xi, inl, n_hyp = ransac_twist(mid[idx], flow[idx], rho[idx], cfg.ransac_threshold_px / scale, rng,
-                                  cfg.ransac_p_success, cfg.ransac_eps, cfg.ransac_max_iters)
+    # RANSAC on the system of the tracks that see the mat; its best hypothesis' inliers start
+    # the refit below (a refit inside RANSAC first would be the loop's first pass anyway)
+    m, f = mid[idx], flow[idx]
+    Mall = motion_field_matrix(m, rho[idx])
+    Aall, ball = Mall.reshape(-1, 6), f.reshape(-1)
+    th2 = (cfg.ransac_threshold_px / scale) ** 2
+    xi, e2, n_hyp = _ransac_best(Mall, Aall, ball, th2, rng, cfg.ransac_p_success, cfg.ransac_eps,
+                                 cfg.ransac_max_iters, RANSAC_BATCH_MIN)
     info["ransac_hypotheses"] = n_hyp
+    inl = np.zeros(len(idx), bool) if xi is None else e2 < th2
     info["n_ransac_inliers"] = int(inl.sum())
-    if not np.isfinite(xi).all() or inl.sum() < 3:
+    if inl.sum() < 3:
         return None, None, np.zeros(len(xy0), bool), {**info, "reason": "RANSAC found no consistent twist"}
     if T_world_cam1 is None:
-        # Depth at the midpoint time needs the twist; one fixed-point step is enough (the change
-        # of depth over dt/2 is a few percent, its own error second order).
-        rho_mid = inverse_depth(mid[idx], _camera_pose_at_mid(T_world_cam0, xi, dt))
-        ok = rho_mid > cfg.min_inv_depth
-        rho = rho.copy()
-        rho[idx] = np.where(ok, rho_mid, rho[idx])
-    m, f, rh = mid[idx], flow[idx], rho[idx]
-    Mall = motion_field_matrix(m, rh)
-    Aall, ball = Mall.reshape(-1, 6), f.reshape(-1)
+        # Depth at the midpoint time needs the twist (refitted on the inliers); one fixed-point
+        # step is enough (the change of depth over dt/2 is a few percent, its own error second order).
+        xr = _lstsq6(Mall[inl].reshape(-1, 6), f[inl])
+        xi = xi if xr is None else xr
+        rho_mid = inverse_depth(m, _camera_pose_at_mid(T_world_cam0, xi, dt))
+        Mall = motion_field_matrix(m, np.where(rho_mid > cfg.min_inv_depth, rho_mid, rho[idx]))
+        Aall = Mall.reshape(-1, 6)
     s2_min = (cfg.min_sigma_px / scale) ** 2
     for it in range(5):
         A = Mall[inl].reshape(-1, 6)
         xi = _lstsq6(A, f[inl])
         if xi is None:
             return None, None, np.zeros(len(xy0), bool), {**info, "reason": "inliers do not fix the twist"}
-        r = (Aall @ xi - ball).reshape(-1, 2)
-        e2 = (r * r).sum(axis=1)
+        e2 = _sq_norms((Aall @ xi - ball).reshape(-1, 2))
         # dof 2n - 6, minus 2 so that E[s_true^2 / s^2] = 1 (the mean of 1/chi^2_nu is 1/(nu-2))
         s2 = max(float(e2[inl].sum()) / max(2 * int(inl.sum()) - 8, 1), s2_min)
         new = e2 < _CHI2_2_999 * s2
@@ -359,6 +378,7 @@ class FlowTracker:
         self._prev_pts = None
         self._n_detected = 0
         self._last_xi = None          # latest camera twist [omega; v] (KLT prediction)
+        self._err_ref = None          # median KLT patch difference of the latest tracks
 
     @staticmethod
     def _gray(image) -> np.ndarray:
@@ -406,37 +426,49 @@ class FlowTracker:
     def _klt(self, img, p0, guess, levels):
         flags = 0 if guess is None else cv2.OPTFLOW_USE_INITIAL_FLOW
         g1 = None if guess is None else guess.reshape(-1, 1, 2).copy()
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev_img, img, p0.reshape(-1, 1, 2), g1,
-                                              winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags)
+        p1, st1, err = cv2.calcOpticalFlowPyrLK(self._prev_img, img, p0.reshape(-1, 1, 2), g1,
+                                                winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags)
         p1 = p1.reshape(-1, 2)
         h, w = img.shape[:2]
         inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        ok = (st1.ravel() == 1) & inside
+        # median patch difference (mean absolute grey-level difference over the window) of the
+        # tracks found: the sign of a prediction that led KLT astray (see ``track``)
+        med_err = float(np.median(err.ravel()[ok])) if ok.any() else np.inf
         if not self.cfg.fb_check:
-            return p1, (st1.ravel() == 1) & inside
+            return p1, ok, med_err
         # backward from p1, started where the same predicted displacement leads back: the check
         # must not be told where p0 is
         g0 = None if guess is None else (p1 - (guess - p0)).reshape(-1, 1, 2).astype(np.float32)
         p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev_img, p1.reshape(-1, 1, 2), g0,
                                                winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags)
         fb = np.sqrt(np.sum((p0b.reshape(-1, 2) - p0) ** 2, axis=1))
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.cfg.fb_max_px) & inside
-        return p1, ok
+        ok &= (st2.ravel() == 1) & (fb < self.cfg.fb_max_px)
+        return p1, ok, med_err
 
     def track(self, img: np.ndarray, dt: float | None = None, T_world_body_prev=None):
         """KLT of the previous corners into img (and back, with ``fb_check``) -> (p0, p1) pixels of
         the tracks KLT found (that pass the forward-backward check) and that stay in the image.
 
-        With a prediction (the latest twist, dt and the previous pose known) both passes start
-        at the predicted positions and search only ``klt_levels_predicted`` pyramid levels (~40 %
-        cheaper); when fewer than half of the tracks survive that way (the motion changed), the
-        full pyramid without prediction is run instead.
+        With a prediction (the latest twist, dt and the previous pose known) KLT starts at the
+        predicted positions and searches only ``klt_levels_predicted`` pyramid levels (none by
+        default: ~2.5x cheaper than the full pyramid). The prediction is taken as failed (the
+        motion changed), and the full pyramid without prediction is run instead, when fewer than
+        half of the tracks survive or when their median patch difference exceeds
+        ``klt_err_jump`` times that of the previous frame's tracks: a wrong prediction leads KLT
+        to consistent but wrong local minima, which RANSAC alone would accept.
         """
         p0 = self._prev_pts.reshape(-1, 2)
         guess = self._predict(p0, dt, T_world_body_prev) if dt is not None else None
         if guess is not None:
-            p1, ok = self._klt(img, p0, guess, int(self.cfg.klt_levels_predicted))
-            if ok.sum() * 2 >= len(p0):
+            p1, ok, med = self._klt(img, p0, guess, int(self.cfg.klt_levels_predicted))
+            ref = self._err_ref
+            if ok.sum() * 2 >= len(p0) and (ref is None or med <= self.cfg.klt_err_jump * ref):
+                self._err_ref = med
                 return p0[ok].astype(float), p1[ok].astype(float)
+        p1, ok, med = self._klt(img, p0, None, int(self.cfg.klt_levels))
+        self._err_ref = med if np.isfinite(med) else None
+        return p0[ok].astype(float), p1[ok].astype(float)
         p1, ok = self._klt(img, p0, None, int(self.cfg.klt_levels))
         return p0[ok].astype(float), p1[ok].astype(float)
 

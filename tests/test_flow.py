@@ -290,11 +290,12 @@ def test_tracker_without_pose_gap_reset_and_bad_input(sim_flight):
     assert tw is None and "corners" in info["reason"]
 
 
-def test_klt_prediction_falls_back_to_the_full_pyramid_when_wrong(sim_flight):
+@pytest.mark.parametrize("fb_check", [False, True], ids=["one-way", "forward-backward"])
+def test_klt_prediction_falls_back_to_the_full_pyramid_when_wrong(sim_flight, fb_check):
     """A wildly wrong predicted motion must not cost the twist: KLT retries without it."""
     fl = sim_flight
     T = make_T(fl.meta["true_R_world_body"], fl.meta["true_p_world_body"])
-    tr = FlowTracker(fl.calib)
+    tr = FlowTracker(fl.calib, FlowConfig(fb_check=fb_check))
     for k in range(3):
         tr.step(fl.t[k], fl.images[k], T[k - 1] if k else None, T[k])
     tr._last_xi = np.array([3.0, -3.0, 2.0, 2.0, 2.0, 0.0])      # ~20 px off everywhere
