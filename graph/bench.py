@@ -7,7 +7,8 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
   given), detection, tag pose, flow (corners, KLT, RANSAC), IMU, smoother update (iSAM2 update +
   reading the new state) and its marginal covariance (``SmootherConfig.online_cov``) separately,
   the EKF step; the real-time factor (flight duration / processing time) of the frontends alone,
-  of frontends + EKF, and of frontends + EKF + iSAM2; peak memory (max RSS);
+  of frontends + EKF, of frontends + iSAM2 (the online pipeline) and of frontends + EKF + iSAM2
+  (both estimators, as ``tagsmooth run`` compares them); peak memory (max RSS);
 - pipeline / floor: the online pipeline per frame against the bare OpenCV work on the same
   frames -- FAST corners (the tracker's detector and threshold, its corner budget) in frame k-1
   and one forward pyramidal KLT of them into frame k (the tracker's window, levels and
@@ -115,10 +116,12 @@ def pipeline_bench(flight, config, label: str, use_detection="auto") -> dict:
     stages["smoother_cov"] = _stats(sm_stats["cov_s"])
     return {"label": label, "frames": n, "duration_s": dur, "use_detection": result.use_detection,
             "frontends_s": tf, "ekf_s": te, "smoother_online_s": ts,
+            # the online pipeline a vehicle runs: frontends + iSAM2; the EKF (the comparison's
+            # baseline) on top of it, and in place of it
             "real_time_factor": {"frontends": dur / tf, "frontends_ekf": dur / (tf + te),
-                                 "frontends_ekf_isam2": dur / (tf + te + ts)},
+                                 "frontends_isam2": dur / (tf + ts), "frontends_ekf_isam2": dur / (tf + te + ts)},
             "per_frame_ms": {"frontends": 1e3 * tf / n, "frontends_ekf": 1e3 * (tf + te) / n,
-                             "frontends_ekf_isam2": 1e3 * (tf + te + ts) / n},
+                             "frontends_isam2": 1e3 * (tf + ts) / n, "frontends_ekf_isam2": 1e3 * (tf + te + ts) / n},
             "stages": stages}
 
 
@@ -231,7 +234,7 @@ def _print_summary(r: dict) -> None:
         b = r[key]
         rt = b["real_time_factor"]
         p(f"{b['label']}: {b['frames']} frames, {b['duration_s']:.1f} s; real-time factor frontends {rt['frontends']:.1f}, "
-          f"+EKF {rt['frontends_ekf']:.1f}, +EKF+iSAM2 {rt['frontends_ekf_isam2']:.1f}")
+          f"+EKF {rt['frontends_ekf']:.1f}, +iSAM2 {rt['frontends_isam2']:.1f}, +EKF+iSAM2 {rt['frontends_ekf_isam2']:.1f}")
         p("  stage                     median /    p90 /    p99 ms  (frames)")
         for s, v in b["stages"].items():
             if v["n"]:
@@ -241,7 +244,8 @@ def _print_summary(r: dict) -> None:
     if r.get("pipeline_over_floor"):
         f = r["pipeline_over_floor"]
         p(f"OpenCV floor (FAST + forward KLT) {r['opencv_floor']['median_ms']:.3f} ms median per frame; "
-          f"pipeline / floor (medians): frontends {f['frontends']:.2f}, frontends+EKF+iSAM2 {f['frontends_ekf_isam2']:.2f}")
+          f"pipeline / floor (medians): frontends {f['frontends']:.2f}, +iSAM2 {f['frontends_isam2']:.2f}, "
+          f"+EKF+iSAM2 {f['frontends_ekf_isam2']:.2f}")
     for n, v in r["incremental_vs_batch"].items():
         p(f"incremental vs batch at {n} frames: iSAM2 {v['isam2_per_frame_ms']:.2f} ms/frame, batch re-solve "
           f"{v['batch_resolve_ms']:.0f} ms, ratio {v['ratio']:.0f}, max position diff {1e3 * v['max_position_diff_m']:.3f} mm")
@@ -306,6 +310,8 @@ def main(args) -> int:
             b = report["given_corners"]
             report["pipeline_over_floor"] = {
                 "frontends": b["stages"]["frontends_per_frame"]["median_ms"] / (1e3 * fm),
+                "frontends_isam2": (b["stages"]["frontends_per_frame"]["median_ms"]
+                                    + b["stages"]["smoother_online_step"]["median_ms"]) / (1e3 * fm),
                 "frontends_ekf_isam2": (b["stages"]["frontends_per_frame"]["median_ms"] + b["stages"]["ekf_step"]["median_ms"]
                                         + b["stages"]["smoother_online_step"]["median_ms"]) / (1e3 * fm),
                 "frontends_mean": b["per_frame_ms"]["frontends"] / (1e3 * float(np.mean(floor))),

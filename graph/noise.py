@@ -40,6 +40,8 @@ a fair comparison):
 """
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 
@@ -98,7 +100,7 @@ def to_gtsam_bias(b_gyro_accel) -> gtsam.imuBias.ConstantBias:
 
 
 def from_gtsam_bias(b: gtsam.imuBias.ConstantBias) -> np.ndarray:
-    return np.r_[b.gyroscope(), b.accelerometer()]
+    return np.concatenate((b.gyroscope(), b.accelerometer()))
 
 
 def gaussian(cov) -> gtsam.noiseModel.Gaussian:
@@ -136,7 +138,24 @@ def integrate(pim, imu, bias_hat: np.ndarray | None = None) -> None:
     bg = np.zeros(3) if bias_hat is None else bias_hat[:3]
     ba = np.zeros(3) if bias_hat is None else bias_hat[3:]
     for w, a, dt in zip(imu.gyro, imu.accel, imu.dt):
-        pim.integrateMeasurement(ba + left_jacobian((w - bg) * dt) @ (a - ba), w, dt)
+        pim.integrateMeasurement(ba + _left_jacobian_times((w - bg) * dt, a - ba), w, dt)
+
+
+def _left_jacobian_times(phi, f) -> np.ndarray:
+    """``left_jacobian(phi) @ f`` without the matrices, with K^2 = phi phi^T - |phi|^2 I:
+    f + c1 (phi x f) + c2 (phi (phi . f) - |phi|^2 f) (one sample per frame: this runs every frame)."""
+    p0, p1, p2 = float(phi[0]), float(phi[1]), float(phi[2])
+    f0, f1, f2 = float(f[0]), float(f[1]), float(f[2])
+    th2 = p0 * p0 + p1 * p1 + p2 * p2
+    if th2 < 1e-12:
+        c1, c2 = 0.5, 1.0 / 6.0
+    else:
+        th = math.sqrt(th2)
+        c1, c2 = (1.0 - math.cos(th)) / th2, (th - math.sin(th)) / (th2 * th)
+    pf = p0 * f0 + p1 * f1 + p2 * f2
+    return np.array([f0 + c1 * (p1 * f2 - p2 * f1) + c2 * (p0 * pf - th2 * f0),
+                     f1 + c1 * (p2 * f0 - p0 * f2) + c2 * (p1 * pf - th2 * f1),
+                     f2 + c1 * (p0 * f1 - p1 * f0) + c2 * (p2 * pf - th2 * f2)])
 
 
 def set_integration_cov(params, dt: float, accel_sigma: float | None = None) -> None:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import cv2
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
@@ -56,6 +57,12 @@ class _Nav:
     v: np.ndarray
     bias: np.ndarray
     cov: np.ndarray | None = None
+    gbias: gtsam.imuBias.ConstantBias | None = None    # the same bias as gtsam's object
+
+    def gtsam_bias(self) -> gtsam.imuBias.ConstantBias:
+        if self.gbias is None:
+            self.gbias = noise.to_gtsam_bias(self.bias)
+        return self.gbias
 
     def state(self, t: float, has_imu: bool) -> State:
         return State(t, self.pose.matrix(), np.asarray(self.v, float).copy(),
@@ -110,7 +117,8 @@ class _Builder:
         """Factors linking state i-1 (estimate ``prev``) to the new state i, and i's initial value."""
         dt = max(frame.t - t_prev, MIN_DT)
         pim = self.pim
-        pim.resetIntegrationAndSetBias(noise.to_gtsam_bias(prev.bias))
+        gbias = prev.gtsam_bias()
+        pim.resetIntegrationAndSetBias(gbias)
         if self.has_imu:
             noise.set_integration_cov(self.params, dt)
             self._integrate_imu(frame, t_prev, dt, prev.bias)
@@ -120,7 +128,7 @@ class _Builder:
         g = gtsam.NonlinearFactorGraph()
         g.add(gtsam.CombinedImuFactor(X(i - 1), V(i - 1), X(i), V(i), B(i - 1), B(i), pim))
         self._measurements(g, i, frame, dt)
-        pred = pim.predict(gtsam.NavState(prev.pose, prev.v), noise.to_gtsam_bias(prev.bias))
+        pred = pim.predict(gtsam.NavState(prev.pose, prev.v), gbias)
         pose, v = pred.pose(), pred.velocity()
         if init_from_tag and frame.tag_pose is not None:
             # Batch initialisation: anchor each guess on its own tag pose so dead reckoning cannot
@@ -131,8 +139,8 @@ class _Builder:
         vals = gtsam.Values()
         vals.insert(X(i), pose)
         vals.insert(V(i), v)
-        vals.insert(B(i), noise.to_gtsam_bias(prev.bias))
-        return g, vals, _Nav(pose, np.asarray(v, float), prev.bias.copy())
+        vals.insert(B(i), gbias)
+        return g, vals, _Nav(pose, np.asarray(v, float), prev.bias.copy(), gbias=gbias)
 
     def _measurements(self, g, i: int, frame: Frame, dt):
         tp = frame.tag_pose
@@ -142,7 +150,7 @@ class _Builder:
         if tw is not None and dt is not None and self.use_twist:
             # The body twist held over the frame interval: T_i = T_{i-1} Exp(xi dt); the
             # tangent noise is dt * (twist noise), order [omega, v] = Pose3's [rot, trans].
-            xi = np.r_[tw.omega_body, tw.v_body] * dt
+            xi = np.concatenate((tw.omega_body, tw.v_body)) * dt
             g.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3.Expmap(xi), noise.gaussian(tw.cov * dt**2)))
 
     def _integrate_imu(self, frame: Frame, t_prev: float, dt: float, bias: np.ndarray):
@@ -269,8 +277,9 @@ class Smoother:
 
     def _read(self, i: int) -> _Nav:
         be = self._backend
+        gbias = be.calculateEstimateConstantBias(B(i))
         return _Nav(be.calculateEstimatePose3(X(i)), np.asarray(be.calculateEstimateVector(V(i)), float),
-                    noise.from_gtsam_bias(be.calculateEstimateConstantBias(B(i))))
+                    noise.from_gtsam_bias(gbias), gbias=gbias)
 
     def _cov(self, i: int) -> np.ndarray | None:
         try:
@@ -475,11 +484,11 @@ class Smoother:
         if tp is None:
             return
         e = gtsam.Pose3.Logmap(gtsam.Pose3(tp.T_world_body).between(nav.pose))
-        try:
-            d2 = float(e @ np.linalg.solve(tp.cov, e))
-        except np.linalg.LinAlgError:
+        # cv2's 6x6 solve: a tenth of numpy.linalg.solve's call overhead (this runs every frame)
+        ok, x = cv2.solve(tp.cov, e.reshape(6, 1), flags=cv2.DECOMP_CHOLESKY)
+        if not ok:
             return
-        if d2 > self._b.huber_k**2:
+        if float(e @ x[:, 0]) > self._b.huber_k**2:
             self.stats["downweighted"] += 1
 
 

@@ -23,11 +23,12 @@ def test_bench_quick_writes_all_figures(tmp_path, capsys):
         b = r[key]
         assert b["frames"] > 10
         assert b["use_detection"] is (key == "detection")
-        for what in ("frontends", "frontends_ekf", "frontends_ekf_isam2"):
+        for what in ("frontends", "frontends_ekf", "frontends_isam2", "frontends_ekf_isam2"):
             assert _finite_pos(b["real_time_factor"][what])
         # adding work can only lower the real-time factor
         rt = b["real_time_factor"]
         assert rt["frontends"] >= rt["frontends_ekf"] >= rt["frontends_ekf_isam2"]
+        assert rt["frontends"] >= rt["frontends_isam2"] >= rt["frontends_ekf_isam2"]
         stages = b["stages"]
         for s in ("tagpose", "flow_corners", "flow_klt", "flow_ransac", "imu", "ekf_step",
                   "smoother_update", "smoother_cov", "frontends_per_frame"):
