@@ -250,3 +250,11 @@ def test_fixed_lag_survives_a_rough_flight(has_imu):
     dp, _, _ = _err(est, sim)
     assert np.sqrt(np.mean(dp**2)) < 0.01 and dp.max() < (0.1 if has_imu else 0.3)
     assert fl._backend.calculateEstimate().size() <= 3 * (0.3 * 60 + 5)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-8, 1e-3, 0.5, 3.0])
+def test_left_jacobian_applied_without_matrices_equals_the_matrix_product(scale):
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        phi, f = scale * rng.normal(size=3), rng.normal(size=3) * 9.81
+        assert np.allclose(noise._left_jacobian_times(phi, f), noise.left_jacobian(phi) @ f, rtol=1e-12, atol=1e-12)
