@@ -107,10 +107,15 @@ def gaussian(cov) -> gtsam.noiseModel.Gaussian:
     return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
 
 
-def robust(cov, huber_k: float):
+def robust(cov, huber_k: float, kernel=None):
     """Gaussian with a Huber kernel on the Mahalanobis norm of the whole residual (gtsam's Block
-    reweighting): weight 1 while ||e||_Sigma <= k."""
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(huber_k)), gaussian(cov))
+    reweighting): weight 1 while ||e||_Sigma <= k. kernel: a ``huber(k)`` to share (it holds
+    no state; one per frame would be built for nothing)."""
+    return gtsam.noiseModel.Robust.Create(kernel if kernel is not None else huber(huber_k), gaussian(cov))
+
+
+def huber(k: float):
+    return gtsam.noiseModel.mEstimator.Huber.Create(float(k))
 
 
 def left_jacobian(phi) -> np.ndarray:
