@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf
 
 
 def _check(name: str, value, shape, *, spd: bool = False) -> np.ndarray:
@@ -24,12 +25,13 @@ def _check(name: str, value, shape, *, spd: bool = False) -> np.ndarray:
     if spd:
         # np.allclose(a, a.T, rtol=1e-6, atol=1e-12), spelled out: allclose's overhead was a
         # sizeable part of building a measurement (every frame, several measurements)
-        if not (np.abs(a - a.T) <= 1e-12 + 1e-6 * np.abs(a.T)).all():
+        # (an exactly symmetric matrix, the usual case, needs two calls, not six)
+        if not (a == a.T).all() and not (np.abs(a - a.T) <= 1e-12 + 1e-6 * np.abs(a.T)).all():
             raise ValueError(f"{name}: covariance is not symmetric")
-        try:
-            np.linalg.cholesky(a)
-        except np.linalg.LinAlgError:
-            raise ValueError(f"{name}: covariance is not positive definite") from None
+        # LAPACK's Cholesky, the routine numpy.linalg.cholesky runs on the same lower triangle,
+        # without numpy.linalg's wrapper (about 20 times the routine's cost at 6x6)
+        if _dpotrf(a, lower=1)[1] != 0:
+            raise ValueError(f"{name}: covariance is not positive definite")
     a.setflags(write=False)
     return a
 

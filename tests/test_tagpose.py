@@ -284,6 +284,113 @@ def test_refine_pose_converges_from_a_perturbed_start():
     assert np.abs(pose_error(Tr, T)).max() < 1e-7 and np.abs(r).max() < 1e-4
 
 
+def test_one_frame_and_batched_paths_agree():
+    """homography_dlt and pose_from_homography take a leaner path for one point set; it must
+    give what the batched path gives (H up to scale and sign, quality, pose, ok)."""
+    rng = np.random.default_rng(16)
+    frames = frames_with_tags(rng, 6, min_tags=2)
+    for T, ids, px in frames:
+        src = CALIB.tagmap.corners_world(ids)[..., :2].reshape(-1, 2)
+        dst = CALIB.camera.normalize(px.reshape(-1, 2)) + rng.normal(0, 1e-3, (len(src), 2))
+        H1, q1 = homography_dlt(src, dst)
+        Hb, qb = homography_dlt(src[None], dst[None])
+        H1n, Hbn = H1 / np.linalg.norm(H1), Hb[0] / np.linalg.norm(Hb[0])
+        np.testing.assert_allclose(H1n * np.sign(H1n[2, 2]), Hbn * np.sign(Hbn[2, 2]), atol=1e-12)
+        assert abs(q1 - qb[0]) <= 1e-9 * qb[0]
+        for s in (1.0, -2.0):                      # either sign of H
+            R1, p1, ok1 = pose_from_homography(s * H1, src)
+            Rb, pb, okb = pose_from_homography(s * H1[None], src[None])
+            assert ok1 and okb[0]
+            np.testing.assert_allclose(R1, Rb[0], atol=1e-12)
+            np.testing.assert_allclose(p1, pb[0], atol=1e-12)
+    # a point set behind the camera for either sign: not ok on both paths
+    src = CALIB.tagmap.corners_world(frames[0][1])[..., :2].reshape(-1, 2)
+    H = np.array([[1.0, 0, 0], [0, 1, 0], [1.0, 0, -float(np.median(src[:, 0]))]])
+    assert not pose_from_homography(H, src)[2] and not pose_from_homography(H[None], src[None])[2][0]
+
+
+def test_pixel_path_and_normalize_path_agree():
+    """Without distortion, pixels go straight into the fit (K^-1 folded into the DLT and the
+    Jacobian map); with distortion, through Camera.normalize. A camera with a negligible
+    distortion takes the second path: both must give the same pose and covariance."""
+    cam = CALIB.camera
+    almost = Calibration(camera=Camera(K=cam.K, dist=np.array([1e-14, 0, 0, 0, 0])))
+    assert almost.camera.has_distortion and not cam.has_distortion
+    rng = np.random.default_rng(17)
+    for T, ids, px in frames_with_tags(rng, 20):
+        noisy = px + rng.normal(0, 0.5, px.shape)
+        a, why_a = estimate_tag_pose(0.0, ids, noisy, CALIB)
+        b, why_b = estimate_tag_pose(0.0, ids, noisy, almost)
+        assert why_a == why_b and (a is None) == (b is None)
+        if a is None:
+            continue
+        assert np.abs(pose_error(a.T_world_body, b.T_world_body)).max() < 1e-9
+        assert np.abs(a.cov - b.cov).max() < 1e-6 * np.abs(a.cov).max()
+
+
+def test_ids_of_any_integer_type_negative_ids_and_a_mat_not_starting_at_zero():
+    from frontends.calib import TagMap
+    rng = np.random.default_rng(18)
+    T, ids, px = frames_with_tags(rng, 1, min_tags=3)[0]
+    noisy = px + rng.normal(0, 0.5, px.shape)
+    ref, _ = estimate_tag_pose(0.0, ids, noisy, CALIB)
+    for dtype in (np.int32, np.uint16, np.int64, float):
+        tp, why = estimate_tag_pose(0.0, ids.astype(dtype), noisy, CALIB)
+        assert why == "ok" and np.array_equal(tp.T_world_body, ref.T_world_body), dtype
+    tp, why = estimate_tag_pose(0.0, np.append(ids, -3), np.concatenate([noisy, noisy[:1]]), CALIB)
+    assert tp.n_rejected == 1 and "[-3]" in why and np.array_equal(tp.T_world_body, ref.T_world_body)
+    shifted = Calibration(tagmap=TagMap(first_id=100))
+    tp, why = estimate_tag_pose(0.0, ids + 100, noisy, shifted)
+    assert why == "ok" and tp.tag_ids == tuple(ids + 100)
+    assert np.abs(pose_error(tp.T_world_body, ref.T_world_body)).max() < 1e-12
+    tp, why = estimate_tag_pose(0.0, ids, noisy, shifted)     # ids below the first: off the mat
+    assert tp is None or tp.n_rejected > 0
+
+
+def test_alternating_calibrations_use_their_own_constants():
+    """Per-calibration constants are cached by object: alternating two calibrations must give
+    each its own (exact) pose."""
+    from frontends.calib import course_T_body_cam
+    other = Calibration(T_body_cam=course_T_body_cam((0.02, 0.01, -0.05), yaw=-np.pi / 3))
+    rng = np.random.default_rng(19)
+    for T, _, _ in frames_with_tags(rng, 6, min_tags=2):
+        for calib in (CALIB, other, CALIB):
+            ids, px = project_tags(T, calib)
+            if len(ids) == 0:
+                continue
+            tp, why = estimate_tag_pose(0.0, ids, px, calib)
+            assert tp is not None, why
+            assert np.abs(pose_error(tp.T_world_body, T)).max() < 1e-6
+
+
+def test_increment_is_the_right_perturbation_of_the_jacobian():
+    """The Gauss-Newton step R' = R Exp(dtheta), p' = p + R drho (tagpose._increment, Python
+    floats) is the retraction the reprojection Jacobian is defined for (geometry.so3_exp)."""
+    from frontends.tagpose import _compose, _increment, _rigid, _rigid_array
+    rng = np.random.default_rng(20)
+    T = random_pose(rng)
+    for d in (rng.normal(0, 0.3, 6), rng.normal(0, 1e-9, 6), np.r_[0, 0, 1e-20, 1e-3, 0, 0]):
+        Tn = _rigid_array(_compose(_rigid(T), _increment(*d)))
+        np.testing.assert_allclose(Tn[:3, :3], T[:3, :3] @ so3_exp(d[:3]), atol=1e-14)
+        np.testing.assert_allclose(Tn[:3, 3], T[:3, 3] + T[:3, :3] @ d[3:], atol=1e-14)
+        assert np.array_equal(Tn[3], [0, 0, 0, 1])
+
+
+def test_tag_pose_rejects_a_covariance_that_is_not_symmetric_positive_definite():
+    from frontends.measurements import TagPose
+    T = np.eye(4)
+    M = np.random.default_rng(21).normal(size=(6, 6))
+    C = M @ M.T + np.eye(6)
+    C[0, 1] *= 1 + 1e-8                                     # asymmetric within the tolerance
+    TagPose(0.0, T, C.copy())
+    C[0, 1] *= 1 + 1e-3
+    with pytest.raises(ValueError, match="not symmetric"):
+        TagPose(0.0, T, C)
+    for bad in (np.diag([1, 1, 1, 1, 1, -1.0]), np.diag([1, 1, 1, 1, 1, 0.0]), np.ones((6, 6))):
+        with pytest.raises(ValueError, match="positive definite"):
+            TagPose(0.0, T, bad)
+
+
 # ----------------------------------------------------------------------------------------------
 # AprilTag detection on rendered images
 
