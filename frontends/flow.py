@@ -367,6 +367,7 @@ class FlowTracker:
         # here (Camera.normalize re-checks the distortion on every call)
         self._Ad = adjoint_body_cam(calib.T_body_cam)
         self._affine = None if calib.camera.has_distortion else (calib.camera.K_inv[:2, :2].T.copy(), calib.camera.K_inv[:2, 2].copy())
+        self._K2, self._K2c = calib.camera.K[:2, :2].T.copy(), calib.camera.K[:2, 2].copy()   # and back
         self._win = (int(cfg.klt_win_px), int(cfg.klt_win_px))
         self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg.klt_iters), float(cfg.klt_eps))
         self.reset()
@@ -413,14 +414,15 @@ class FlowTracker:
         (constant-velocity motion field with the depth of T_world_body_prev), or None."""
         if self._last_xi is None or T_world_body_prev is None or not 0 < dt <= self.cfg.max_dt:
             return None
-        cam = self.calib.camera
         xy0 = self._normalize(p0)
         T_wc0 = np.asarray(T_world_body_prev, float) @ self.calib.T_body_cam
         rho = inverse_depth(xy0, T_wc0)
-        if not (rho > self.cfg.min_inv_depth).all():
-            rho = np.where(rho > self.cfg.min_inv_depth, rho, 0.0)    # unknown depth: rotation only
+        rho = np.where(rho > self.cfg.min_inv_depth, rho, 0.0)    # unknown depth: rotation only
         xy1 = xy0 + (motion_field_matrix(xy0, rho) @ self._last_xi) * dt
-        pred = cam.distort_normalized(xy1)
+        if self._affine is None:
+            pred = self.calib.camera.distort_normalized(xy1)
+        else:
+            pred = xy1 @ self._K2 + self._K2c
         return np.where(np.isfinite(pred), pred, p0).astype(np.float32)
 
     def _klt(self, img, p0, guess, levels):

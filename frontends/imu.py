@@ -79,10 +79,12 @@ class ImuStream:
         ts = self.t[i0:i1].copy()
         # a gap shows as a long hold measured from the sample's own stamp: the sample holding at
         # t0 may be much older than t0
-        hold = np.diff(np.append(ts, t1))
+        hold = t1 - float(ts[-1])
+        if len(ts) > 1:
+            hold = max(hold, float((ts[1:] - ts[:-1]).max()))
         ts[0] = t0
         info["n"] = int(len(ts))
-        info["max_hold_s"] = float(hold.max())
+        info["max_hold_s"] = hold
         info["gap"] = bool(info["max_hold_s"] > self.gap_s or info.get("held_back_s", 0.0) > self.gap_s)
         if len(self._bad_t):
             info["nan_skipped"] = int(np.searchsorted(self._bad_t, t1, "left") - np.searchsorted(self._bad_t, t0, "left"))
