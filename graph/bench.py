@@ -24,7 +24,9 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
   (it grows without bound: that is what fixed-lag is for), offline at 20 minutes (the 10-minute
   figure is the target).
 
-``--quick`` shrinks every size (a smoke test: the numbers then mean little).
+``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
+and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
+numbers then mean little).
 The scripts tests/bench_frontends.py and tests/bench_estimators.py give more detail per module.
 """
 from __future__ import annotations
@@ -97,12 +99,24 @@ def opencv_floor(flight, flow_cfg) -> list:
     return out
 
 
-def pipeline_bench(flight, config, label: str, use_detection="auto") -> dict:
+def pipeline_bench(flight, config, label: str, use_detection="auto", repeat: int = 1) -> dict:
     """The online path of ``tagsmooth run`` (graph.runner.run): frontends frame by frame, each
-    Frame fed to the EKF and online iSAM2; every part timed on its own, per frame."""
+    Frame fed to the EKF and online iSAM2; every part timed on its own, per frame.
+
+    repeat: run the flight this many times and keep the run with the least total time (the
+    machine's own speed swings by up to 2x within seconds on a shared VM; the least is the
+    run the neighbours disturbed least, the usual estimator of a cost, as timeit's min);
+    ``runs_total_s`` lists every run's total."""
     from .runner import run
 
-    result = run(flight, config, estimators=("ekf", "smoother_online"), mode="online", use_detection=use_detection)
+    best, totals = None, []
+    for _ in range(max(1, int(repeat))):
+        r = run(flight, config, estimators=("ekf", "smoother_online"), mode="online", use_detection=use_detection)
+        tot = float(np.sum(r.frontend_frame_s) + np.sum(r.latencies["ekf"]) + np.sum(r.latencies["smoother_online"]))
+        totals.append(tot)
+        if best is None or tot < best[0]:
+            best = (tot, r)
+    result = best[1]
     front, t_ekf, t_sm = result.frontend_frame_s, result.latencies["ekf"], result.latencies["smoother_online"]
     sm_stats = result.stats["smoother_online"]
     dur = float(flight.duration)
@@ -115,6 +129,7 @@ def pipeline_bench(flight, config, label: str, use_detection="auto") -> dict:
     stages["smoother_update"] = _stats(sm_stats["latency_s"])
     stages["smoother_cov"] = _stats(sm_stats["cov_s"])
     return {"label": label, "frames": n, "duration_s": dur, "use_detection": result.use_detection,
+            "runs_total_s": totals,
             "frontends_s": tf, "ekf_s": te, "smoother_online_s": ts,
             # the online pipeline a vehicle runs: frontends + iSAM2; the EKF (the comparison's
             # baseline) on top of it, and in place of it
@@ -233,7 +248,8 @@ def _print_summary(r: dict) -> None:
             continue
         b = r[key]
         rt = b["real_time_factor"]
-        p(f"{b['label']}: {b['frames']} frames, {b['duration_s']:.1f} s; real-time factor frontends {rt['frontends']:.1f}, "
+        p(f"{b['label']}: {b['frames']} frames, {b['duration_s']:.1f} s, best of {len(b['runs_total_s'])} runs "
+          f"({', '.join(f'{x:.1f}' for x in b['runs_total_s'])} s); real-time factor frontends {rt['frontends']:.1f}, "
           f"+EKF {rt['frontends_ekf']:.1f}, +iSAM2 {rt['frontends_isam2']:.1f}, +EKF+iSAM2 {rt['frontends_ekf_isam2']:.1f}")
         p("  stage                     median /    p90 /    p99 ms  (frames)")
         for s, v in b["stages"].items():
@@ -297,13 +313,17 @@ def main(args) -> int:
     # from the images
     label = ("measurement level (given pose and twist)" if flight.vision is not None
              else "given corners" if any(len(g) for g in flight.tags) else "frontends as configured")
-    report["given_corners"] = pipeline_bench(flight, config, label, use_detection="auto")
+    repeat = max(1, int(getattr(args, "repeat", None) or (1 if quick else 3)))
+    report["repeat"] = repeat
+    report["given_corners"] = pipeline_bench(flight, config, label, use_detection="auto", repeat=repeat)
     if flight.has_images:
         from frontends.flight import Tags
         if any(len(g) for g in flight.tags):
             stripped = replace(flight, tags=[Tags.empty() for _ in flight.tags])
-            report["detection"] = pipeline_bench(stripped, config, "AprilTag detection from images", use_detection=True)
-        floor = opencv_floor(flight, config.flow)
+            report["detection"] = pipeline_bench(stripped, config, "AprilTag detection from images", use_detection=True,
+                                                 repeat=repeat)
+        # the floor as often, its least median kept (the same rule as the pipeline's runs)
+        floor = min((opencv_floor(flight, config.flow) for _ in range(repeat)), key=lambda f: float(np.median(f)) if f else 0.0)
         report["opencv_floor"] = _stats(floor)
         if floor:
             fm = float(np.median(floor))

@@ -22,6 +22,7 @@ def test_bench_quick_writes_all_figures(tmp_path, capsys):
     for key in ("given_corners", "detection"):
         b = r[key]
         assert b["frames"] > 10
+        assert len(b["runs_total_s"]) == r["repeat"] == 1 and all(_finite_pos(x) for x in b["runs_total_s"])
         assert b["use_detection"] is (key == "detection")
         for what in ("frontends", "frontends_ekf", "frontends_isam2", "frontends_ekf_isam2"):
             assert _finite_pos(b["real_time_factor"][what])
