@@ -252,22 +252,25 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     T_mid = T_world_cam0 if T_world_cam1 is None else _camera_pose_at_mid(T_world_cam0, None, dt, T_world_cam1)
     rho = inverse_depth(mid, T_mid)
     valid = (rho > cfg.min_inv_depth) & np.isfinite(flow).all(axis=1)
-    info["n_depth"] = int(valid.sum())
-    idx = np.flatnonzero(valid)
-    if len(idx) < max(cfg.min_inliers, 3):
-        return None, None, np.zeros(len(xy0), bool), {**info, "reason": f"only {len(idx)} tracks see the mat"}
-    # RANSAC on the system of the tracks that see the mat; its best hypothesis' inliers start
-    # the refit below (a refit inside RANSAC first would be the loop's first pass anyway)
-    m, f = mid[idx], flow[idx]
-    Mall = motion_field_matrix(m, rho[idx])
+    n_valid = int(valid.sum())
+    info["n_depth"] = n_valid
+    if n_valid < max(cfg.min_inliers, 3):
+        return None, None, np.zeros(len(xy0), bool), {**info, "reason": f"only {n_valid} tracks see the mat"}
+    # RANSAC on the system of the tracks that see the mat (usually all of them: no copies then);
+    # its best hypothesis' inliers start the refit below (a refit inside RANSAC first would be
+    # the loop's first pass anyway)
+    idx = None if n_valid == len(valid) else np.flatnonzero(valid)
+    m, f, rho_v = (mid, flow, rho) if idx is None else (mid[idx], flow[idx], rho[idx])
+    Mall = motion_field_matrix(m, rho_v)
     Aall, ball = Mall.reshape(-1, 6), f.reshape(-1)
     th2 = (cfg.ransac_threshold_px / scale) ** 2
     xi, e2, n_hyp = _ransac_best(Mall, Aall, ball, th2, rng, cfg.ransac_p_success, cfg.ransac_eps,
                                  cfg.ransac_max_iters, RANSAC_BATCH_MIN)
     info["ransac_hypotheses"] = n_hyp
-    inl = np.zeros(len(idx), bool) if xi is None else e2 < th2
-    info["n_ransac_inliers"] = int(inl.sum())
-    if inl.sum() < 3:
+    inl = np.zeros(len(m), bool) if xi is None else e2 < th2
+    n_w = int(inl.sum())
+    info["n_ransac_inliers"] = n_w
+    if n_w < 3:
         return None, None, np.zeros(len(xy0), bool), {**info, "reason": "RANSAC found no consistent twist"}
     if T_world_cam1 is None:
         # Depth at the midpoint time needs the twist (refitted on the inliers); one fixed-point
@@ -275,7 +278,7 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
         xr = _lstsq6(Mall[inl].reshape(-1, 6), f[inl])
         xi = xi if xr is None else xr
         rho_mid = inverse_depth(m, _camera_pose_at_mid(T_world_cam0, xi, dt))
-        Mall = motion_field_matrix(m, np.where(rho_mid > cfg.min_inv_depth, rho_mid, rho[idx]))
+        Mall = motion_field_matrix(m, np.where(rho_mid > cfg.min_inv_depth, rho_mid, rho_v))
         Aall = Mall.reshape(-1, 6)
     s2_min = (cfg.min_sigma_px / scale) ** 2
     for it in range(5):
@@ -285,16 +288,20 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
             return None, None, np.zeros(len(xy0), bool), {**info, "reason": "inliers do not fix the twist"}
         e2 = _sq_norms((Aall @ xi - ball).reshape(-1, 2))
         # dof 2n - 6, minus 2 so that E[s_true^2 / s^2] = 1 (the mean of 1/chi^2_nu is 1/(nu-2))
-        s2 = max(float(e2[inl].sum()) / max(2 * int(inl.sum()) - 8, 1), s2_min)
+        s2 = max(float(e2[inl].sum()) / max(2 * n_w - 8, 1), s2_min)
         new = e2 < _CHI2_2_999 * s2
-        if it == 4 or new.sum() < 3 or np.array_equal(new, inl):
+        n_new = int(new.sum())
+        if it == 4 or n_new < 3 or (n_new == n_w and (new == inl).all()):
             break
-        inl = new
-    n_in = int(inl.sum())
+        inl, n_w = new, n_new
+    n_in = n_w
     info["n_inliers"] = n_in
     info["sigma_px"] = float(np.sqrt(s2) * scale)
-    inliers = np.zeros(len(xy0), bool)
-    inliers[idx[inl]] = True
+    if idx is None:
+        inliers = inl
+    else:
+        inliers = np.zeros(len(xy0), bool)
+        inliers[idx[inl]] = True
     if n_in < cfg.min_inliers:
         return None, None, inliers, {**info, "reason": f"{n_in} inliers < min_inliers {cfg.min_inliers}"}
     ok, Ninv = cv2.invert(A.T @ A, flags=cv2.DECOMP_CHOLESKY)
