@@ -518,3 +518,12 @@ def test_own_format_refuses_broken_files(tmp_path, base):
     cut.write_bytes(p.read_bytes()[:-200])
     assert "not a tagsmooth flight" in _one_line_error(cut, load_flight)
     assert "not a MATLAB" in _one_line_error(p, read_studentdata)      # an npz is no course log
+
+
+def test_flight_error_stays_one_line_whatever_the_file_quotes():
+    """A flipped byte can put a newline into a field name that the message quotes (found by
+    tests/test_properties.py): the message escapes what does not print."""
+    e = FlightError("broken.mat: data: missing field 'p3' (fields: \n3, acc\x00, id)")
+    assert "\n" not in str(e) and "\x00" not in str(e)
+    assert str(e) == "broken.mat: data: missing field 'p3' (fields: \\n3, acc\\x00, id)"
+    assert str(FlightError("plain message")) == "plain message"
