@@ -99,11 +99,13 @@ class ImuSamples:
         object.__setattr__(self, "t", _check("ImuSamples.t", t, (n,)))
         object.__setattr__(self, "gyro", _check("ImuSamples.gyro", self.gyro, (n, 3)))
         object.__setattr__(self, "accel", _check("ImuSamples.accel", self.accel, (n, 3)))
-        if n == 0 or not self.t1 > self.t0 or t[0] < self.t0 or t[-1] >= self.t1 or (n > 1 and np.any(np.diff(t) <= 0)):
+        if n == 0:
             raise ValueError("ImuSamples: need t0 <= t[0] < ... < t[-1] < t1 and at least one sample")
-        dt = np.empty(n)
+        dt = np.empty(n)                 # hold time of each sample, also what the check reads
         dt[:-1] = t[1:] - t[:-1]
         dt[-1] = self.t1 - t[-1]
+        if not self.t1 > self.t0 or t[0] < self.t0 or not (dt > 0).all():
+            raise ValueError("ImuSamples: need t0 <= t[0] < ... < t[-1] < t1 and at least one sample")
         dt.setflags(write=False)
         object.__setattr__(self, "_dt", dt)
 

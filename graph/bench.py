@@ -154,6 +154,7 @@ def _frames(minutes: float, seed: int = 0, rate_hz: float = 50.0):
 def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:
     """iSAM2 per-frame cost (update + estimate + marginal covariance; median of the 100 frames
     before frame N) vs a batch re-solve (LM, no marginals) of the first N frames."""
+    from .estimate import step
     from .smoother import Smoother, smooth_offline
 
     N = max(sizes)
@@ -161,10 +162,7 @@ def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:
     sm = Smoother(config, has_imu=True, mode="online")
     lat, snap = [], {}
     for k, f in enumerate(frames, 1):
-        s = time.perf_counter()
-        sm.add(f)
-        sm.estimate()
-        lat.append(time.perf_counter() - s)
+        lat.append(step(sm, f)[1])
         if k in sizes:
             snap[k] = sm.trajectory(with_cov=False).p_world_body.copy()
     out = {}
@@ -180,17 +178,13 @@ def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:
 
 
 def _online_scaling(config, frames, mode: str) -> dict:
+    from .estimate import feed
     from .smoother import Smoother
 
     sm = Smoother(config, has_imu=True, mode=mode)
-    lat = []
     rss0 = peak_rss_mb()
     t0 = time.perf_counter()
-    for f in frames:
-        s = time.perf_counter()
-        sm.add(f)
-        sm.estimate()
-        lat.append(time.perf_counter() - s)
+    _, lat = feed(sm, frames)
     total = time.perf_counter() - t0
     n, w = len(lat), min(1000, len(lat) // 2)
     first, last = _stats(lat[:w]), _stats(lat[n - w:])

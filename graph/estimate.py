@@ -7,6 +7,7 @@ frame so far (for a smoother: smoothed over all frames; for a filter: its causal
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -94,3 +95,21 @@ class Estimator(Protocol):
     def estimate(self) -> State | None: ...
 
     def trajectory(self) -> TrajectoryEstimate: ...
+
+
+def step(estimator: Estimator, frame) -> tuple[State | None, float]:
+    """Add one frame and read the online estimate right after: ``(state, seconds)`` for both."""
+    t0 = time.perf_counter()
+    estimator.add(frame)
+    state = estimator.estimate()
+    return state, time.perf_counter() - t0
+
+
+def feed(estimator: Estimator, frames) -> tuple[list, list]:
+    """``step`` over frames in order -> (the online states, the seconds of each step)."""
+    states, seconds = [], []
+    for f in frames:
+        state, dt = step(estimator, f)
+        states.append(state)
+        seconds.append(dt)
+    return states, seconds

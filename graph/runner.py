@@ -22,7 +22,7 @@ from frontends.config import Config
 from frontends.flight import Flight
 from frontends.geometry import make_T
 
-from .estimate import State, TrajectoryEstimate
+from .estimate import State, TrajectoryEstimate, step
 
 log = logging.getLogger("tagsmooth")
 
@@ -131,10 +131,8 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         frames.append(frame)
         vision.append(vision_state(frame))
         for n, est in online.items():
-            t0 = time.perf_counter()
-            est.add(frame)
-            s = est.estimate()
-            lat[n].append(time.perf_counter() - t0)
+            s, dt = step(est, frame)
+            lat[n].append(dt)
             states[n].append(s)
         if progress is not None:
             progress("online", len(frames), n_total)

@@ -81,7 +81,6 @@ class _Builder:
         self.huber_k = s.huber_k
         self._huber = noise.huber(s.huber_k)
         self._dt_cov = None                # the interval the PIM's integration covariance is set for
-        self.last_tag_pose3 = None         # gtsam.Pose3 of the latest frame's tag pose (or None)
         self.use_twist = s.use_twist
         self.prior_pose = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[s.prior_rot_sigma] * 3, [s.prior_pos_sigma] * 3])
         self.prior_vel_sigma = s.prior_vel_sigma
@@ -149,9 +148,8 @@ class _Builder:
     def _measurements(self, g, i: int, frame: Frame, dt):
         tp = frame.tag_pose
         if tp is not None:
-            z = gtsam.Pose3(tp.T_world_body)
-            g.add(gtsam.PriorFactorPose3(X(i), z, noise.robust(tp.cov, self.huber_k, self._huber)))
-        self.last_tag_pose3 = z if tp is not None else None
+            g.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(tp.T_world_body),
+                                         noise.robust(tp.cov, self.huber_k, self._huber)))
         tw = frame.twist
         if tw is not None and dt is not None and self.use_twist:
             # The body twist held over the frame interval: T_i = T_{i-1} Exp(xi dt); the
@@ -489,8 +487,7 @@ class Smoother:
         tp = frame.tag_pose
         if tp is None:
             return
-        z = self._b.last_tag_pose3 if self._b.last_tag_pose3 is not None else gtsam.Pose3(tp.T_world_body)
-        e = gtsam.Pose3.Logmap(z.between(nav.pose))
+        e = gtsam.Pose3.Logmap(gtsam.Pose3(tp.T_world_body).between(nav.pose))
         # cv2's 6x6 solve: a tenth of numpy.linalg.solve's call overhead (this runs every frame)
         ok, x = cv2.solve(tp.cov, e.reshape(6, 1), flags=cv2.DECOMP_CHOLESKY)
         if not ok:

@@ -10,6 +10,7 @@ from frontends.geometry import make_T, pose_error, rotation_angle
 from frontends.measurements import Frame, TagPose
 from frontends.simmeas import simulate_frames
 from graph import ekf as E
+from graph.estimate import feed
 
 RNG = np.random.default_rng(7)
 
@@ -269,10 +270,7 @@ def test_gaps_missing_imu_and_start_without_tags():
     k = 200
     frames[k] = Frame(frames[k].k, frames[k].t, frames[k].tag_pose, frames[k].twist, None)  # IMU block lost
     ekf = E.Ekf(Config())
-    states = []
-    for f in frames:
-        ekf.add(f)
-        states.append(ekf.estimate())
+    states, _ = feed(ekf, frames)
     n_wait = sum(1 for f in frames if f.t < 0.3)
     assert all(s is None for s in states[:n_wait]) and states[n_wait] is not None
     assert ekf.stats["imu_gaps"] >= 1 and ekf.stats["waiting"] == n_wait

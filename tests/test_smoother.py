@@ -10,6 +10,7 @@ from frontends.geometry import rotation_angle
 from frontends.measurements import Frame
 from frontends.simmeas import simulate_frames
 from graph import noise
+from graph.estimate import feed
 from graph.smoother import Smoother, smooth_offline
 
 
@@ -116,10 +117,7 @@ def test_off_the_mat_dropped_frames_and_late_start(has_imu):
         k = 300
         frames[k] = Frame(frames[k].k, frames[k].t, frames[k].tag_pose, frames[k].twist, None)
     sm = Smoother(Config(), has_imu=has_imu)
-    states = []
-    for f in frames:
-        sm.add(f)
-        states.append(sm.estimate())
+    states, _ = feed(sm, frames)
     n_wait = sum(1 for f in frames if f.t < 0.3)
     assert all(s is None for s in states[:n_wait]) and states[n_wait] is not None
     assert sm.stats["waiting"] == n_wait and sm.stats["recovered"] == 0
