@@ -4,7 +4,7 @@ Pipeline of ``FlowTracker.step``: corners (FAST or Shi-Tomasi) spread over the i
 in frame k-1 -> pyramidal KLT into frame k (and back, a forward-backward check, if
 ``FlowConfig.fb_check``) -> normalised coordinates -> inverse depth of every track from its ray's intersection with the mat plane z = 0
 under the camera pose (roll and pitch included) -> the motion-field least squares
-``[B(p) A(p)/Z] [omega; v] = pdot`` with a vectorised 3-point RANSAC -> refit on the inliers ->
+``[B(p) A(p)/Z] [omega; v] = pdot`` with a 3-point RANSAC (compiled: ``frontends.kernels``) -> refit on the inliers ->
 the adjoint that moves the camera twist into the body frame. The inlier tracks are tracked on
 into the next frame (fresh corners only when fewer than ``redetect_fraction`` of them are left),
 and KLT starts from where the latest twist predicts them, on fewer pyramid levels (with a
@@ -33,6 +33,7 @@ import numpy as np
 
 from .config import FlowConfig
 from .geometry import make_T, skew
+from . import kernels
 from .measurements import Twist
 
 __all__ = ["motion_field_matrix", "solve_twist", "ransac_twist", "ransac_iterations",
@@ -65,14 +66,12 @@ def motion_field_matrix(xy: np.ndarray, inv_depth: np.ndarray) -> np.ndarray:
 
 
 def _lstsq6(A: np.ndarray, b: np.ndarray):
-    """min |A x - b| for A (m, 6) through the normal equations (Cholesky, cv2: a 6x6 system costs
-    a few microseconds there against ~50 for numpy's lstsq); SVD when they are singular.
-    Returns x (6,) or None when A is rank deficient."""
-    ok, x = cv2.solve(A.T @ A, A.T @ b.reshape(-1, 1), flags=cv2.DECOMP_CHOLESKY)
-    if ok:
-        return x.ravel()
-    x, _, rank, _ = np.linalg.lstsq(A, b.ravel(), rcond=None)
-    return x if rank == 6 else None
+    """min |A x - b| for A (2N, 6), b (2N,) through the normal equations (Cholesky; SVD when
+    they are singular, ``kernels.lstsq_masked``). Returns x (6,) or None when A is rank deficient."""
+    x = np.empty(6)
+    ok = kernels.lstsq_masked(np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(b, dtype=float).reshape(-1),
+                              np.ones(len(A) // 2, bool), x)
+    return x if ok else None
 
 
 def solve_twist(xy: np.ndarray, flow: np.ndarray, inv_depth: np.ndarray):
@@ -99,52 +98,32 @@ def ransac_iterations(p_success: float, inlier_ratio: float, sample_size: int = 
     return int(min(max_iters, math.ceil(math.log(1.0 - p_success) / math.log1p(-w))))
 
 
-def _sq_norms(r: np.ndarray) -> np.ndarray:
-    """|r_i|^2 over the last axis of size 2 (…, 2) -> (…,): two strided adds, several times
-    cheaper than ``(r * r).sum(axis=-1)`` at these sizes."""
-    q = r * r
-    return q[..., 0] + q[..., 1]
-
-
-def _ransac_best(M, A, b, th2, rng, p_success, eps, max_iters, batch_min):
-    """The hypothesis loop of ``ransac_twist`` on a prepared system (M (N, 2, 6), A = M as
-    (2N, 6), b = flow as (2N,)): ``(best xi (6,) | None, its squared residuals (N,), hypotheses)``."""
-    n = len(M)
-    flow = b.reshape(n, 2)
+def _ransac_best(A, b, th2, rng, p_success, eps, max_iters, batch_min):
+    """The hypothesis loop of ``ransac_twist`` on a prepared system (A (2N, 6) the motion-field
+    rows, b (2N,) the flow): samples drawn here in batches, the batch size from the adaptive
+    count; each batch solved and scored compiled (``kernels.ransac_batch``). Returns ``(best xi
+    (6,) | None, its squared residuals (N,), hypotheses drawn)``."""
+    n = len(A) // 2
     k_needed = ransac_iterations(p_success, eps, 3, max_iters)
     done = 0
-    best_cost, best_xi, best_e2 = np.inf, None, None
+    best_cost, best_xi, best_e2 = np.inf, np.empty(6), None
     while done < min(k_needed, max_iters):
         k = int(min(max(k_needed - done, batch_min), max_iters - done))
         idx = rng.integers(0, n, size=(k, 3))
         done += k
-        # Samples with a repeated track, or near-singular ones (collinear or clustered tracks),
-        # are dropped rather than solved.
-        idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])]
-        if len(idx) == 0:
-            continue
-        Hs = M[idx].reshape(-1, 6, 6)
-        good = np.abs(np.linalg.det(Hs)) > 1e-12
-        if not good.all():
-            if not good.any():
-                continue
-            Hs, idx = Hs[good], idx[good]
-        xis = np.linalg.solve(Hs, flow[idx].reshape(-1, 6, 1))[..., 0]     # (k, 6)
-        e2 = _sq_norms((xis @ A.T - b).reshape(len(xis), n, 2))           # (k, N)
-        cost = np.minimum(e2, th2).sum(axis=1)
-        j = int(np.argmin(cost))
-        if cost[j] < best_cost:
-            best_cost, best_xi, best_e2 = cost[j], xis[j], e2[j]
+        best_cost, improved, _ = kernels.ransac_batch(A, b, idx, th2, best_cost, best_xi)
+        if improved:
+            best_e2 = kernels.sq_residuals(A, b, best_xi)
             k_needed = ransac_iterations(p_success, np.count_nonzero(best_e2 < th2) / n, 3, max_iters)
-    return best_xi, best_e2, done
+    return (None if best_e2 is None else best_xi), best_e2, done
 
 
 def ransac_twist(xy: np.ndarray, flow: np.ndarray, inv_depth: np.ndarray, threshold: float,
                  rng: np.random.Generator, p_success: float = 0.99, eps: float = 0.7,
                  max_iters: int = 300, batch_min: int = RANSAC_BATCH_MIN):
     """3-point RANSAC for the twist: every hypothesis is the exact solve of the 6x6 system of
-    three tracks; hypotheses are drawn, solved and scored in batches (batched 6x6 solves, one
-    (k, 2N) residual product per batch), with the batch size set by the adaptive count
+    three tracks; hypotheses are drawn in batches and solved and scored compiled
+    (``kernels.ransac_batch``), with the batch size set by the adaptive count
     ``k = log(1 - p) / log(1 - eps^3)``, eps updated from the best inlier ratio so far.
 
     threshold: inlier radius on |M_i xi - pdot_i| (the units of flow). Scoring is MSAC (truncated
@@ -157,20 +136,18 @@ def ransac_twist(xy: np.ndarray, flow: np.ndarray, inv_depth: np.ndarray, thresh
         return np.full(6, np.nan), np.zeros(n, bool), 0
     M = motion_field_matrix(xy, inv_depth)
     A = M.reshape(-1, 6)
-    b = flow.reshape(-1)
+    b = np.ascontiguousarray(flow, dtype=float).reshape(-1)
     th2 = threshold * threshold
-    xi, e2, done = _ransac_best(M, A, b, th2, rng, p_success, eps, max_iters, batch_min)
+    xi, e2, done = _ransac_best(A, b, th2, rng, p_success, eps, max_iters, batch_min)
     if xi is None:
         return np.full(6, np.nan), np.zeros(n, bool), done
+    xr = np.empty(6)
     for _ in range(2):   # refit on the inliers, then re-select them with the refit
         inliers = e2 < th2
-        if inliers.sum() < 3:
+        if inliers.sum() < 3 or not kernels.lstsq_masked(A, b, inliers, xr):
             break
-        xr = _lstsq6(M[inliers].reshape(-1, 6), flow[inliers])
-        if xr is None:
-            break
-        xi = xr
-        e2 = _sq_norms((A @ xi - b).reshape(n, 2))
+        xi = xr.copy()
+        e2 = kernels.sq_residuals(A, b, xi)
     return xi, e2 < th2, done
 
 
@@ -261,10 +238,10 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     # the loop's first pass anyway)
     idx = None if n_valid == len(valid) else np.flatnonzero(valid)
     m, f, rho_v = (mid, flow, rho) if idx is None else (mid[idx], flow[idx], rho[idx])
-    Mall = motion_field_matrix(m, rho_v)
-    Aall, ball = Mall.reshape(-1, 6), f.reshape(-1)
+    Aall = motion_field_matrix(m, rho_v).reshape(-1, 6)
+    ball = np.ascontiguousarray(f).reshape(-1)
     th2 = (cfg.ransac_threshold_px / scale) ** 2
-    xi, e2, n_hyp = _ransac_best(Mall, Aall, ball, th2, rng, cfg.ransac_p_success, cfg.ransac_eps,
+    xi, e2, n_hyp = _ransac_best(Aall, ball, th2, rng, cfg.ransac_p_success, cfg.ransac_eps,
                                  cfg.ransac_max_iters, RANSAC_BATCH_MIN)
     info["ransac_hypotheses"] = n_hyp
     inl = np.zeros(len(m), bool) if xi is None else e2 < th2
@@ -275,26 +252,17 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     if T_world_cam1 is None:
         # Depth at the midpoint time needs the twist (refitted on the inliers); one fixed-point
         # step is enough (the change of depth over dt/2 is a few percent, its own error second order).
-        xr = _lstsq6(Mall[inl].reshape(-1, 6), f[inl])
-        xi = xi if xr is None else xr
+        xr = np.empty(6)
+        if kernels.lstsq_masked(Aall, ball, inl, xr):
+            xi = xr
         rho_mid = inverse_depth(m, _camera_pose_at_mid(T_world_cam0, xi, dt))
-        Mall = motion_field_matrix(m, np.where(rho_mid > cfg.min_inv_depth, rho_mid, rho_v))
-        Aall = Mall.reshape(-1, 6)
-    s2_min = (cfg.min_sigma_px / scale) ** 2
-    for it in range(5):
-        A = Mall[inl].reshape(-1, 6)
-        xi = _lstsq6(A, f[inl])
-        if xi is None:
-            return None, None, np.zeros(len(xy0), bool), {**info, "reason": "inliers do not fix the twist"}
-        e2 = _sq_norms((Aall @ xi - ball).reshape(-1, 2))
-        # dof 2n - 6, minus 2 so that E[s_true^2 / s^2] = 1 (the mean of 1/chi^2_nu is 1/(nu-2))
-        s2 = max(float(e2[inl].sum()) / max(2 * n_w - 8, 1), s2_min)
-        new = e2 < _CHI2_2_999 * s2
-        n_new = int(new.sum())
-        if it == 4 or n_new < 3 or (n_new == n_w and (new == inl).all()):
-            break
-        inl, n_w = new, n_new
-    n_in = n_w
+        Aall = motion_field_matrix(m, np.where(rho_mid > cfg.min_inv_depth, rho_mid, rho_v)).reshape(-1, 6)
+    # Refit on the inliers and re-gate them at the 99.9 % radius of their own residual scale,
+    # to a fixed point (at most 5 fits); Ninv: the inverse normal matrix of the final fit
+    status, xi, s2, Ninv = kernels.refit_twist(Aall, ball, inl, (cfg.min_sigma_px / scale) ** 2, _CHI2_2_999, 5)
+    if status == 1:
+        return None, None, np.zeros(len(xy0), bool), {**info, "reason": "inliers do not fix the twist"}
+    n_in = int(np.count_nonzero(inl))
     info["n_inliers"] = n_in
     info["sigma_px"] = float(np.sqrt(s2) * scale)
     if idx is None:
@@ -304,11 +272,9 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
         inliers[idx[inl]] = True
     if n_in < cfg.min_inliers:
         return None, None, inliers, {**info, "reason": f"{n_in} inliers < min_inliers {cfg.min_inliers}"}
-    ok, Ninv = cv2.invert(A.T @ A, flags=cv2.DECOMP_CHOLESKY)
-    if not ok:
+    if status == 2:
         return None, None, inliers, {**info, "reason": "twist not observable from the inliers"}
-    cov = s2 * 0.5 * (Ninv + Ninv.T)
-    return xi, cov, inliers, {**info, "reason": "ok"}
+    return xi, s2 * Ninv, inliers, {**info, "reason": "ok"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -477,8 +443,6 @@ class FlowTracker:
                 return p0[ok].astype(float), p1[ok].astype(float)
         p1, ok, med = self._klt(img, p0, None, int(self.cfg.klt_levels))
         self._err_ref = med if np.isfinite(med) else None
-        return p0[ok].astype(float), p1[ok].astype(float)
-        p1, ok = self._klt(img, p0, None, int(self.cfg.klt_levels))
         return p0[ok].astype(float), p1[ok].astype(float)
 
     def step(self, t: float, image, T_world_body_prev, T_world_body_now=None):

@@ -1,0 +1,110 @@
+"""The compiled kernels (frontends.kernels) against plain numpy on the same problems."""
+import numpy as np
+import pytest
+
+from frontends import kernels as K
+from frontends.flow import motion_field_matrix
+
+
+def _system(rng, n=60, outliers=0.2, noise=1e-3):
+    xy = rng.uniform(-0.6, 0.6, (n, 2))
+    rho = rng.uniform(0.5, 2.0, n)
+    xi = rng.normal(0, 0.5, 6)
+    A = motion_field_matrix(xy, rho).reshape(-1, 6)
+    b = A @ xi + rng.normal(0, noise, 2 * n)
+    bad = rng.random(n) < outliers
+    b.reshape(n, 2)[bad] += rng.normal(0, 0.3, (int(bad.sum()), 2))
+    return A, b, xi, ~bad
+
+
+def test_lu_solve6_matches_numpy_and_flags_singular():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        H = rng.normal(size=(6, 6))
+        g = rng.normal(size=6)
+        x = np.empty(6)
+        det = K._lu_solve6(H.copy(), g.copy(), x)
+        assert det == pytest.approx(abs(np.linalg.det(H)), rel=1e-9)
+        np.testing.assert_allclose(x, np.linalg.solve(H, g), rtol=1e-8, atol=1e-10)
+    assert K._lu_solve6(H.copy(), g.copy(), x) > 1e-3    # a regular one is not flagged
+    H[5] = H[0] + H[1]                                    # rank 5: |det| at rounding level
+    assert K._lu_solve6(H.copy(), g.copy(), x) <= K.DET_MIN
+
+
+def test_lstsq_masked_matches_numpy_and_detects_rank_deficiency():
+    rng = np.random.default_rng(1)
+    A, b, _, _ = _system(rng)
+    mask = rng.random(len(A) // 2) < 0.5
+    x = np.empty(6)
+    assert K.lstsq_masked(A, b, mask, x)
+    rows = np.repeat(mask, 2)
+    np.testing.assert_allclose(x, np.linalg.lstsq(A[rows], b[rows], rcond=None)[0], rtol=1e-9, atol=1e-12)
+    # two tracks (4 equations) cannot fix 6 unknowns
+    two = np.zeros(len(mask), bool)
+    two[:2] = True
+    assert not K.lstsq_masked(A, b, two, x)
+
+
+def test_ransac_batch_keeps_the_first_best_msac_hypothesis():
+    rng = np.random.default_rng(2)
+    A, b, _, _ = _system(rng)
+    n = len(A) // 2
+    idx = rng.integers(0, n, size=(40, 3))
+    idx[3] = [5, 5, 7]                                  # repeated track: skipped
+    th2 = 0.01 ** 2
+    best_x = np.empty(6)
+    cost, improved, solved = K.ransac_batch(A, b, idx, th2, np.inf, best_x)
+    # numpy reference: every sample solved, MSAC cost, first minimum
+    ref_cost, ref_x, ref_solved = np.inf, None, 0
+    M = A.reshape(n, 2, 6)
+    for s in idx:
+        if len(set(s.tolist())) < 3:
+            continue
+        H = M[s].reshape(6, 6)
+        if abs(np.linalg.det(H)) <= K.DET_MIN:
+            continue
+        ref_solved += 1
+        x = np.linalg.solve(H, b.reshape(n, 2)[s].reshape(6))
+        c = np.minimum(((A @ x - b).reshape(n, 2) ** 2).sum(1), th2).sum()
+        if c < ref_cost:
+            ref_cost, ref_x = c, x
+    assert improved and solved == ref_solved
+    assert cost == pytest.approx(ref_cost, rel=1e-9)
+    np.testing.assert_allclose(best_x, ref_x, rtol=1e-8, atol=1e-12)
+    # a batch that cannot beat the best so far leaves it alone
+    kept = best_x.copy()
+    cost2, improved2, _ = K.ransac_batch(A, b, idx[:10], th2, cost, best_x)
+    assert not improved2 and cost2 == cost and (best_x == kept).all()
+
+
+def test_refit_twist_matches_a_numpy_loop():
+    rng = np.random.default_rng(3)
+    A, b, xi_true, good = _system(rng, n=80, noise=2e-3)
+    n = len(A) // 2
+    chi2, s2_min = 13.815510557964274, 1e-8
+    inl0 = good.copy()
+    inl0[:5] = True                                    # start with a few outliers in
+    inl = inl0.copy()
+    status, x, s2, Ninv = K.refit_twist(A, b, inl, s2_min, chi2, 5)
+    # numpy reference of the same loop
+    ref = inl0.copy()
+    n_w = ref.sum()
+    for it in range(5):
+        rows = np.repeat(ref, 2)
+        xr = np.linalg.lstsq(A[rows], b[rows], rcond=None)[0]
+        e2 = ((A @ xr - b).reshape(n, 2) ** 2).sum(1)
+        s2r = max(e2[ref].sum() / max(2 * n_w - 8, 1), s2_min)
+        new = e2 < chi2 * s2r
+        if it == 4 or new.sum() < 3 or (new.sum() == n_w and (new == ref).all()):
+            break
+        ref, n_w = new, new.sum()
+    assert status == 0
+    assert (inl == ref).all()
+    np.testing.assert_allclose(x, xr, rtol=1e-8, atol=1e-12)
+    assert s2 == pytest.approx(s2r, rel=1e-9)
+    rows = np.repeat(ref, 2)
+    np.testing.assert_allclose(Ninv, np.linalg.inv(A[rows].T @ A[rows]), rtol=1e-7)
+    assert (Ninv == Ninv.T).all()
+    # the outliers put in at the start are gone, the twist is the true one to the noise
+    assert not inl[:5][~good[:5]].any()
+    assert np.abs(x - xi_true).max() < 0.05
