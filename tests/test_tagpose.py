@@ -363,17 +363,25 @@ def test_alternating_calibrations_use_their_own_constants():
             assert np.abs(pose_error(tp.T_world_body, T)).max() < 1e-6
 
 
-def test_increment_is_the_right_perturbation_of_the_jacobian():
-    """The Gauss-Newton step R' = R Exp(dtheta), p' = p + R drho (tagpose._increment, Python
-    floats) is the retraction the reprojection Jacobian is defined for (geometry.so3_exp)."""
-    from frontends.tagpose import _compose, _increment, _rigid, _rigid_array
+def test_gauss_newton_step_is_the_right_perturbation_of_the_jacobian():
+    """The compiled Gauss-Newton steps by R' = R Exp(dtheta), p' = p + R drho (kernels.so3_exp),
+    the retraction the reprojection Jacobian is defined for (geometry.so3_exp); a step that is
+    below tol is applied without a new evaluation, its residual moved by J delta."""
+    from frontends import kernels
     rng = np.random.default_rng(20)
-    T = random_pose(rng)
-    for d in (rng.normal(0, 0.3, 6), rng.normal(0, 1e-9, 6), np.r_[0, 0, 1e-20, 1e-3, 0, 0]):
-        Tn = _rigid_array(_compose(_rigid(T), _increment(*d)))
-        np.testing.assert_allclose(Tn[:3, :3], T[:3, :3] @ so3_exp(d[:3]), atol=1e-14)
-        np.testing.assert_allclose(Tn[:3, 3], T[:3, 3] + T[:3, :3] @ d[3:], atol=1e-14)
-        assert np.array_equal(Tn[3], [0, 0, 0, 1])
+    for d in (rng.normal(0, 0.3, 3), rng.normal(0, 1e-9, 3), np.r_[0, 0, 1e-20], np.zeros(3)):
+        np.testing.assert_allclose(kernels.so3_exp(*d), so3_exp(d), atol=1e-15)
+    # one GN call from the exact pose with a 1 px bias: the single step is tiny, so it is the last
+    T, ids, px = frames_with_tags(rng, 1, min_tags=3)[0]
+    X = CALIB.tagmap.corners_world(ids).reshape(-1, 3)
+    xy = CALIB.camera.normalize(px.reshape(-1, 2) + 1e-7)
+    focal = np.array([CALIB.camera.K[0, 0], CALIB.camera.K[1, 1]])
+    r0, J0, _ = reprojection(T, X, xy, CALIB.T_body_cam, focal)
+    Tn, r, _ = refine_pose(T, X, xy, CALIB.T_body_cam, focal)
+    delta = np.linalg.lstsq(J0.reshape(-1, 6), -r0.ravel(), rcond=None)[0]
+    np.testing.assert_allclose(Tn[:3, :3], T[:3, :3] @ so3_exp(delta[:3]), atol=1e-12)
+    np.testing.assert_allclose(Tn[:3, 3], T[:3, 3] + T[:3, :3] @ delta[3:], atol=1e-12)
+    np.testing.assert_allclose(r, (r0.ravel() + J0.reshape(-1, 6) @ delta).reshape(-1, 2), atol=1e-9)
 
 
 def test_tag_pose_rejects_a_covariance_that_is_not_symmetric_positive_definite():
