@@ -99,6 +99,12 @@ def to_gtsam_bias(b_gyro_accel) -> gtsam.imuBias.ConstantBias:
     return gtsam.imuBias.ConstantBias(b[3:], b[:3])
 
 
+def pose3(T) -> gtsam.Pose3:
+    """gtsam.Pose3 of a 4x4 matrix (the keyword selects that constructor at once: half the cost
+    of letting pybind11 try the other four first)."""
+    return gtsam.Pose3(mat=np.asarray(T, float))
+
+
 def from_gtsam_bias(b: gtsam.imuBias.ConstantBias) -> np.ndarray:
     return np.concatenate((b.gyroscope(), b.accelerometer()))
 

@@ -92,7 +92,7 @@ class _Builder:
         """Priors and measurements of the first state; None when the frame has no tag pose."""
         if frame.tag_pose is None:
             return None
-        pose = gtsam.Pose3(frame.tag_pose.T_world_body)
+        pose = noise.pose3(frame.tag_pose.T_world_body)
         R = pose.rotation().matrix()
         bias = np.zeros(6)
         if frame.twist is not None:
@@ -107,10 +107,7 @@ class _Builder:
         g.add(gtsam.PriorFactorVector(V(0), v, noise.gaussian(cov_v)))
         g.add(gtsam.PriorFactorConstantBias(B(0), noise.to_gtsam_bias(bias), self.prior_bias))
         self._measurements(g, 0, frame, dt=None)
-        vals = gtsam.Values()
-        vals.insert(X(0), pose)
-        vals.insert(V(0), v)
-        vals.insert(B(0), noise.to_gtsam_bias(bias))
+        vals = _nav_values(0, pose, v, noise.to_gtsam_bias(bias))
         if frame.imu is not None and frame.imu.gyro.size:
             self.last_sample = (frame.imu.gyro[-1], frame.imu.accel[-1])
         return g, vals, _Nav(pose, v, bias)
@@ -121,7 +118,7 @@ class _Builder:
         pim = self.pim
         gbias = prev.gtsam_bias()
         pim.resetIntegrationAndSetBias(gbias)
-        if dt != self._dt_cov:      # frames of a steady camera share it: set once
+        if self._dt_cov is None or abs(dt - self._dt_cov) > 1e-9 * dt:   # a steady camera's frames share it
             noise.set_integration_cov(self.params, dt, None if self.has_imu else self.config.smoother.const_vel_accel_sigma)
             self._dt_cov = dt
         if self.has_imu:
@@ -136,19 +133,15 @@ class _Builder:
         if init_from_tag and frame.tag_pose is not None:
             # Batch initialisation: anchor each guess on its own tag pose so dead reckoning cannot
             # drift across a long flight; velocity from the twist where there is one.
-            pose = gtsam.Pose3(frame.tag_pose.T_world_body)
+            pose = noise.pose3(frame.tag_pose.T_world_body)
             if frame.twist is not None:
                 v = pose.rotation().matrix() @ frame.twist.v_body
-        vals = gtsam.Values()
-        vals.insert(X(i), pose)
-        vals.insert(V(i), v)
-        vals.insert(B(i), gbias)
-        return g, vals, _Nav(pose, np.asarray(v, float), prev.bias.copy(), gbias=gbias)
+        return g, _nav_values(i, pose, v, gbias), _Nav(pose, np.asarray(v, float), prev.bias.copy(), gbias=gbias)
 
     def _measurements(self, g, i: int, frame: Frame, dt):
         tp = frame.tag_pose
         if tp is not None:
-            g.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(tp.T_world_body),
+            g.add(gtsam.PriorFactorPose3(X(i), noise.pose3(tp.T_world_body),
                                          noise.robust(tp.cov, self.huber_k, self._huber)))
         tw = frame.twist
         if tw is not None and dt is not None and self.use_twist:
@@ -183,6 +176,17 @@ class _Builder:
         noise.integrate(self.pim, ImuSamples(0.0, dt, [0.0], w[None], a[None]), bias)
 
 
+def _nav_values(i: int, pose, v, gbias) -> gtsam.Values:
+    """Values of X(i), V(i), B(i). The keywords pick the overload of Values.insert directly:
+    pybind11 otherwise tries the ~40 overloads before ConstantBias's one by one (~40 us a
+    frame, measured)."""
+    vals = gtsam.Values()
+    vals.insert(X(i), pose3=pose)
+    vals.insert(V(i), vector=v)
+    vals.insert(B(i), constant_bias=gbias)
+    return vals
+
+
 def _isam_params(config: Config, relin_threshold: float | None = None) -> gtsam.ISAM2Params:
     """Online: the configured threshold, and the relinearisation check limited to the part of
     the tree an update touches (the full check visits every variable: half of the update's
@@ -201,13 +205,12 @@ def _isam_params(config: Config, relin_threshold: float | None = None) -> gtsam.
 
 
 def _joint_cov(marg, i: int) -> np.ndarray:
-    """9x9 [rot, pos, vel] of X(i), V(i) from an object with jointMarginalCovariance."""
-    jm = marg.jointMarginalCovariance([X(i), V(i)])
-    C = np.zeros((9, 9))
-    C[:6, :6] = jm.at(X(i), X(i))
-    C[:6, 6:] = jm.at(X(i), V(i))
-    C[6:, :6] = C[:6, 6:].T
-    C[6:, 6:] = jm.at(V(i), V(i))
+    """9x9 [rot, pos, vel] of X(i), V(i) from an object with jointMarginalCovariance (the
+    JointMarginal's full matrix is in the order of the keys asked for: tests/test_smoother.py),
+    made exactly symmetric."""
+    C = marg.jointMarginalCovariance([X(i), V(i)]).fullMatrix()
+    C += C.T
+    C *= 0.5
     return C
 
 
@@ -452,10 +455,7 @@ class Smoother:
             pg.add(gtsam.PriorFactorPose3(X(i - 1), p.pose, noise.gaussian(cov[:6, :6])))
             pg.add(gtsam.PriorFactorVector(V(i - 1), p.v, noise.gaussian(cov[6:, 6:])))
             pg.add(gtsam.PriorFactorConstantBias(B(i - 1), noise.to_gtsam_bias(p.bias), self._b.prior_bias))
-            pv = gtsam.Values()
-            pv.insert(X(i - 1), p.pose)
-            pv.insert(V(i - 1), p.v)
-            pv.insert(B(i - 1), noise.to_gtsam_bias(p.bias))
+            pv = _nav_values(i - 1, p.pose, p.v, noise.to_gtsam_bias(p.bias))
             pg.push_back(g)
             pv.insert(vals)
             t_prev = self._t[self._row_of(i - 1)]
@@ -472,10 +472,7 @@ class Smoother:
         fg.add(gtsam.PriorFactorPose3(X(i), guess.pose, self._b.prior_pose))
         fg.add(gtsam.PriorFactorVector(V(i), guess.v, gtsam.noiseModel.Isotropic.Sigma(3, self._b.prior_vel_sigma)))
         fg.add(gtsam.PriorFactorConstantBias(B(i), noise.to_gtsam_bias(guess.bias), self._b.prior_bias))
-        fv = gtsam.Values()
-        fv.insert(X(i), guess.pose)
-        fv.insert(V(i), guess.v)
-        fv.insert(B(i), noise.to_gtsam_bias(guess.bias))
+        fv = _nav_values(i, guess.pose, guess.v, noise.to_gtsam_bias(guess.bias))
         try:
             self._update(fg, fv, {X(i): frame.t, V(i): frame.t, B(i): frame.t})
             return self._read(i)
@@ -487,7 +484,7 @@ class Smoother:
         tp = frame.tag_pose
         if tp is None:
             return
-        e = gtsam.Pose3.Logmap(gtsam.Pose3(tp.T_world_body).between(nav.pose))
+        e = gtsam.Pose3.Logmap(noise.pose3(tp.T_world_body).between(nav.pose))
         # cv2's 6x6 solve: a tenth of numpy.linalg.solve's call overhead (this runs every frame)
         ok, x = cv2.solve(tp.cov, e.reshape(6, 1), flags=cv2.DECOMP_CHOLESKY)
         if not ok:

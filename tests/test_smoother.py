@@ -223,6 +223,9 @@ def test_state_conventions():
     from gtsam.symbol_shorthand import X, V
     np.testing.assert_allclose(s.cov[:6, :6], isam.marginalCovariance(X(i)), rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(s.cov[6:, 6:], isam.marginalCovariance(V(i)), rtol=1e-6, atol=1e-12)
+    jm = isam.jointMarginalCovariance([X(i), V(i)])
+    np.testing.assert_allclose(s.cov[:6, 6:], jm.at(X(i), V(i)), rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(s.cov, s.cov.T)
     # the gyro bias is observable within 3 s (to a few sigma), in the project's order
     assert np.all(np.abs(s.bias[:3] - sim.bias[-1, :3]) < 0.005)
 
