@@ -49,20 +49,13 @@ RANSAC_BATCH_MIN = 16              # hypotheses per batch at least (one batch is
 
 def motion_field_matrix(xy: np.ndarray, inv_depth: np.ndarray) -> np.ndarray:
     """Normalised points (N, 2) and inverse depths 1/Z (N,) -> M (N, 2, 6) with
-    ``pdot_i = M_i @ [omega_cam; v_cam]`` (columns: B(p), A(p)/Z)."""
-    x, y, rho = xy[:, 0], xy[:, 1], inv_depth
-    M = np.zeros((len(x), 2, 6))
-    M[:, 0, 0] = x * y
-    M[:, 0, 1] = -(1.0 + x * x)
-    M[:, 0, 2] = y
-    M[:, 0, 3] = -rho
-    M[:, 0, 5] = x * rho
-    M[:, 1, 0] = 1.0 + y * y
-    M[:, 1, 1] = -M[:, 0, 0]
-    M[:, 1, 2] = -x
-    M[:, 1, 4] = -rho
-    M[:, 1, 5] = y * rho
-    return M
+    ``pdot_i = M_i @ [omega_cam; v_cam]`` (columns: B(p), A(p)/Z; ``kernels.motion_rows``)."""
+    return _rows(xy, inv_depth).reshape(-1, 2, 6)
+
+
+def _rows(xy, rho) -> np.ndarray:
+    """The motion field as (2N, 6) rows (``kernels.motion_rows``)."""
+    return kernels.motion_rows(np.ascontiguousarray(xy, dtype=float), np.ascontiguousarray(rho, dtype=float))
 
 
 def _lstsq6(A: np.ndarray, b: np.ndarray):
@@ -238,7 +231,7 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     # the loop's first pass anyway)
     idx = None if n_valid == len(valid) else np.flatnonzero(valid)
     m, f, rho_v = (mid, flow, rho) if idx is None else (mid[idx], flow[idx], rho[idx])
-    Aall = motion_field_matrix(m, rho_v).reshape(-1, 6)
+    Aall = _rows(m, rho_v)
     ball = np.ascontiguousarray(f).reshape(-1)
     th2 = (cfg.ransac_threshold_px / scale) ** 2
     xi, e2, n_hyp = _ransac_best(Aall, ball, th2, rng, cfg.ransac_p_success, cfg.ransac_eps,
@@ -256,7 +249,7 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
         if kernels.lstsq_masked(Aall, ball, inl, xr):
             xi = xr
         rho_mid = inverse_depth(m, _camera_pose_at_mid(T_world_cam0, xi, dt))
-        Aall = motion_field_matrix(m, np.where(rho_mid > cfg.min_inv_depth, rho_mid, rho_v)).reshape(-1, 6)
+        Aall = _rows(m, np.where(rho_mid > cfg.min_inv_depth, rho_mid, rho_v))
     # Refit on the inliers and re-gate them at the 99.9 % radius of their own residual scale,
     # to a fixed point (at most 5 fits); Ninv: the inverse normal matrix of the final fit
     status, xi, s2, Ninv = kernels.refit_twist(Aall, ball, inl, (cfg.min_sigma_px / scale) ** 2, _CHI2_2_999, 5)
@@ -340,7 +333,7 @@ class FlowTracker:
         # here (Camera.normalize re-checks the distortion on every call)
         self._Ad = adjoint_body_cam(calib.T_body_cam)
         self._affine = None if calib.camera.has_distortion else (calib.camera.K_inv[:2, :2].T.copy(), calib.camera.K_inv[:2, 2].copy())
-        self._K2, self._K2c = calib.camera.K[:2, :2].T.copy(), calib.camera.K[:2, 2].copy()   # and back
+        self._K, self._Kinv = np.ascontiguousarray(calib.camera.K, dtype=float), np.ascontiguousarray(calib.camera.K_inv, dtype=float)
         self._win = (int(cfg.klt_win_px), int(cfg.klt_win_px))
         self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg.klt_iters), float(cfg.klt_eps))
         self.reset()
@@ -387,15 +380,14 @@ class FlowTracker:
         (constant-velocity motion field with the depth of T_world_body_prev), or None."""
         if self._last_xi is None or T_world_body_prev is None or not 0 < dt <= self.cfg.max_dt:
             return None
-        xy0 = self._normalize(p0)
         T_wc0 = np.asarray(T_world_body_prev, float) @ self.calib.T_body_cam
+        if self._affine is not None:
+            return kernels.predict_pixels(p0, self._Kinv, self._K, T_wc0, self._last_xi, float(dt),
+                                          float(self.cfg.min_inv_depth))
+        xy0 = self._normalize(p0)
         rho = inverse_depth(xy0, T_wc0)
         rho = np.where(rho > self.cfg.min_inv_depth, rho, 0.0)    # unknown depth: rotation only
-        xy1 = xy0 + (motion_field_matrix(xy0, rho) @ self._last_xi) * dt
-        if self._affine is None:
-            pred = self.calib.camera.distort_normalized(xy1)
-        else:
-            pred = xy1 @ self._K2 + self._K2c
+        pred = self.calib.camera.distort_normalized(xy0 + (motion_field_matrix(xy0, rho) @ self._last_xi) * dt)
         return np.where(np.isfinite(pred), pred, p0).astype(np.float32)
 
     def _klt(self, img, p0, guess, levels):
@@ -405,11 +397,10 @@ class FlowTracker:
                                                 winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags)
         p1 = p1.reshape(-1, 2)
         h, w = img.shape[:2]
-        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
-        ok = (st1.ravel() == 1) & inside
-        # median patch difference (mean absolute grey-level difference over the window) of the
-        # tracks found: the sign of a prediction that led KLT astray (see ``track``)
-        med_err = float(np.median(err.ravel()[ok])) if ok.any() else np.inf
+        # the tracks found inside the image, and their median patch difference (mean absolute
+        # grey-level difference over the window): the sign of a prediction that led KLT astray
+        # (see ``track``)
+        ok, med_err = kernels.klt_found(p1, st1.ravel(), err.ravel(), w, h)
         if not self.cfg.fb_check:
             return p1, ok, med_err
         # backward from p1, started where the same predicted displacement leads back: the check

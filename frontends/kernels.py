@@ -32,10 +32,80 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["ransac_batch", "sq_residuals", "lstsq_masked", "refit_twist", "DET_MIN",
+__all__ = ["motion_rows", "predict_pixels", "klt_found", "ransac_batch", "sq_residuals", "lstsq_masked", "refit_twist", "DET_MIN",
            "dlt", "pose_from_h", "so3_exp", "reproject", "gauss_newton", "tag_fit"]
 
 DET_MIN = 1e-12      # |det| of a 3-track system at or below this: the sample is not solved
+
+
+@nb.njit(cache=True, nogil=True)
+def motion_rows(xy, rho):
+    """The motion field of normalised points xy (N, 2) at inverse depths rho (N,) as rows
+    (2N, 6): ``pdot_i = [B(p_i) A(p_i) rho_i] [omega; v]`` (``flow.motion_field_matrix``)."""
+    n = xy.shape[0]
+    A = np.empty((2 * n, 6))
+    for i in range(n):
+        x, y, r = xy[i, 0], xy[i, 1], rho[i]
+        A[2 * i, 0] = x * y
+        A[2 * i, 1] = -(1.0 + x * x)
+        A[2 * i, 2] = y
+        A[2 * i, 3] = -r
+        A[2 * i, 4] = 0.0
+        A[2 * i, 5] = x * r
+        A[2 * i + 1, 0] = 1.0 + y * y
+        A[2 * i + 1, 1] = -x * y
+        A[2 * i + 1, 2] = -x
+        A[2 * i + 1, 3] = 0.0
+        A[2 * i + 1, 4] = -r
+        A[2 * i + 1, 5] = y * r
+    return A
+
+
+@nb.njit(cache=True, nogil=True)
+def predict_pixels(p0, Kinv, K, T_wc, xi, dt, min_inv_depth):
+    """Where pixels p0 (N, 2) of an undistorted camera (K, its inverse Kinv) should land after
+    dt under the camera twist xi = [omega; v] (camera frame), the points on the mat plane
+    z_world = 0 seen from T_wc (4x4): ``xy1 = xy0 + M(xy0, rho) xi dt`` (``flow.inverse_depth``;
+    a point whose depth is unknown, rho <= min_inv_depth, moves with the rotation only).
+    A non-finite coordinate stays as in p0. Returns float32 (N, 2)."""
+    n = p0.shape[0]
+    out = np.empty((n, 2), np.float32)
+    r0, r1, r2, pz = T_wc[2, 0], T_wc[2, 1], T_wc[2, 2], T_wc[2, 3]
+    for i in range(n):
+        u, v = p0[i, 0], p0[i, 1]
+        x = Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]
+        y = Kinv[1, 0] * u + Kinv[1, 1] * v + Kinv[1, 2]
+        rho = -(x * r0 + y * r1 + r2) / pz
+        if not rho > min_inv_depth:
+            rho = 0.0
+        xd = (x * y * xi[0] - (1.0 + x * x) * xi[1] + y * xi[2] - rho * xi[3] + x * rho * xi[5]) * dt
+        yd = ((1.0 + y * y) * xi[0] - x * y * xi[1] - x * xi[2] - rho * xi[4] + y * rho * xi[5]) * dt
+        x1, y1 = x + xd, y + yd
+        pu = K[0, 0] * x1 + K[0, 1] * y1 + K[0, 2]
+        pv = K[1, 0] * x1 + K[1, 1] * y1 + K[1, 2]
+        out[i, 0] = pu if np.isfinite(pu) else u
+        out[i, 1] = pv if np.isfinite(pv) else v
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def klt_found(p1, status, err, w, h):
+    """The tracks KLT found (status 1) that end inside the w x h image, and the median of their
+    patch differences err (inf when none): ``(ok (N,) bool, median)``."""
+    n = p1.shape[0]
+    ok = np.empty(n, np.bool_)
+    vals = np.empty(n)
+    m = 0
+    for i in range(n):
+        x, y = p1[i, 0], p1[i, 1]
+        good = status[i] == 1 and x >= 0 and x <= w - 1 and y >= 0 and y <= h - 1
+        ok[i] = good
+        if good:
+            vals[m] = err[i]
+            m += 1
+    if m == 0:
+        return ok, np.inf
+    return ok, np.median(vals[:m])
 
 
 @nb.njit(cache=True, nogil=True)

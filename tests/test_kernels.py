@@ -108,3 +108,42 @@ def test_refit_twist_matches_a_numpy_loop():
     # the outliers put in at the start are gone, the twist is the true one to the noise
     assert not inl[:5][~good[:5]].any()
     assert np.abs(x - xi_true).max() < 0.05
+
+
+def test_predict_pixels_matches_the_numpy_motion_field():
+    from frontends.calib import Calibration
+    from frontends.flow import inverse_depth
+    from frontends.geometry import euler_to_R, make_T
+    rng = np.random.default_rng(4)
+    cam = Calibration().camera
+    p0 = rng.uniform([0, 0], [376, 240], (50, 2)).astype(np.float32)
+    T_wc = make_T(euler_to_R([np.pi + 0.1, -0.05, 0.3]), [1.0, 1.2, 0.9])
+    xi = rng.normal(0, 0.5, 6)
+    pred = K.predict_pixels(p0, cam.K_inv, cam.K, T_wc, xi, 0.02, 0.02)
+    xy0 = cam.normalize(p0.astype(float))
+    rho = inverse_depth(xy0, T_wc)
+    assert (rho > 0.02).all()                               # all on the mat ahead
+    ref = cam.distort_normalized(xy0 + (motion_field_matrix(xy0, rho) @ xi) * 0.02)
+    assert pred.dtype == np.float32
+    np.testing.assert_allclose(pred, ref, atol=1e-3)
+    # a point whose ray misses the mat moves with the rotation only; a non-finite one stays
+    T_up = make_T(np.eye(3), [1.0, 1.2, 0.9])              # looking up: every ray misses
+    rot_only = K.predict_pixels(p0[:3], cam.K_inv, cam.K, T_up, np.r_[xi[:3], 0, 0, 0], 0.02, 0.02)
+    np.testing.assert_array_equal(K.predict_pixels(p0[:3], cam.K_inv, cam.K, T_up, xi, 0.02, 0.02), rot_only)
+    bad = xi.copy()
+    bad[0] = np.nan
+    np.testing.assert_array_equal(K.predict_pixels(p0[:3], cam.K_inv, cam.K, T_wc, bad, 0.02, 0.02), p0[:3])
+
+
+def test_klt_found_is_status_inside_and_the_median_of_their_errors():
+    rng = np.random.default_rng(5)
+    p1 = rng.uniform(-20, 400, (40, 2)).astype(np.float32)
+    p1[3] = np.nan
+    st = (rng.random(40) < 0.8).astype(np.uint8)
+    err = rng.uniform(0, 10, 40).astype(np.float32)
+    ok, med = K.klt_found(p1, st, err, 376, 240)
+    ref = (st == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= 375) & (p1[:, 1] >= 0) & (p1[:, 1] <= 239)
+    assert (ok == ref).all() and not ok[3]
+    assert med == pytest.approx(float(np.median(err[ref])), rel=1e-6)
+    ok, med = K.klt_found(p1, np.zeros(40, np.uint8), err, 376, 240)
+    assert not ok.any() and med == np.inf
