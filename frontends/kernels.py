@@ -25,6 +25,9 @@ Tag pose (``frontends.tagpose``, which keeps the id handling, the consensus over
 ids and the covariance): ``dlt``, ``pose_from_h``, ``reproject``, ``gauss_newton`` and
 ``tag_fit``, all of them for one point set.
 
+Measurement checks (``frontends.measurements``): ``all_finite`` and ``covariance_status`` (finite,
+symmetric, positive definite), a few microseconds of numpy and LAPACK wrappers each before.
+
 Compiled on first use and cached on disk (``cache=True``: later processes load the machine code).
 """
 from __future__ import annotations
@@ -33,7 +36,8 @@ import numba as nb
 import numpy as np
 
 __all__ = ["motion_rows", "predict_pixels", "klt_found", "ransac_batch", "sq_residuals", "lstsq_masked", "refit_twist", "DET_MIN",
-           "dlt", "pose_from_h", "so3_exp", "reproject", "gauss_newton", "tag_fit"]
+           "dlt", "pose_from_h", "so3_exp", "reproject", "gauss_newton", "tag_fit",
+           "all_finite", "covariance_status"]
 
 DET_MIN = 1e-12      # |det| of a 3-track system at or below this: the sample is not solved
 
@@ -648,3 +652,46 @@ def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
     T[:3, :3] = R
     T[:3, 3] = p
     return 0, T, r, G, ssr
+
+
+# ----------------------------------------------------------------------------------------------
+# Measurement checks (``frontends.measurements``: every measurement is checked when it is built)
+
+@nb.njit(cache=True, nogil=True)
+def all_finite(a):
+    """True when every entry of the array a is finite."""
+    for x in a.flat:
+        if not np.isfinite(x):
+            return False
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def covariance_status(a):
+    """Of a square matrix: 0 a covariance, 1 not finite, 2 not symmetric (some
+    ``|a_ij - a_ji| > 1e-12 + 1e-6 |a_ji|``), 3 not positive definite (Cholesky of its lower
+    triangle fails, as LAPACK's dpotrf would)."""
+    n = a.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if not np.isfinite(a[i, j]):
+                return 1
+    for i in range(n):
+        for j in range(i):
+            if abs(a[i, j] - a[j, i]) > 1e-12 + 1e-6 * abs(a[j, i]):
+                return 2
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return 3
+        d = np.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = a[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    return 0

@@ -13,25 +13,26 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _dpotrf
+
+from . import kernels
+
+_COV_PROBLEM = {1: "not finite", 2: "covariance is not symmetric", 3: "covariance is not positive definite"}
 
 
 def _check(name: str, value, shape, *, spd: bool = False) -> np.ndarray:
+    """value as a read-only float array of the given shape, finite; with spd, a covariance:
+    symmetric (to 1e-6 relative, 1e-12 absolute) and positive definite (its Cholesky factor
+    exists). Compiled checks (``kernels``): numpy's and LAPACK's wrappers cost several times the
+    arithmetic at these sizes, and every measurement is checked when it is built."""
     a = np.asarray(value, dtype=float)
     if a.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name}: not finite")
     if spd:
-        # np.allclose(a, a.T, rtol=1e-6, atol=1e-12), spelled out: allclose's overhead was a
-        # sizeable part of building a measurement (every frame, several measurements)
-        # (an exactly symmetric matrix, the usual case, needs two calls, not six)
-        if not (a == a.T).all() and not (np.abs(a - a.T) <= 1e-12 + 1e-6 * np.abs(a.T)).all():
-            raise ValueError(f"{name}: covariance is not symmetric")
-        # LAPACK's Cholesky, the routine numpy.linalg.cholesky runs on the same lower triangle,
-        # without numpy.linalg's wrapper (about 20 times the routine's cost at 6x6)
-        if _dpotrf(a, lower=1)[1] != 0:
-            raise ValueError(f"{name}: covariance is not positive definite")
+        status = kernels.covariance_status(a)
+        if status:
+            raise ValueError(f"{name}: {_COV_PROBLEM[status]}")
+    elif not kernels.all_finite(a):
+        raise ValueError(f"{name}: not finite")
     a.setflags(write=False)
     return a
 

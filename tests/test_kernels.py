@@ -147,3 +147,27 @@ def test_klt_found_is_status_inside_and_the_median_of_their_errors():
     assert med == pytest.approx(float(np.median(err[ref])), rel=1e-6)
     ok, med = K.klt_found(p1, np.zeros(40, np.uint8), err, 376, 240)
     assert not ok.any() and med == np.inf
+
+
+def test_covariance_status_agrees_with_numpy_and_lapack():
+    from scipy.linalg.lapack import dpotrf
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        M = rng.normal(size=(6, 6))
+        C = M @ M.T * 10.0 ** rng.uniform(-8, 2)
+        kind = rng.integers(0, 5)
+        if kind == 1:
+            C[2, 4] *= 1 + 1e-8                       # asymmetric within the tolerance
+        elif kind == 2:
+            C[2, 4] *= 1 + 1e-3                       # beyond it
+        elif kind == 3:
+            C -= (np.linalg.eigvalsh(C)[2] + 1e-9) * np.eye(6)   # indefinite
+        elif kind == 4:
+            C[rng.integers(6), rng.integers(6)] = rng.choice([np.nan, np.inf])
+        finite = np.isfinite(C).all()
+        sym = finite and (np.abs(C - C.T) <= 1e-12 + 1e-6 * np.abs(C.T)).all()
+        pd = sym and dpotrf(C, lower=1)[1] == 0
+        expect = 1 if not finite else 2 if not sym else 3 if not pd else 0
+        assert K.covariance_status(C) == expect, (kind, C)
+    assert K.covariance_status(np.diag([1.0, 1, 1, 1, 1, 0])) == 3
+    assert K.all_finite(np.eye(4)[:3, 3]) and not K.all_finite(np.array([0.0, np.nan]))
