@@ -14,7 +14,7 @@ the random stream and the hypotheses are unchanged):
   which gives the determinant that drops near-singular samples too) and score it by MSAC,
   keeping the first best;
 - ``lstsq_masked``: least squares on a subset of the tracks through the 6x6 normal equations
-  (Cholesky; SVD least squares when they are not positive definite, None when rank deficient);
+  (Cholesky; False when they are not positive definite: rank deficient);
 - ``refit_twist``: the iterated refit and re-gating of ``flow.twist_from_tracks`` and the
   inverse of the final normal matrix (the covariance's).
 
@@ -270,22 +270,16 @@ def _chol_solve(L, r, x):
 
 @nb.njit(cache=True, nogil=True)
 def lstsq_masked(A, b, mask, x):
-    """``min |A_m x - b_m|`` over the tracks with mask[i], into x (6,): the normal equations by
-    Cholesky, or SVD least squares when they are not positive definite. Returns False when
-    the masked system is rank deficient (x then undefined)."""
+    """``min |A_m x - b_m|`` over the tracks with mask[i], into x (6,), through the 6x6 normal
+    equations (Cholesky). Returns False when they are not positive definite -- the masked
+    system is rank deficient to working precision (x then undefined)."""
     N = np.empty((6, 6))
     r = np.empty(6)
     L = np.empty((6, 6))
     _normal(A, b, mask, N, r)
-    if _cholesky6(N, L):
-        _chol_solve(L, r, x)
-        return True
-    rows = np.flatnonzero(np.repeat(mask, 2))
-    Am = np.ascontiguousarray(A[rows])
-    sol, _, rank, _ = np.linalg.lstsq(Am, b[rows], -1.0)
-    if rank < 6:
+    if not _cholesky6(N, L):
         return False
-    x[:] = sol
+    _chol_solve(L, r, x)
     return True
 
 
@@ -397,6 +391,26 @@ def _flatness(P):
 
 
 @nb.njit(cache=True, nogil=True)
+def _mm3(A, B):
+    """A @ B of 3x3 matrices (by hand: numba's matmul goes through BLAS, with seconds of compile
+    time and call overhead, for 27 multiplications)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@nb.njit(cache=True, nogil=True)
+def _mv3(A, v):
+    """A @ v of a 3x3 matrix and a 3-vector."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2]
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
 def dlt(src, dst):
     """DLT homography ``dst ~ H src`` of one point set (N, 2), N >= 4, with Hartley
     normalisation; h is the eigenvector of the smallest eigenvalue of the 9x9 ``A^T A``
@@ -440,7 +454,7 @@ def dlt(src, dst):
     Tdi[0, 2] = cd0
     Tdi[1, 2] = cd1
     Tdi[2, 2] = 1.0
-    H = Tdi @ (Hn @ Ts)
+    H = _mm3(Tdi, _mm3(Hn, Ts))
     cond = w[1] / max(w[8], 1e-300)
     return H, min(cond, _flatness(s), _flatness(d))
 
@@ -472,8 +486,9 @@ def pose_from_h(H, src):
     M[1, 0], M[1, 1], M[1, 2] = a1, b1, a2 * b0 - a0 * b2
     M[2, 0], M[2, 1], M[2, 2] = a2, b2, a0 * b1 - a1 * b0
     U, _, Vt = np.linalg.svd(M)
-    R = U @ Vt
-    det = np.linalg.det(R)
+    R = _mm3(U, Vt)
+    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
     if not det > 0:    # R = UV - (1 - sign(det)) u3 v3^T
         c = 1.0 - np.sign(det)
         for p in range(3):
@@ -585,12 +600,17 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
         if not _cholesky6(G, L):
             break
         _chol_solve(L, g, delta)
-        last = (delta * delta).sum() < tol2
+        d2 = 0.0
+        for q in range(6):
+            d2 += delta[q] * delta[q]
+        last = d2 < tol2
         accepted = False
         for _h in range(6):
             dR = so3_exp(delta[0], delta[1], delta[2])
-            Rn = R @ dR
-            pn = p + R @ delta[3:]
+            Rn = _mm3(R, dR)
+            pn = np.empty(3)
+            for k in range(3):
+                pn[k] = p[k] + R[k, 0] * delta[3] + R[k, 1] * delta[4] + R[k, 2] * delta[5]
             if last:
                 for k in range(2 * n):
                     s = 0.0
@@ -599,16 +619,21 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
                     r[k] += s
                 return Rn, pn
             zmin = reproject(Rn, pn, X, xy, R_cb, t_cb, fx, fy, rn, Jn, z, True)
-            cn = (rn * rn).sum()
+            cn = 0.0
+            for k in range(2 * n):
+                cn += rn[k] * rn[k]
             if cn <= cost * (1 + 1e-12) + 1e-300 and zmin > 0:      # NaN: False
                 accepted = True
                 break
-            delta *= 0.5
+            for q in range(6):
+                delta[q] *= 0.5
         if not accepted:
             break
         R, p = Rn, pn
-        r[:] = rn
-        J[:, :] = Jn
+        for k in range(2 * n):
+            r[k] = rn[k]
+            for q in range(6):
+                J[k, q] = Jn[k, q]
         cost = _normal_eq(J, r, G, g)
     return R, p
 
@@ -638,8 +663,8 @@ def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
         return 2, T, r, G, np.nan
     R_wc = R_cw.T.copy()
     # T_world_body = inv(T_cam_world) T_cam_body: R = R_wc R_cb, p = R_wc (t_cb - p_cw)
-    R = R_wc @ R_cb
-    p = R_wc @ (t_cb - p_cw)
+    R = _mm3(R_wc, R_cb)
+    p = _mv3(R_wc, t_cb - p_cw)
     z = np.empty(n)
     reproject(R, p, X, xy, R_cb, t_cb, fx, fy, r, J, z, True)
     if refine:
