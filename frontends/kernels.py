@@ -211,7 +211,8 @@ def ransac_batch(A, b, idx, th2, best_cost, best_x):
 
 @nb.njit(cache=True, nogil=True)
 def _normal(A, b, mask, N, r):
-    """N = A_m^T A_m, r = A_m^T b_m over the tracks with mask[i]; returns their count."""
+    """N = A_m^T A_m, r = A_m^T b_m over the points with mask[i] (rows 2i, 2i + 1: the tracks of
+    the twist, the points of the tag pose); returns their count."""
     N[:, :] = 0.0
     r[:] = 0.0
     m = 0
@@ -558,22 +559,15 @@ def reproject(R_wb, p_wb, X, xy, R_cb, t_cb, fx, fy, r, J, z, want_J):
 
 
 @nb.njit(cache=True, nogil=True)
-def _normal_eq(J, r, G, g):
-    """G = J^T J (6, 6) and g = -J^T r; returns r^T r."""
-    G[:, :] = 0.0
-    g[:] = 0.0
+def _normal_eq(J, r, all_rows, G, g):
+    """G = J^T J (6, 6) and g = -J^T r (``_normal`` over every point: all_rows is all True);
+    returns r^T r."""
+    _normal(J, r, all_rows, G, g)
     cost = 0.0
-    for k in range(J.shape[0]):
-        rk = r[k]
-        cost += rk * rk
-        for p in range(6):
-            jp = J[k, p]
-            g[p] -= jp * rk
-            for q in range(p, 6):
-                G[p, q] += jp * J[k, q]
+    for k in range(r.shape[0]):
+        cost += r[k] * r[k]
     for p in range(6):
-        for q in range(p):
-            G[p, q] = G[q, p]
+        g[p] = -g[p]
     return cost
 
 
@@ -594,7 +588,8 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
     g = np.empty(6)
     L = np.empty((6, 6))
     delta = np.empty(6)
-    cost = _normal_eq(J, r, G, g)
+    all_rows = np.ones(n, np.bool_)
+    cost = _normal_eq(J, r, all_rows, G, g)
     tol2 = tol * tol
     for _ in range(max_iters):
         if not _cholesky6(G, L):
@@ -634,7 +629,7 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
             r[k] = rn[k]
             for q in range(6):
                 J[k, q] = Jn[k, q]
-        cost = _normal_eq(J, r, G, g)
+        cost = _normal_eq(J, r, all_rows, G, g)
     return R, p
 
 
@@ -672,8 +667,7 @@ def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
     ssr = (r * r).sum()
     if not np.isfinite(ssr):
         return 3, T, r, G, ssr
-    g = np.empty(6)
-    _normal_eq(J, r, G, g)
+    _normal(J, r, np.ones(n, np.bool_), G, np.empty(6))
     T[:3, :3] = R
     T[:3, 3] = p
     return 0, T, r, G, ssr

@@ -158,15 +158,23 @@ def reprojection(T_world_body: np.ndarray, X_world: np.ndarray, xy_meas: np.ndar
     ``dpi/dp_cam = (1/z) [[1, 0, -x], [0, 1, -y]]``. Returns (r, J, z) with z the depths (m);
     J is None when not asked. (``kernels.reproject``, the evaluation of the Gauss-Newton loop.)
     """
-    X = np.ascontiguousarray(X_world, dtype=float)
-    xy = np.ascontiguousarray(xy_meas, dtype=float)
-    T = np.asarray(T_world_body, dtype=float)
-    R_cb, t_cb = _cam_body(T_body_cam)
-    n = len(X)
-    r, J, z = np.empty(2 * n), np.empty((2 * n, 6)), np.empty(n)
-    kernels.reproject(np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy(), X, xy, R_cb, t_cb,
-                      float(focal[0]), float(focal[1]), r, J, z, bool(jacobian))
+    args, r, J, z = _reprojected(T_world_body, X_world, xy_meas, T_body_cam, focal, jacobian)
+    n = len(z)
     return r.reshape(n, 2), (J.reshape(n, 2, 6) if jacobian else None), z
+
+
+def _reprojected(T_world_body, X_world, xy_meas, T_body_cam, focal, jacobian=True):
+    """``kernels.reproject`` at T_world_body: (the kernel's pose and problem arguments, r (2N,),
+    J (2N, 6), z (N,))."""
+    T = np.asarray(T_world_body, dtype=float)
+    X = np.ascontiguousarray(X_world, dtype=float)
+    n = len(X)
+    R_cb, t_cb = _cam_body(T_body_cam)
+    args = (np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy(), X, np.ascontiguousarray(xy_meas, dtype=float),
+            R_cb, t_cb, float(focal[0]), float(focal[1]))
+    r, J, z = np.empty(2 * n), np.empty((2 * n, 6)), np.empty(n)
+    kernels.reproject(*args, r, J, z, bool(jacobian))
+    return args, r, J, z
 
 
 def _cam_body(T_body_cam):
@@ -186,16 +194,9 @@ def refine_pose(T_world_body, X_world, xy_meas, T_body_cam, focal, max_iters: in
     saves one evaluation (``kernels.gauss_newton``). Returns (T, r (N, 2), J (N, 2, 6)) at the
     solution.
     """
-    T = np.asarray(T_world_body, dtype=float)
-    X = np.ascontiguousarray(X_world, dtype=float)
-    xy = np.ascontiguousarray(xy_meas, dtype=float)
-    R_cb, t_cb = _cam_body(T_body_cam)
-    n = len(X)
-    r, J, z = np.empty(2 * n), np.empty((2 * n, 6)), np.empty(n)
-    R, p = np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy()
-    fx, fy = float(focal[0]), float(focal[1])
-    kernels.reproject(R, p, X, xy, R_cb, t_cb, fx, fy, r, J, z, True)
-    R, p = kernels.gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, int(max_iters), float(tol), r, J)
+    args, r, J, z = _reprojected(T_world_body, X_world, xy_meas, T_body_cam, focal)
+    n = len(z)
+    R, p = kernels.gauss_newton(*args, int(max_iters), float(tol), r, J)
     Tn = np.eye(4)
     Tn[:3, :3], Tn[:3, 3] = R, p
     return Tn, r.reshape(n, 2), J.reshape(n, 2, 6)
