@@ -112,6 +112,14 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     lat = {n: [] for n in online}
     vision = []
     frames = []
+    warm_s = 0.0
+    if given is None and flight.vision is None:    # tag pose and flow to run: their kernels
+        from frontends.pipeline import warm_up
+        if progress is not None:        # compiled on a machine's first run (~20 s), loaded after
+            progress("kernels", 0, 1)
+        warm_s = warm_up(config.calibration_obj(default=flight.calib), config)   # not timed as frames
+        if progress is not None:
+            progress("kernels", 1, 1)
     t_start = time.perf_counter()
     if given is None:
         from frontends.pipeline import FramePipeline
@@ -143,7 +151,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         estimates["vision"] = TrajectoryEstimate.from_states("vision", t, vision)
     for n in online:
         estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
-    timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online}
+    timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s}
     if "smoother" in names:
         from .smoother import smooth_offline
 

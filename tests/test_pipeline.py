@@ -77,6 +77,22 @@ def test_detection_from_images_when_the_log_has_none(flight):
         FramePipeline(flight, use_detection="sometimes")
 
 
+def test_warm_up_compiles_every_kernel_a_flight_uses(flight):
+    """After warm_up, a flight through the frontends compiles nothing more: the one-time numba
+    compilation (~20 s on a machine's first run) is never timed as a frame's processing."""
+    from frontends import kernels
+    from frontends.pipeline import warm_up
+
+    def signatures():
+        return {n: len(getattr(kernels, n).signatures) for n in kernels.__all__
+                if hasattr(getattr(kernels, n), "signatures")}
+    assert warm_up(flight.calib, Config()) >= 0.0
+    before = signatures()
+    assert before["tag_fit"] and before["refit_twist"] and before["covariance_status"]
+    list(FramePipeline(flight).frames())
+    assert signatures() == before
+
+
 def test_covariance_scaling_and_frames_list(flight):
     short = flight.subset(np.arange(15))
     cfg = Config()
