@@ -159,7 +159,7 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
     opts = opts if opts is not None else SimOptions()
     ss = np.random.SeedSequence(opts.seed)
     r_time, r_imu, r_px, r_img, r_out, r_rpy = (np.random.default_rng(s) for s in ss.spawn(6))
-    tm, cam = calib.tagmap, calib.camera
+    tm = calib.tagmap
 
     # ---- packet times and truth ------------------------------------------------------------
     t_all = packet_times(traj.duration, opts.rate_hz, opts.jitter, r_time, opts.t_first)

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.interpolate import make_smoothing_spline
 
 from . import FlightError
-from .geometry import R_to_euler, euler_to_R, so3_log
+from .geometry import euler_to_R, so3_log
 
 GRAVITY = 9.81
 

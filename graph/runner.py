@@ -20,7 +20,6 @@ import numpy as np
 
 from frontends.config import Config
 from frontends.flight import Flight
-from frontends.geometry import make_T
 
 from .estimate import State, TrajectoryEstimate, step
 
