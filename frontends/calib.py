@@ -38,20 +38,25 @@ class Camera:
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist)
         object.__setattr__(self, "K_inv", np.linalg.inv(K))
+        # normalize/distort run several times a frame: what they ask of K and dist, found once
+        object.__setattr__(self, "_distorted", bool(np.any(dist != 0)))
+        object.__setattr__(self, "_to_normalized", (self.K_inv[:2, :2].T.copy(), self.K_inv[:2, 2].copy()))
 
     @property
     def has_distortion(self) -> bool:
-        return bool(np.any(self.dist != 0))
+        return self._distorted
 
     def normalize(self, px) -> np.ndarray:
         """Pixels (N, 2) -> normalised image coordinates (N, 2) (undistorted, z = 1 plane)."""
-        px = np.asarray(px, dtype=float).reshape(-1, 2)
-        if self.has_distortion:
+        px = np.asarray(px)
+        px = (px if px.dtype.kind == "f" else px.astype(float)).reshape(-1, 2)   # float32 too: @ widens
+        if self._distorted:
             # OpenCV's default is 5 fixed-point iterations without a convergence test (~0.05 px
             # off with the course's strong k1); iterate to convergence instead.
-            return cv2.undistortPoints(px.reshape(-1, 1, 2), self.K, self.dist,
+            return cv2.undistortPoints(px.astype(float).reshape(-1, 1, 2), self.K, self.dist,
                                        criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
-        return px @ self.K_inv[:2, :2].T + self.K_inv[:2, 2]
+        A, c = self._to_normalized
+        return px @ A + c
 
     def distort_normalized(self, xy) -> np.ndarray:
         """Normalised coordinates (N, 2) -> pixels (N, 2), applying distortion."""

@@ -2,13 +2,14 @@
 
 Pipeline of ``FlowTracker.step``: corners (FAST or Shi-Tomasi) spread over the image by a grid
 in frame k-1 -> pyramidal KLT into frame k (and back, a forward-backward check, if
-``FlowConfig.fb_check``) -> normalised coordinates -> inverse depth of every track from its ray's intersection with the mat plane z = 0
-under the camera pose (roll and pitch included) -> the motion-field least squares
-``[B(p) A(p)/Z] [omega; v] = pdot`` with a 3-point RANSAC (compiled: ``frontends.kernels``) -> refit on the inliers ->
-the adjoint that moves the camera twist into the body frame. The inlier tracks are tracked on
-into the next frame (fresh corners only when fewer than ``redetect_fraction`` of them are left),
-and KLT starts from where the latest twist predicts them, on fewer pyramid levels (with a
-full-pyramid retry when the prediction fails).
+``FlowConfig.fb_check``) -> normalised coordinates -> inverse depth of every track from its
+ray's intersection with the mat plane z = 0 under the camera pose (roll and pitch included) ->
+the motion-field least squares ``[B(p) A(p)/Z] [omega; v] = pdot`` with a 3-point RANSAC
+(compiled: ``frontends.kernels``) -> refit on the inliers -> the adjoint that moves the camera
+twist into the body frame. The inlier tracks are tracked on into the next frame (fresh corners
+only when fewer than ``redetect_fraction`` of them are left), and KLT starts from where the
+latest twist predicts them, on fewer pyramid levels (with a full-pyramid retry when the
+prediction fails).
 
 Motion field (course reports 000-003; camera moving with velocity v and angular velocity omega,
 both of the camera frame w.r.t. the world, expressed in the camera frame; static point at depth Z,
@@ -32,8 +33,8 @@ import cv2
 import numpy as np
 
 from .config import FlowConfig
-from .geometry import make_T, skew
 from . import kernels
+from .geometry import make_T, skew
 from .measurements import Twist
 
 __all__ = ["motion_field_matrix", "solve_twist", "ransac_twist", "ransac_iterations",
@@ -59,8 +60,8 @@ def _rows(xy, rho) -> np.ndarray:
 
 
 def _lstsq6(A: np.ndarray, b: np.ndarray):
-    """min |A x - b| for A (2N, 6), b (2N,) through the normal equations (Cholesky; SVD when
-    they are singular, ``kernels.lstsq_masked``). Returns x (6,) or None when A is rank deficient."""
+    """min |A x - b| for A (2N, 6), b (2N,) through the normal equations (Cholesky,
+    ``kernels.lstsq_masked``). Returns x (6,) or None when A is rank deficient."""
     x = np.empty(6)
     ok = kernels.lstsq_masked(np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(b, dtype=float).reshape(-1),
                               np.ones(len(A) // 2, bool), x)
@@ -329,11 +330,7 @@ class FlowTracker:
         self._fast = cv2.FastFeatureDetector_create(cfg.fast_threshold, True)
         K = calib.camera.K
         self._focal = 0.5 * (K[0, 0] + K[1, 1])
-        # pixels -> normalised coordinates: the affine map of a camera without distortion, done
-        # here (Camera.normalize re-checks the distortion on every call)
         self._Ad = adjoint_body_cam(calib.T_body_cam)
-        self._affine = None if calib.camera.has_distortion else (calib.camera.K_inv[:2, :2].T.copy(), calib.camera.K_inv[:2, 2].copy())
-        self._K, self._Kinv = np.ascontiguousarray(calib.camera.K, dtype=float), np.ascontiguousarray(calib.camera.K_inv, dtype=float)
         self._win = (int(cfg.klt_win_px), int(cfg.klt_win_px))
         self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg.klt_iters), float(cfg.klt_eps))
         self.reset()
@@ -370,24 +367,20 @@ class FlowTracker:
         info["n_corners_next"] = int(len(self._prev_pts))
         self._prev_img, self._prev_t = img, float(t)
 
-    def _normalize(self, px):
-        if self._affine is None:
-            return self.calib.camera.normalize(px)
-        return px @ self._affine[0] + self._affine[1]
-
     def _predict(self, p0, dt, T_world_body_prev):
         """Pixels where the previous corners should land, from the latest camera twist
         (constant-velocity motion field with the depth of T_world_body_prev), or None."""
         if self._last_xi is None or T_world_body_prev is None or not 0 < dt <= self.cfg.max_dt:
             return None
         T_wc0 = np.asarray(T_world_body_prev, float) @ self.calib.T_body_cam
-        if self._affine is not None:
-            return kernels.predict_pixels(p0, self._Kinv, self._K, T_wc0, self._last_xi, float(dt),
+        cam = self.calib.camera
+        if not cam.has_distortion:
+            return kernels.predict_pixels(p0, cam.K_inv, cam.K, T_wc0, self._last_xi, float(dt),
                                           float(self.cfg.min_inv_depth))
-        xy0 = self._normalize(p0)
+        xy0 = cam.normalize(p0)
         rho = inverse_depth(xy0, T_wc0)
         rho = np.where(rho > self.cfg.min_inv_depth, rho, 0.0)    # unknown depth: rotation only
-        pred = self.calib.camera.distort_normalized(xy0 + (motion_field_matrix(xy0, rho) @ self._last_xi) * dt)
+        pred = cam.distort_normalized(xy0 + (motion_field_matrix(xy0, rho) @ self._last_xi) * dt)
         return np.where(np.isfinite(pred), pred, p0).astype(np.float32)
 
     def _klt(self, img, p0, guess, levels):
@@ -471,7 +464,7 @@ class FlowTracker:
             T_bc = self.calib.T_body_cam
             T_wc0 = np.asarray(T_world_body_prev, float) @ T_bc
             T_wc1 = None if T_world_body_now is None else np.asarray(T_world_body_now, float) @ T_bc
-            xi, cov, inl, tinfo = twist_from_tracks(self._normalize(p0), self._normalize(p1), dt, T_wc0,
+            xi, cov, inl, tinfo = twist_from_tracks(self.calib.camera.normalize(p0), self.calib.camera.normalize(p1), dt, T_wc0,
                                                     self._focal, self.cfg, self.rng, T_wc1)
             info.update(tinfo)
             kept = p1[inl] if inl.sum() >= self.cfg.min_inliers else p1

@@ -234,9 +234,11 @@ def _normal(A, b, mask, N, r):
 
 
 @nb.njit(cache=True, nogil=True)
-def _cholesky6(N, L):
-    """Lower Cholesky factor of the 6x6 N into L; False when N is not positive definite."""
-    for j in range(6):
+def _cholesky(N, L):
+    """Lower Cholesky factor of the square N (its lower triangle) into L; False when N is not
+    positive definite (a pivot not above 0, NaN included, as LAPACK's dpotrf)."""
+    n = N.shape[0]
+    for j in range(n):
         s = N[j, j]
         for k in range(j):
             s -= L[j, k] * L[j, k]
@@ -244,7 +246,7 @@ def _cholesky6(N, L):
             return False
         d = np.sqrt(s)
         L[j, j] = d
-        for i in range(j + 1, 6):
+        for i in range(j + 1, n):
             t = N[i, j]
             for k in range(j):
                 t -= L[i, k] * L[j, k]
@@ -278,7 +280,7 @@ def lstsq_masked(A, b, mask, x):
     r = np.empty(6)
     L = np.empty((6, 6))
     _normal(A, b, mask, N, r)
-    if not _cholesky6(N, L):
+    if not _cholesky(N, L):
         return False
     _chol_solve(L, r, x)
     return True
@@ -330,7 +332,7 @@ def refit_twist(A, b, inl, s2_min, chi2, max_rounds):
     r = np.empty(6)
     L = np.empty((6, 6))
     _normal(A, b, inl, N, r)
-    if not _cholesky6(N, L):
+    if not _cholesky(N, L):
         return 2, x, s2, Ninv
     e = np.empty(6)
     col = np.empty(6)
@@ -592,7 +594,7 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
     cost = _normal_eq(J, r, all_rows, G, g)
     tol2 = tol * tol
     for _ in range(max_iters):
-        if not _cholesky6(G, L):
+        if not _cholesky(G, L):
             break
         _chol_solve(L, g, delta)
         d2 = 0.0
@@ -699,18 +701,6 @@ def covariance_status(a):
         for j in range(i):
             if abs(a[i, j] - a[j, i]) > 1e-12 + 1e-6 * abs(a[j, i]):
                 return 2
-    L = np.zeros((n, n))
-    for j in range(n):
-        s = a[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:
-            return 3
-        d = np.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            t = a[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
+    if not _cholesky(a, np.empty((n, n))):
+        return 3
     return 0

@@ -29,13 +29,13 @@ from collections import Counter
 import cv2
 import numpy as np
 
+from . import kernels
 from .config import Config
 from .detect import detect_tags
-from . import kernels
 from .flow import FlowTracker, adjoint_body_cam, twist_from_tracks
+from .geometry import inv_T
 from .imu import ImuStream
 from .measurements import Frame, ImuSamples, TagPose, Twist
-from .geometry import inv_T
 from .tagpose import estimate_tag_pose, reprojection
 
 __all__ = ["FramePipeline", "frames_list", "warm_up", "STAGES"]
@@ -240,9 +240,9 @@ def warm_up(calib, config: Config | None = None) -> float:
     """Run the frontends' compiled kernels (``frontends.kernels``) once, with the argument types
     of a real flight, on a small synthetic view: four tags seen straight down from 1 m, and the
     tracks of their corners moving by a pixel (tests/test_pipeline.py checks that a flight then
-    compiles nothing more). Their compilation (numba: ~20 s on a machine's
-    first use, a cache load of well under a second after) then is not timed as the first frame's
-    processing. Returns the seconds it took."""
+    compiles nothing more). Their compilation (numba: ~20 s on a machine's first use, a cache
+    load of well under a second after) then is not timed as the first frame's processing.
+    Returns the seconds it took."""
     t0 = time.perf_counter()
     cfg = config or Config()
     ids = np.arange(calib.tagmap.first_id, calib.tagmap.first_id + min(4, calib.tagmap.n_tags))
@@ -250,18 +250,17 @@ def warm_up(calib, config: Config | None = None) -> float:
     T_world_cam = np.eye(4)
     T_world_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])          # looking down the world's -z
     T_world_cam[:3, 3] = [*X[:, :2].mean(axis=0), 1.0]
-    T_cam_world = np.linalg.inv(T_world_cam)
-    px = calib.camera.project(X @ T_cam_world[:3, :3].T + T_cam_world[:3, 3])
+    T_cam_world = inv_T(T_world_cam)
+    cam = calib.camera
+    px = cam.project(X @ T_cam_world[:3, :3].T + T_cam_world[:3, 3])
     estimate_tag_pose(0.0, ids, px.reshape(len(ids), 5, 2), calib, cfg.tagpose)
-    focal = calib.camera.K[[0, 1], [0, 1]]
-    reprojection(T_world_cam @ inv_T(calib.T_body_cam), X, calib.camera.normalize(px), calib.T_body_cam, focal,
+    xy0 = cam.normalize(px)
+    reprojection(T_world_cam @ inv_T(calib.T_body_cam), X, xy0, calib.T_body_cam, cam.K[[0, 1], [0, 1]],
                  jacobian=False)      # the check of the consensus over tags (wrong ids)
-    tracker = FlowTracker(calib, cfg.flow)
-    p0 = px.astype(np.float32)
-    kernels.klt_found(p0, np.ones(len(p0), np.uint8), np.ones(len(p0), np.float32), 376, 240)
-    kernels.predict_pixels(p0, tracker._Kinv, tracker._K, T_world_cam, np.zeros(6), 0.02, cfg.flow.min_inv_depth)
-    xy0 = calib.camera.normalize(px)
+    p0 = px.astype(np.float32)         # as FlowTracker keeps its corners
+    kernels.klt_found(p0, np.ones(len(p0), np.uint8), np.ones(len(p0), np.float32), cam.width_px, cam.height_px)
+    kernels.predict_pixels(p0, cam.K_inv, cam.K, T_world_cam, np.zeros(6), 0.02, cfg.flow.min_inv_depth)
     for T1 in (None, T_world_cam):
-        twist_from_tracks(xy0, xy0 + 1e-3, 0.02, T_world_cam, tracker._focal, cfg.flow, None, T1)
+        twist_from_tracks(xy0, xy0 + 1e-3, 0.02, T_world_cam, float(cam.K[0, 0]), cfg.flow, None, T1)
     ImuSamples(0.0, 0.02, [0.0], np.zeros((1, 3)), np.zeros((1, 3)))
     return time.perf_counter() - t0

@@ -217,8 +217,8 @@ def _pose_world_body(R_cw, p_cw, T_cam_body):
 class _Constants:
     """What every frame of one calibration shares (``_constants``)."""
 
-    __slots__ = ("calib", "X_centre", "X_corners", "lo", "hi", "distorted", "affine", "fx", "fy",
-                 "focal", "T_body_cam", "T_cam_body", "R_cb", "t_cb")
+    __slots__ = ("calib", "X_centre", "X_corners", "lo", "hi", "fx", "fy", "focal", "T_body_cam",
+                 "T_cam_body", "R_cb", "t_cb")
 
     def __init__(self, calib):
         self.calib = calib                        # keeps id(calib) from being reused while cached
@@ -226,20 +226,11 @@ class _Constants:
         self.lo, self.hi = tagmap.first_id, tagmap.first_id + tagmap.n_tags
         X = np.ascontiguousarray(tagmap.corners_world(np.arange(self.lo, self.hi)), dtype=float)  # (n_tags, 5, 3)
         self.X_centre, self.X_corners = X, np.ascontiguousarray(X[:, 1:])
-        self.distorted = cam.has_distortion
-        # Camera.normalize's affine map without distortion (it re-checks the distortion per call)
-        self.affine = None if self.distorted else (cam.K_inv[:2, :2].T.copy(), cam.K_inv[:2, 2].copy())
         self.focal = np.array([cam.K[0, 0], cam.K[1, 1]])
         self.fx, self.fy = float(cam.K[0, 0]), float(cam.K[1, 1])
         self.T_body_cam = calib.T_body_cam
         self.T_cam_body = inv_T(calib.T_body_cam)
         self.R_cb, self.t_cb = _cam_body(calib.T_body_cam)
-
-    def normalize(self, px: np.ndarray) -> np.ndarray:
-        """Pixels (N, 2) -> normalised image coordinates (N, 2), contiguous."""
-        if self.affine is None:
-            return np.ascontiguousarray(self.calib.camera.normalize(px), dtype=float)
-        return px @ self.affine[0] + self.affine[1]
 
 
 _CONSTANTS: dict = {}
@@ -325,7 +316,7 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
         return None, f"only {n_pts} finite points (need 4)"
     if n_tags < cfg.min_tags:
         return None, f"{n_tags} tag(s) < min_tags {cfg.min_tags}"
-    xy = C.normalize(px_f)
+    xy = calib.camera.normalize(px_f)
 
     def fit(mask):
         """DLT + refinement on the points of `mask` -> (T_world_body, r (2N,), J^T J, ssr) or a

@@ -42,9 +42,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-STAGE_KEYS = ("read", "detection", "tagpose", "flow_corners", "flow_klt", "flow_ransac", "imu",
-              "smoother_update", "smoother_cov", "ekf_step")
-
 
 def _stats(v) -> dict:
     v = 1e3 * np.asarray(v, dtype=float)

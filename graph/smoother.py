@@ -191,8 +191,10 @@ def _isam_params(config: Config, relin_threshold: float | None = None) -> gtsam.
     """Online: the configured threshold, and the relinearisation check limited to the part of
     the tree an update touches (the full check visits every variable: half of the update's
     growth with the flight length). relin_threshold given (finish): check and relinearise all.
-    The rest of that growth, ~0.1 us per state per update, is gtsam 4.3 counting the whole
-    tree's nonzeros after every update (borglab/gtsam#2800); fixed-lag windows bound it."""
+    The rest of that growth, ~0.1 us per state per update, is inside gtsam's update (with or
+    without relinearisation): perf puts most of it in ``BayesTree::~BayesTree``, whose
+    breadth-first destruction (gtsam#1441) walks the tree below the re-eliminated top;
+    gtsam-develop with gtsam#2800 grows the same. Fixed-lag windows bound it."""
     p = gtsam.ISAM2Params()
     if relin_threshold is None:
         p.setRelinearizeThreshold(config.smoother.relinearize_threshold)
