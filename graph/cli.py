@@ -1,13 +1,15 @@
 """The command line: parse, call the library, print. Exit codes: 0 success, 1 bad input (one line,
 no traceback), 2 usage error, 3 internal error (one line; TAGSMOOTH_DEBUG=1 shows the traceback),
-130 interrupted."""
+130 interrupted (SIGINT), 143 terminated (SIGTERM)."""
 from __future__ import annotations
 
 import argparse
 import json
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from importlib import metadata
 from pathlib import Path
@@ -136,8 +138,8 @@ def _load_flight(args, config):
 
 def cmd_run(args) -> int:
     from frontends.config import Config
-    from .report import write_run
-    from .runner import run, select
+    from .rundir import RunDir
+    from .runner import select
 
     config = Config.load(args.config) if args.config else Config()
     try:
@@ -146,6 +148,16 @@ def cmd_run(args) -> int:
         print(f"tagsmooth run: error: {e}", file=sys.stderr)
         return 2
     log.info("configuration: %s", json.dumps(config.resolved(), default=str))
+    # the output folder is checked and locked before any work: a folder that cannot take the
+    # run fails now, not after the estimators
+    with RunDir(args.out, inputs=[args.flight, args.truth]) as out:
+        return _run_into(args, config, out)
+
+
+def _run_into(args, config, out) -> int:
+    from .report import write_run
+    from .runner import run
+
     flight = _load_flight(args, config)
     if args.t0 is not None or args.t1 is not None:
         flight = flight.slice_time(args.t0 if args.t0 is not None else -float("inf"),
@@ -166,7 +178,7 @@ def cmd_run(args) -> int:
         from .report import measurement_skips
         why = "; ".join(f"{k}: {v}" for k, v in measurement_skips(result.frames).items() if k.startswith("tagpose"))
         raise FlightError(f"{name}: no frame gave a tag pose ({why or 'no tags'}): nothing written")
-    m = write_run(result, args.out, config)
+    m = write_run(result, out, config)
     if not args.quiet:
         from .plots import metrics_table
         print(metrics_table(m))
@@ -206,7 +218,14 @@ def cmd_sweep(args) -> int:
     return sweep_main(args)
 
 
+def _terminate(signum, frame):
+    from .rundir import Terminated
+    raise Terminated()
+
+
 def main(argv=None) -> int:
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)     # the same clean-up as Ctrl-C, exit code 143
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr)
@@ -216,12 +235,14 @@ def main(argv=None) -> int:
         print(f"tagsmooth: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:
-        from .io import InterruptedAfterCommit
+        from .rundir import InterruptedAfterCommit, Terminated
+        term = isinstance(e, Terminated) or getattr(e, "signum", None) == signal.SIGTERM
+        what = "terminated" if term else "interrupted"
         if isinstance(e, InterruptedAfterCommit):
-            print(f"tagsmooth: interrupted: the outputs in {e.root} are complete (this run's)", file=sys.stderr)
+            print(f"tagsmooth: {what}: the outputs in {e.root} are complete (this run's)", file=sys.stderr)
         else:
-            print("tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)", file=sys.stderr)
-        return 130
+            print(f"tagsmooth: {what}: nothing was written (earlier outputs, if any, are untouched)", file=sys.stderr)
+        return 143 if term else 130
     except OSError as e:
         # disk full, permission denied, a path that is a directory: the user's to fix, in one line
         print(f"tagsmooth: error: {e.filename or ''}: {e.strerror or e}".replace(": : ", ": "), file=sys.stderr)

@@ -1,7 +1,7 @@
 """The outputs of ``tagsmooth run``: trajectories/*.csv, metrics.json, figures and report.html.
 
-``write_run`` computes everything into a staging folder and commits it at once (graph.io), so an
-output directory always holds one complete run.
+``write_run`` computes everything, stages it in the run folder and switches to it at once
+(``graph.rundir``), so an output folder always shows one complete run.
 """
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ import numpy as np
 
 from . import plots
 from .evaluate import chi2_interval, errors, metrics
-from .io import OutputDir, to_json, trajectory_csv
+from .io import to_json, trajectory_csv
+from .rundir import RunDir
 
 
 def compute_metrics(result) -> tuple[dict, dict, object]:
@@ -171,16 +172,22 @@ estimator gives about 6).</p>
 
 
 def write_run(result, out, config) -> dict:
-    """Write the output contract into ``out``; return the metrics dict."""
+    """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
+    and locked before the run: it stays open); return the metrics dict."""
     m, errs, truth = compute_metrics(result)
     figs = figures(result, errs, truth)
-    with OutputDir(out) as od:
+    own = not isinstance(out, RunDir)
+    rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
+    try:
         for name, est in result.estimates.items():
-            od.write_text(f"trajectories/{name}.csv", trajectory_csv(est))
-        od.write_text("metrics.json", to_json(m) + "\n")
+            rd.write_text(f"trajectories/{name}.csv", trajectory_csv(est))
+        rd.write_text("metrics.json", to_json(m) + "\n")
         for name, data in figs.items():
-            od.write_bytes(f"figures/{name}", data)
-        od.write_text("report.html", render_html(m, figs, config.resolved()))
-        od.write_text("config.json", to_json(config.resolved()) + "\n")
-        od.commit()
+            rd.write_bytes(f"figures/{name}", data)
+        rd.write_text("report.html", render_html(m, figs, config.resolved()))
+        rd.write_text("config.json", to_json(config.resolved()) + "\n")
+        rd.commit()
+    finally:
+        if own:
+            rd.__exit__(None, None, None)
     return m

@@ -51,11 +51,13 @@ def select(estimators=None, mode: str = "both") -> tuple:
     unknown = [n for n in names if n not in ALL]
     if unknown:
         raise ValueError(f"unknown estimator {unknown[0]!r} (choose from {', '.join(ALL)})")
-    if mode == "online":
-        names = tuple(n for n in names if n in ONLINE)
-    elif mode == "offline":
-        names = tuple(n for n in names if n in OFFLINE or n == "vision")
-    return names
+    keep = {"online": ONLINE, "offline": OFFLINE + ("vision",), "both": ALL}[mode]
+    excluded = [n for n in names if n not in keep]
+    if estimators and excluded:
+        other = "offline" if mode == "online" else "online"
+        raise ValueError(f"--mode {mode} cannot run {excluded[0]!r} (an {other} estimator): "
+                         f"drop it or use --mode both")
+    return tuple(n for n in names if n in keep)
 
 
 def vision_state(frame) -> State | None:

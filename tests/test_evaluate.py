@@ -11,7 +11,7 @@ from frontends.flight import Truth
 from frontends.geometry import make_T, so3_exp
 from graph.estimate import State, TrajectoryEstimate
 from graph.evaluate import chi2_interval, errors, metrics
-from graph.io import CSV_HEADER, OutputDir, read_trajectory_csv, trajectory_csv
+from graph.io import CSV_HEADER, read_trajectory_csv, trajectory_csv
 
 
 def _truth(n=200, seed=0):
@@ -86,34 +86,3 @@ def test_csv_round_trip_and_header(tmp_path):
     assert np.all(q[:, 0] >= 0)
     R = Rotation.from_quat(q, scalar_first=True).as_matrix()
     np.testing.assert_allclose(R, tr.R_world_body, atol=1e-12)
-
-
-def test_output_dir_replaces_whole_run_and_keeps_foreign_files(tmp_path):
-    out = tmp_path / "out"
-    with OutputDir(out) as od:
-        od.write_text("trajectories/a.csv", "1")
-        od.write_text("trajectories/b.csv", "2")
-        od.write_text("metrics.json", json.dumps({"run": 1}))
-        od.commit()
-    (out / "notes.txt").write_text("mine")
-    with OutputDir(out) as od:
-        od.write_text("trajectories/a.csv", "3")
-        od.write_text("metrics.json", json.dumps({"run": 2}))
-        od.commit()
-    assert sorted(p.name for p in (out / "trajectories").iterdir()) == ["a.csv"]   # b.csv of run 1 is gone
-    assert json.loads((out / "metrics.json").read_text()) == {"run": 2}
-    assert (out / "notes.txt").read_text() == "mine"
-    assert not [p for p in out.iterdir() if p.name.startswith(".tagsmooth-staging")]
-
-
-def test_interrupted_output_leaves_previous_run_untouched(tmp_path):
-    out = tmp_path / "out"
-    with OutputDir(out) as od:
-        od.write_text("metrics.json", "old")
-        od.commit()
-    with pytest.raises(KeyboardInterrupt):
-        with OutputDir(out) as od:
-            od.write_text("metrics.json", "new")
-            raise KeyboardInterrupt
-    assert (out / "metrics.json").read_text() == "old"
-    assert sorted(os.listdir(out)) == ["metrics.json"]

@@ -1,7 +1,7 @@
-"""Nothing lost: every output goes to a temporary file and is renamed into place; Ctrl-C during
-``tagsmooth run`` leaves either the complete previous outputs or the complete new ones (never a
-mix, never a partial or staging file), says which on stderr and exits 130; a second run into the
-same directory replaces the first one whole.
+"""Nothing lost: a run stages every output in its own run folder and shows it by one rename
+(graph.rundir); Ctrl-C during ``tagsmooth run`` leaves either the complete previous outputs or the
+complete new ones (never a mix, never a partial or staging file), says which on stderr and exits
+130; a second run into the same directory replaces the first one whole.
 
 SIGINT is sent to a real ``tagsmooth run`` process at several moments (right after start-up,
 during estimation, while the outputs are written); the moments a process cannot be caught at
@@ -22,9 +22,11 @@ from pathlib import Path
 import pytest
 
 import graph.io
+import graph.rundir
 from frontends.simulate import SimOptions, simulate, write_studentdata
 from frontends.trajectory import figure_eight
 from graph.cli import main
+from graph.rundir import HOME, RunDir, check_run_dir, read_manifest
 
 NOTHING = "tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)"
 COMPLETE = re.compile(r"tagsmooth: interrupted: the outputs in (.+) are complete \(this run's\)")
@@ -50,18 +52,37 @@ def logs(tmp_path_factory):
 
 
 def snapshot(root: Path) -> dict:
-    """relative path -> sha256 of every file under root (hidden ones included)."""
+    """relative path -> sha256 of every file the folder shows (through its links; our
+    bookkeeping in .tagsmooth/ excluded, its lock holds a pid)."""
     if not root.exists():
         return {}
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    out = {}
+    for d, _, names in os.walk(root, followlinks=True):
+        rel = Path(d).relative_to(root)
+        if rel.parts[:1] == (HOME,):
+            continue
+        for n in names:
+            out[str(rel / n)] = hashlib.sha256((Path(d) / n).read_bytes()).hexdigest()
+    return dict(sorted(out.items()))
+
+
+def new_run_folders(root: Path) -> list:
+    """Run folders other than the one shown (a run being staged, or left over)."""
+    runs = root / HOME / "runs"
+    if not runs.is_dir():
+        return []
+    cur = read_manifest(root)
+    return [p for p in runs.iterdir() if cur is None or p.name != cur["id"]]
 
 
 def leftovers(root: Path) -> list:
-    """Staging folders or temporary files a run may have left."""
+    """Staging folders, stray pointer links or temporary files a run may have left."""
     if not root.exists():
         return []
-    return [str(p) for p in root.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")]
+    bad = [str(p) for p in root.rglob("*") if p.name.endswith(".tmp")] + [str(p) for p in new_run_folders(root)]
+    if (root / HOME).is_dir():
+        bad += [str(p) for p in (root / HOME).iterdir() if p.name.startswith(".current-")]
+    return bad
 
 
 def assert_complete_run(out: Path, estimators):
@@ -73,6 +94,7 @@ def assert_complete_run(out: Path, estimators):
         assert lines[0] == graph.io.CSV_HEADER and len(lines) - 1 == m["estimates"][name]["frames_total"]
     assert (out / "report.html").read_text().rstrip().endswith("</html>")
     json.loads((out / "config.json").read_text())
+    check_run_dir(out)
 
 
 def previous_run(log: Path, out: Path, estimators=("vision", "ekf")) -> dict:
@@ -157,22 +179,22 @@ def test_sigint_during_estimation(logs, tmp_path):
     p = Proc(logs / "long.mat", "--out", out, cwd=tmp_path)
     assert p.wait_for(r"^flight long \(studentdata\): ")         # logged just before the estimators start
     time.sleep(1.0)
-    assert p.p.poll() is None and not [q for q in out.iterdir() if q.name.startswith(".tagsmooth-staging")]
+    assert p.p.poll() is None and not [f for d in new_run_folders(out) for f in d.rglob("*")]
     rc, lines = p.interrupt_and_wait()
     _check_interrupted(rc, lines, out, before)
 
 
 def test_sigint_while_the_outputs_are_written(logs, tmp_path):
-    """SIGINT the moment the staging folder appears. Either the write is cut short (the previous
-    outputs stay, 'nothing was written') or the commit had begun (it finishes with SIGINT held:
-    the new outputs, complete, and stderr says so). Never a mix, never a staging file."""
+    """SIGINT the moment the first output file is staged. Either the write is cut short (the
+    previous outputs stay, 'nothing was written') or the commit had begun (it finishes with SIGINT
+    held: the new outputs, complete, and stderr says so). Never a mix, never a staging file."""
     out = tmp_path / "out"
     before = previous_run(logs / "short.mat", out, ("vision", "ekf", "smoother_online", "smoother"))
     p = Proc(logs / "short.mat", "--out", out, "--estimators", "vision", "ekf", cwd=tmp_path)
     seen = False
     end = time.monotonic() + 120
     while p.p.poll() is None and time.monotonic() < end:
-        if any(q.name.startswith(".tagsmooth-staging") for q in out.iterdir()):
+        if any(f for d in new_run_folders(out) for f in d.rglob("*")):
             p.p.send_signal(signal.SIGINT)
             seen = True
             break
@@ -196,7 +218,7 @@ def test_sigint_while_the_outputs_are_written(logs, tmp_path):
 def test_interrupt_in_the_middle_of_writing_keeps_the_previous_outputs(logs, tmp_path, monkeypatch, capsys):
     out = tmp_path / "out"
     before = previous_run(logs / "short.mat", out)
-    real, calls = graph.io.OutputDir.write_text, []
+    real, calls = RunDir.write_text, []
 
     def write_then_ctrl_c(self, rel, text):
         calls.append(rel)
@@ -204,7 +226,7 @@ def test_interrupt_in_the_middle_of_writing_keeps_the_previous_outputs(logs, tmp
             raise KeyboardInterrupt
         return real(self, rel, text)
 
-    monkeypatch.setattr(graph.io.OutputDir, "write_text", write_then_ctrl_c)
+    monkeypatch.setattr(RunDir, "write_text", write_then_ctrl_c)
     capsys.readouterr()
     assert main(["-q", "run", str(logs / "short.mat"), "--out", str(out), "--estimators", "vision", "ekf", "smoother"]) == 130
     assert capsys.readouterr().err.strip().splitlines() == [NOTHING]
@@ -219,36 +241,41 @@ def test_sigint_during_the_commit_is_held_until_it_is_complete(logs, tmp_path, m
 
     def replace_and_ctrl_c(src, dst):
         if not moved:
-            os.kill(os.getpid(), signal.SIGINT)                  # Ctrl-C at the first rename
-        moved.append(dst)
+            os.kill(os.getpid(), signal.SIGINT)                  # Ctrl-C at the switch
+        moved.append(Path(dst))
         return real(src, dst)
 
-    monkeypatch.setattr(graph.io.os, "replace", replace_and_ctrl_c)
+    monkeypatch.setattr(graph.rundir.os, "replace", replace_and_ctrl_c)
     capsys.readouterr()
     assert main(["-q", "run", str(logs / "short.mat"), "--out", str(out), "--estimators", "vision", "ekf"]) == 130
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and COMPLETE.fullmatch(err[0]) and Path(COMPLETE.fullmatch(err[0])[1]) == out, err
     assert_complete_run(out, ["vision", "ekf"])                  # the new run, whole: smoother.csv is gone
-    assert sorted(moved) == sorted(p for p in out.rglob("*") if p.is_file() and p.name != "my-notes.txt")
+    assert moved == [out / HOME / "current"]                     # one rename switched the whole run
     assert leftovers(out) == [] and (out / "my-notes.txt").exists()
 
 
-def test_every_output_is_renamed_into_place(logs, tmp_path, monkeypatch):
+def test_one_rename_switches_the_run(logs, tmp_path, monkeypatch):
+    """Every file the folder shows lies in the current run's folder; the only rename of the run
+    is the pointer's (so no moment shows half a run)."""
     out = tmp_path / "out"
-    real, renames = os.replace, {}
+    real, renames = os.replace, []
 
     def spy(src, dst):
-        renames[Path(dst)] = Path(src)
+        renames.append(Path(dst))
         return real(src, dst)
 
-    monkeypatch.setattr(graph.io.os, "replace", spy)
-    assert main(["-q", "run", str(logs / "short.mat"), "--out", str(out), "--estimators", "vision", "ekf"]) == 0
-    files = [p for p in out.rglob("*") if p.is_file()]
-    assert len(files) >= 4
-    for f in files:                                              # each one came from the staging folder
-        assert f in renames, f
-        assert renames[f].parent.name.startswith(".tagsmooth-staging") or \
-            renames[f].parent.parent.name.startswith(".tagsmooth-staging"), renames[f]
+    monkeypatch.setattr(graph.rundir.os, "replace", spy)
+    for _ in range(2):
+        renames.clear()
+        assert main(["-q", "run", str(logs / "short.mat"), "--out", str(out), "--estimators", "vision", "ekf"]) == 0
+        assert renames == [out / HOME / "current"]
+        man = check_run_dir(out)
+        run = (out / HOME / "runs" / man["id"]).resolve()
+        shown = [p for p in snapshot(out)]
+        assert len(shown) >= 4 and sorted(shown) == sorted(f["path"] for f in man["files"])
+        for rel in shown:
+            assert (out / rel).resolve().is_relative_to(run), rel
     assert leftovers(out) == []
 
 
