@@ -12,7 +12,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import FlightError
+from frontends.core.errors import FlightError
 
 
 def check_keys(d: dict, allowed, where: str) -> None:
@@ -227,7 +227,7 @@ class Config:
             raise FlightError(f"{source}: flow.grid: must be [rows, cols] of positive integers, got {list(self.flow.grid)!r}")
         if self.calibration:
             # built here so that a broken [calibration] names the configuration file
-            from .calib import Calibration
+            from frontends.core.calib import Calibration
             try:
                 Calibration.from_dict(self.calibration, source)
             except FlightError as e:
@@ -240,7 +240,7 @@ class Config:
         return dataclasses.asdict(self)
 
     def calibration_obj(self, default=None):
-        from .calib import Calibration
+        from frontends.core.calib import Calibration
         if not self.calibration:
             return default if default is not None else Calibration.default()
         return Calibration.from_dict(self.calibration, "config")

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .measurements import ImuSamples
+from frontends.core.measurements import ImuSamples
 
 __all__ = ["ImuStream"]
 

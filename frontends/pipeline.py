@@ -1,11 +1,11 @@
 """Flight -> Frames, online: the frontends run frame by frame, as on the vehicle.
 
-``FramePipeline(flight, config).frames()`` yields one ``frontends.measurements.Frame`` per packet
+``FramePipeline(flight, config).frames()`` yields one ``frontends.core.measurements.Frame`` per packet
 k (in time order), with
 
 - ``tag_pose``: from the tag detections of the packet (given in the log, or detected in its image
-  by ``frontends.detect`` when the log has images but no detections, or when asked), through
-  ``frontends.tagpose.estimate_tag_pose``; for measurement-level flights (the course
+  by ``frontends.tags.detect`` when the log has images but no detections, or when asked), through
+  ``frontends.tags.pose.estimate_tag_pose``; for measurement-level flights (the course
   vision-estimate files, ``flight.vision``) the given body pose with the configured sigmas;
 - ``twist``: the optical-flow twist over [t_{k-1}, t_k] (``frontends.flow.FlowTracker``; needs
   images and a body pose at k-1: the tag pose of k-1, or the latest one moved to t_{k-1} with
@@ -29,14 +29,15 @@ from collections import Counter
 import cv2
 import numpy as np
 
-from . import kernels
-from .config import Config
-from .detect import detect_tags
-from .flow import FlowTracker, adjoint_body_cam, twist_from_tracks
-from .geometry import inv_T
-from .imu import ImuStream
-from .measurements import Frame, ImuSamples, TagPose, Twist
-from .tagpose import estimate_tag_pose, reprojection
+from frontends.config import Config
+from frontends.core.geometry import inv_T
+from frontends.core.measurements import Frame, ImuSamples, TagPose, Twist
+from frontends.flow import kernels
+from frontends.flow.tracker import FlowTracker
+from frontends.flow.twist import adjoint_body_cam, twist_from_tracks
+from frontends.imu import ImuStream
+from frontends.tags.detect import detect_tags
+from frontends.tags.pose import estimate_tag_pose, reprojection
 
 __all__ = ["FramePipeline", "frames_list", "warm_up", "STAGES"]
 

@@ -19,9 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from frontends.config import Config
-from frontends.flight import Flight
-
-from .estimate import State, TrajectoryEstimate, step
+from frontends.core.flight import Flight
+from graph.estimators.base import State, TrajectoryEstimate, step
 
 log = logging.getLogger("tagsmooth")
 
@@ -79,8 +78,8 @@ def vision_state(frame) -> State | None:
 
 
 def _make_online(name: str, config: Config, flight: Flight):
-    from .ekf import Ekf
-    from .smoother import Smoother
+    from graph.estimators.ekf.filter import Ekf
+    from graph.estimators.smoother.online import Smoother
 
     calib, imu = flight.calib, flight.has_imu
     if name == "ekf":
@@ -101,7 +100,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
 
     progress: optional callable ``progress(stage, done, total)``.
-    frames: ready-made ``Frame`` values (measurement-level simulation, ``frontends.simmeas``):
+    frames: ready-made ``Frame`` values (measurement-level simulation, ``frontends.sim.frames``):
     the frontends are skipped and these are fed instead; ``flight`` then supplies the truth,
     the calibration and whether there is an IMU.
     """
@@ -154,7 +153,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
     timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s}
     if "smoother" in names:
-        from .smoother import smooth_offline
+        from graph.estimators.smoother.offline import smooth_offline
 
         if progress is not None:
             progress("offline", 0, 1)

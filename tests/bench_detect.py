@@ -3,7 +3,7 @@
     python tests/bench_detect.py [--flight /tmp/fig8_60.npz] [--step 1] [--no-extra]
                                  [--degrade] [--ref-rev 4c21d1b | --ref FILE] [--threads 1]
 
-Compares ``frontends.detect.detect_tags`` with that of an older ``frontends/detect.py``
+Compares ``frontends.tags.detect.detect_tags`` with that of an older ``frontends/detect.py``
 (default: ``git show 4c21d1b:frontends/detect.py``, the three-window version before issue 6; or
 any file with ``--ref``), on the same images, old and new called alternately on each image (the
 order swapped from one image to the next) so that the load of a shared machine hits both alike.
@@ -42,12 +42,12 @@ sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
 
-from frontends import detect as new_detect  # noqa: E402
-from frontends import trajectory  # noqa: E402
-from frontends.calib import Calibration  # noqa: E402
-from frontends.geometry import inv_T, make_T  # noqa: E402
-from frontends.readers import load_flight  # noqa: E402
-from frontends.simulate import SimOptions, simulate  # noqa: E402
+from frontends.core.calib import Calibration  # noqa: E402
+from frontends.core.geometry import inv_T, make_T  # noqa: E402
+from frontends.logs.npz import load_flight  # noqa: E402
+from frontends.sim import trajectory  # noqa: E402
+from frontends.sim.simulate import SimOptions, simulate  # noqa: E402
+from frontends.tags import detect as new_detect  # noqa: E402
 
 
 def load_reference(path: str | None, rev: str):

@@ -3,7 +3,7 @@
     python tests/bench_frontends.py [--duration 60] [--trajectory figure8] [--noise 0.5]
                                     [--detect] [--threads N] [--seed 0] [--json OUT]
 
-Simulates a flight with images (frontends.simulate: corners with --noise px white noise,
+Simulates a flight with images (frontends.sim.simulate: corners with --noise px white noise,
 rendered 376x240 images), runs the online FramePipeline and prints
 
 - accuracy of the raw tag pose against the truth at the packet times: 3-D position RMSE,
@@ -33,11 +33,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cv2  # noqa: E402
 
-from frontends import trajectory  # noqa: E402
 from frontends.config import Config  # noqa: E402
-from frontends.geometry import make_T, pose_error, so3_exp, so3_log  # noqa: E402
+from frontends.core.geometry import make_T, pose_error, so3_exp, so3_log  # noqa: E402
 from frontends.pipeline import FramePipeline  # noqa: E402
-from frontends.simulate import SimOptions, simulate  # noqa: E402
+from frontends.sim import trajectory  # noqa: E402
+from frontends.sim.simulate import SimOptions, simulate  # noqa: E402
 
 
 def interval_twist(T0, T1, dt):

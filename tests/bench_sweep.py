@@ -66,7 +66,8 @@ def _close(x: str, y: str) -> bool:
 
 
 def main(argv=None) -> int:
-    from graph.sweep import FlightSpec, Scenario, SweepSpec, run_sweep
+    from graph.sweep.execute import run_sweep
+    from graph.sweep.spec import FlightSpec, Scenario, SweepSpec
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--flights", type=int, default=40)

@@ -1,4 +1,4 @@
-"""Micro-benchmark of frontends.tagpose.estimate_tag_pose: this tree against a git revision.
+"""Micro-benchmark of frontends.tags.pose.estimate_tag_pose: this tree against a git revision.
 
 Not collected by pytest (no test_ prefix). Run from the repository root:
 
@@ -17,7 +17,7 @@ corners only (use_centre=False). Printed: median / p90 per frame (ms), their rat
 the flight as given, the new one timed alone, without the old one's calls in between), and the
 largest difference of pose (pose_error, rad / m), covariance (relative to its largest entry) and
 reprojection RMSE, and how many reason strings or kept id sets differ.
-Without a flight file, a 20 s simulated figure eight is made (frontends.simulate).
+Without a flight file, a 20 s simulated figure eight is made (frontends.sim.simulate).
 """
 from __future__ import annotations
 
@@ -36,9 +36,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from frontends import tagpose as new  # noqa: E402
 from frontends.config import Config  # noqa: E402
-from frontends.geometry import pose_error  # noqa: E402
+from frontends.core.geometry import pose_error  # noqa: E402
+from frontends.tags import pose as new  # noqa: E402
 
 
 def load_reference(rev="HEAD"):
@@ -61,11 +61,11 @@ def load_reference(rev="HEAD"):
 
 def load_frames(path):
     if path:
-        from frontends.readers import load_flight
+        from frontends.logs.npz import load_flight
         fl = load_flight(path)
     else:
-        from frontends import trajectory
-        from frontends.simulate import SimOptions, simulate
+        from frontends.sim import trajectory
+        from frontends.sim.simulate import SimOptions, simulate
         fl = simulate(trajectory.figure_eight(duration=20.0), opts=SimOptions(seed=1, jitter=False))
     frames = [(float(fl.t[k]), fl.tags[k].ids, fl.tags[k].corners_px) for k in range(len(fl))
               if fl.tags[k] is not None and len(fl.tags[k].ids)]

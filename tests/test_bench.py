@@ -4,7 +4,7 @@ benchmark itself, on a shared machine the numbers are whatever the load makes th
 import json
 import math
 
-from graph.cli import main
+from graph.app.cli import main
 
 
 def _finite_pos(x):
@@ -69,13 +69,14 @@ def test_offline_chain_marginals_equal_gtsam_marginals():
     """The O(n) block-tridiagonal marginals of smooth_offline (the speed-up of issue 6) are the
     covariances gtsam.Marginals gives on the same graph, at the same linearisation point.
     (Belongs with tests/test_smoother.py; kept here with the benchmark that motivated it.)"""
+    import graph.estimators.smoother.factors as SF
+    import graph.estimators.smoother.offline as S
     import gtsam
     import numpy as np
 
-    import graph.smoother as S
-    from frontends import trajectory
     from frontends.config import Config
-    from frontends.simmeas import simulate_frames
+    from frontends.sim import trajectory
+    from frontends.sim.frames import simulate_frames
 
     frames = simulate_frames(trajectory.figure_eight(duration=8.0), seed=3, drop_tagpose=0.2).frames
     graph, init, _, n = S.batch_graph(frames, Config(), True)
@@ -84,7 +85,7 @@ def test_offline_chain_marginals_equal_gtsam_marginals():
     assert fast is not None and fast.shape == (n, 9, 9)
     marg = gtsam.Marginals(graph, result)
     for i in sorted({0, 1, n // 3, n // 2, n - 2, n - 1}):
-        ref = S._joint_cov(marg, i)
+        ref = SF._joint_cov(marg, i)
         sd = np.sqrt(np.diag(ref))
         assert np.max(np.abs(fast[i] - ref) / np.outer(sd, sd)) < 1e-8, i
     # and smooth_offline hands them out

@@ -3,12 +3,28 @@ geometry.py, trajectory.py, flight.py)."""
 import numpy as np
 import pytest
 
-from frontends import FlightError
-from frontends.calib import Calibration, Camera, TagMap, course_T_body_cam, _eval_angle
-from frontends.flight import Flight, Tags, Truth
-from frontends.geometry import (R_to_euler, R_to_quat_wxyz, euler_to_R, inv_T, make_T, pose_error,
-                                quat_wxyz_to_R, rotation_angle, so3_exp, so3_log)
-from frontends import trajectory as trj
+from frontends.core.calib import (
+    Calibration,
+    Camera,
+    TagMap,
+    _eval_angle,
+    course_T_body_cam,
+)
+from frontends.core.errors import FlightError
+from frontends.core.flight import Flight, Tags, Truth
+from frontends.core.geometry import (
+    R_to_euler,
+    R_to_quat_wxyz,
+    euler_to_R,
+    inv_T,
+    make_T,
+    pose_error,
+    quat_wxyz_to_R,
+    rotation_angle,
+    so3_exp,
+    so3_log,
+)
+from frontends.sim import trajectory as trj
 
 C = np.cos(np.pi / 4)
 K_DATA_MD = np.array([[311.0520, 0, 201.8724], [0, 311.3885, 113.6210], [0, 0, 1]])

@@ -9,8 +9,8 @@ import pytest
 import scipy.io
 from scipy.spatial.transform import Rotation
 
-from graph import cli
-from graph.io import CSV_HEADER
+from graph.app import cli
+from graph.outputs.contract import CSV_HEADER
 
 CONTRACT = ("vision", "ekf", "smoother_online", "smoother")
 
@@ -132,7 +132,7 @@ def test_internal_error_is_one_line_with_exit_3(monkeypatch, capsys, tmp_path):
 
 
 def test_console_script_is_installed():
-    r = subprocess.run([sys.executable, "-m", "graph.cli", "--version"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "graph.app.cli", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.startswith("tagsmooth ")
 
 

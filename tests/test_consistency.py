@@ -3,13 +3,14 @@ measurements and against each other, and the real course flight (vision estimate
 import numpy as np
 import pytest
 
-from frontends import trajectory as tr
 from frontends.config import Config
-from frontends.geometry import make_T, pose_error, rotation_angle
-from frontends.simmeas import simulate_frames
-from graph.ekf import Ekf
-from graph.estimate import State, TrajectoryEstimate
-from graph.smoother import Smoother, smooth_offline
+from frontends.core.geometry import make_T, pose_error, rotation_angle
+from frontends.sim import trajectory as tr
+from frontends.sim.frames import simulate_frames
+from graph.estimators.base import State, TrajectoryEstimate
+from graph.estimators.ekf.filter import Ekf
+from graph.estimators.smoother.offline import smooth_offline
+from graph.estimators.smoother.online import Smoother
 
 N_FLIGHTS = 20
 DURATION = 8.0
@@ -123,8 +124,8 @@ def test_accuracy_ranking_on_simulated_flights_with_imu(monte_carlo):
 def _real_frames(rob6213, cfg):
     vision, vicon = rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat"
     try:
+        from frontends.logs import read_flight
         from frontends.pipeline import frames_list
-        from frontends.readers import read_flight
     except ImportError:  # before the readers existed: the same frames, built here
         return _frames_from_mat(vision, vicon, cfg)
     flight = read_flight(vision, truth=vicon)
@@ -135,9 +136,9 @@ def _real_frames(rob6213, cfg):
 def _frames_from_mat(vision, vicon, cfg):
     import scipy.io as sio
 
-    from frontends.calib import course_T_body_cam
-    from frontends.geometry import euler_to_R, skew
-    from frontends.measurements import Frame, TagPose, Twist
+    from frontends.core.calib import course_T_body_cam
+    from frontends.core.geometry import euler_to_R, skew
+    from frontends.core.measurements import Frame, TagPose, Twist
     d = sio.loadmat(vision, squeeze_me=True)
     g = sio.loadmat(vicon, squeeze_me=True)["vicon"]
     nz = cfg.noise

@@ -1,6 +1,6 @@
 """A corpus of broken inputs, generated here, run through the real command line.
 
-Every case goes through ``graph.cli.main(["run", ...])`` (in-process; a few through a
+Every case goes through ``graph.app.cli.main(["run", ...])`` (in-process; a few through a
 ``tagsmooth run`` subprocess too) and must end in one of two ways:
 
 - exit code 1 and ONE stderr line ``tagsmooth: error: <file>: <packet or key>: <problem>``
@@ -25,11 +25,12 @@ import numpy as np
 import pytest
 import scipy.io
 
-from frontends.geometry import R_to_euler
-from frontends.simulate import SimOptions, simulate, studentdata_dict, write_studentdata
-from frontends.trajectory import figure_eight, hover
-from graph.cli import main
-from graph.io import read_trajectory_csv
+from frontends.core.geometry import R_to_euler
+from frontends.sim.simulate import SimOptions, simulate
+from frontends.sim.studentdata import studentdata_dict, write_studentdata
+from frontends.sim.trajectory import figure_eight, hover
+from graph.app.cli import main
+from graph.outputs.contract import read_trajectory_csv
 
 EST = ["--estimators", "vision", "ekf"]
 TAG_FIELDS = ("p0", "p1", "p2", "p3", "p4")
@@ -39,9 +40,9 @@ TAG_FIELDS = ("p0", "p1", "p2", "p3", "p4")
 @pytest.fixture(scope="module", autouse=True)
 def no_figures():
     """The figures are not the point here and cost ~2 s a run: report.html without them."""
-    import graph.report
+    import graph.outputs.report
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.report, "figures", lambda result, errs, truth: {})
+        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
         yield
 
 
@@ -429,7 +430,7 @@ def c_truth_file_without_vicon(tmp, base):
 
 
 def c_own_format_truncated(tmp, base):
-    from frontends.readers import save_flight
+    from frontends.logs.npz import save_flight
     full = tmp / "f.npz"
     save_flight(base, full)
     p = tmp / "cut.npz"
@@ -528,7 +529,7 @@ def test_broken_input_through_the_installed_command(which, tmp_path, base):
     """The same, through a real ``tagsmooth run`` process: no traceback reaches stderr."""
     args, named, pattern = globals()[which](tmp_path, base)
     exe = Path(sys.executable).with_name("tagsmooth")               # the installed console script
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "graph.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "graph.app.cli"]
     cmd += ["run", *map(str, args), "--out", str(tmp_path / "out"), *EST]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert p.returncode == 1, p.stderr

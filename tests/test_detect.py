@@ -1,4 +1,4 @@
-"""AprilTag detection (frontends.detect): the one-threshold-window detector of issue 6.
+"""AprilTag detection (frontends.tags.detect): the one-threshold-window detector of issue 6.
 
 What must hold: on rendered flights low (0.5 m), high (1.2-1.4 m, 1.5-1.9 m) and tilted, every
 tag well inside the image is found, corners within a fraction of a pixel of the noiseless truth;
@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from frontends import trajectory
-from frontends.calib import Calibration
-from frontends.detect import detect_tags, diagonal_centre, make_detector
-from frontends.geometry import inv_T, make_T
-from frontends.render import aruco_dictionary
-from frontends.simulate import SimOptions, simulate
+from frontends.core.calib import Calibration
+from frontends.core.geometry import inv_T, make_T
+from frontends.sim import trajectory
+from frontends.sim.render import aruco_dictionary
+from frontends.sim.simulate import SimOptions, simulate
+from frontends.tags.detect import detect_tags, diagonal_centre, make_detector
 
 MARGIN_PX = 8.0   # tags this far inside the image must be found
 

@@ -4,13 +4,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from frontends import trajectory as tr
 from frontends.config import Config
-from frontends.geometry import make_T, pose_error, rotation_angle
-from frontends.measurements import Frame, TagPose
-from frontends.simmeas import simulate_frames
-from graph import ekf as E
-from graph.estimate import feed
+from frontends.core.geometry import make_T, pose_error, rotation_angle
+from frontends.core.measurements import Frame, TagPose
+from frontends.sim import trajectory as tr
+from frontends.sim.frames import simulate_frames
+from graph.estimators.base import feed
+from graph.estimators.ekf import filter as ekf_filter
+from graph.estimators.ekf import model as E
 
 RNG = np.random.default_rng(7)
 
@@ -57,7 +58,7 @@ def test_fast_transition_is_I_plus_A_dt(trial):
     (dR/droll = R [e_x]x, ...); it must equal I + A dt."""
     x = random_state()
     gyro, accel, dt = RNG.normal(0, 1, 3), RNG.normal([0, 0, 9.81], 2, 3), 0.02
-    F = E.Ekf(Config())._transition(x, gyro, accel, dt)
+    F = ekf_filter.Ekf(Config())._transition(x, gyro, accel, dt)
     np.testing.assert_allclose(F, np.eye(15) + E.A_continuous(x, gyro, accel) * dt, atol=1e-12)
 
 
@@ -77,7 +78,7 @@ def test_twist_jacobian_matches_central_difference(trial):
 def test_midpoint_twist_model_jacobian(tau):
     """The filter's twist part h(x) = Exp(w tau) R^T (v - a tau): its H against a central
     difference (w, a held fixed, as the model says)."""
-    ekf = E.Ekf(Config(), has_imu=True)
+    ekf = ekf_filter.Ekf(Config(), has_imu=True)
     ekf.x = random_state()
     ekf.last_sample, ekf.last_hold = (RNG.normal(0, 1, 3), np.zeros(3)), 0.02
     w, a = RNG.normal(0, 1, 3), RNG.normal(0, 1, 3)
@@ -116,7 +117,7 @@ def test_rodrigues_exp_and_left_jacobian():
 
 
 def test_pose_part_covariance_is_the_converted_one():
-    ekf = E.Ekf(Config())
+    ekf = ekf_filter.Ekf(Config())
     ekf.x = random_state()
     x = random_state()
     C = np.diag(RNG.uniform(0.5, 2, 6)) * 1e-4
@@ -162,7 +163,7 @@ def test_state_covariance_is_the_project_convention():
 
 
 def _se3_exp(xi):
-    from frontends.simmeas import se3_exp
+    from frontends.sim.frames import se3_exp
     return se3_exp(xi[None])[0]
 
 
@@ -176,7 +177,7 @@ def _errors(est, sim):
 @pytest.mark.parametrize("name", ["hover", "figure8", "lawnmower", "fast_yaw"])
 def test_noiseless_flight_with_imu_reproduces_truth(name):
     sim = simulate_frames(tr.make(name, duration=8.0), noiseless=True, seed=1)
-    ekf = E.Ekf(Config())
+    ekf = ekf_filter.Ekf(Config())
     for f in sim.frames:
         ekf.add(f)
     dp, dr = _errors(ekf.trajectory(), sim)
@@ -188,7 +189,7 @@ def test_noiseless_flight_without_imu_stays_close():
     """Without IMU the constant-velocity model is not the truth, so a filter lags a little; on
     a hover it is still within the noiseless bounds."""
     sim = simulate_frames(tr.hover(duration=8.0), noiseless=True, seed=1, imu=False)
-    ekf = E.Ekf(Config(), has_imu=False)
+    ekf = ekf_filter.Ekf(Config(), has_imu=False)
     for f in sim.frames:
         ekf.add(f)
     dp, dr = _errors(ekf.trajectory(), sim)
@@ -199,8 +200,8 @@ def test_filter2_dead_reckons_from_the_first_pose():
     cfg = Config()
     cfg.ekf.variant = "filter2"
     sim = simulate_frames(tr.figure_eight(duration=10.0), seed=2)
-    f2 = E.Ekf(cfg)
-    f1 = E.Ekf(Config())
+    f2 = ekf_filter.Ekf(cfg)
+    f1 = ekf_filter.Ekf(Config())
     for f in sim.frames:
         f2.add(f)
         f1.add(f)
@@ -217,7 +218,7 @@ def test_filter2_dead_reckons_from_the_first_pose():
 
 def test_nis_of_consistent_measurements_is_near_its_dof():
     sim = simulate_frames(tr.lawnmower(duration=12.0), seed=3)
-    ekf = E.Ekf(Config())
+    ekf = ekf_filter.Ekf(Config())
     ekf.track_nis = True
     for f in sim.frames:
         ekf.add(f)
@@ -232,8 +233,8 @@ def test_gate_rejects_wrong_ids_and_never_locks_out():
     cfg = Config()
     cfg.ekf.gate_chi2_p = 0.001
     sim = simulate_frames(tr.figure_eight(duration=12.0), seed=4, tagpose_outlier=0.05, outlier_m=0.3)
-    ekf = E.Ekf(cfg)
-    plain = E.Ekf(Config())
+    ekf = ekf_filter.Ekf(cfg)
+    plain = ekf_filter.Ekf(Config())
     for f in sim.frames:
         ekf.add(f)
         plain.add(f)
@@ -248,7 +249,7 @@ def test_gate_rejects_wrong_ids_and_never_locks_out():
     # A filter that is wrong (here: the world jumps by 0.5 m under it, as after a wrong
     # initialisation) rejects every pose -- and must re-initialise from them, not diverge.
     cfg.ekf.gate_reinit_after = 5
-    jumpy = E.Ekf(cfg)
+    jumpy = ekf_filter.Ekf(cfg)
     shift = np.eye(4)
     shift[0, 3] = 0.5
     for f in simulate_frames(tr.hover(duration=6.0), seed=5).frames:
@@ -269,7 +270,7 @@ def test_gaps_missing_imu_and_start_without_tags():
     frames = list(sim.frames)
     k = 200
     frames[k] = Frame(frames[k].k, frames[k].t, frames[k].tag_pose, frames[k].twist, None)  # IMU block lost
-    ekf = E.Ekf(Config())
+    ekf = ekf_filter.Ekf(Config())
     states, _ = feed(ekf, frames)
     n_wait = sum(1 for f in frames if f.t < 0.3)
     assert all(s is None for s in states[:n_wait]) and states[n_wait] is not None

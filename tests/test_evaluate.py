@@ -1,17 +1,17 @@
 """Evaluation and output writing: metrics equal an independent computation; NEES of samples drawn
 from the stated covariance is chi-square; outputs are replaced as a whole, never mixed."""
-import json
-import os
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from frontends.flight import Truth
-from frontends.geometry import make_T, so3_exp
-from graph.estimate import State, TrajectoryEstimate
-from graph.evaluate import chi2_interval, errors, metrics
-from graph.io import CSV_HEADER, read_trajectory_csv, trajectory_csv
+from frontends.core.flight import Truth
+from frontends.core.geometry import make_T, so3_exp
+from graph.estimators.base import State, TrajectoryEstimate
+from graph.evaluation.errors import errors
+from graph.evaluation.metrics import metrics
+from graph.evaluation.stats import chi2_interval
+from graph.outputs.contract import CSV_HEADER, read_trajectory_csv, trajectory_csv
 
 
 def _truth(n=200, seed=0):

@@ -2,7 +2,7 @@
 
 Every scenario runs the EKF, the online smoother (iSAM2, causal) and the offline smoother
 through ``graph.runner.run`` -- the runner of ``tagsmooth run`` -- on a simulated figure eight.
-Measurement-level frames (``frontends.simmeas``) where images are not needed; a course log
+Measurement-level frames (``frontends.sim.frames``) where images are not needed; a course log
 written by ``simulate`` and read back (``read_flight`` -> frontends) for the wrong-id and
 duplicated-packet cases. The bounds were set from measured errors (printed with ``-s``; the
 numbers are in each docstring, in cm, cm/s, deg) with a margin of about 1.5-2x.
@@ -11,14 +11,15 @@ import numpy as np
 import pytest
 import scipy.io
 
-from frontends import trajectory as tr
 from frontends.config import Config
-from frontends.flight import Flight, Tags, Truth
-from frontends.geometry import rotation_angle
-from frontends.measurements import Frame, ImuSamples
-from frontends.readers import read_flight
-from frontends.simmeas import simulate_frames
-from frontends.simulate import SimOptions, simulate, studentdata_dict, write_studentdata
+from frontends.core.flight import Flight, Tags, Truth
+from frontends.core.geometry import rotation_angle
+from frontends.core.measurements import Frame, ImuSamples
+from frontends.logs import read_flight
+from frontends.sim import trajectory as tr
+from frontends.sim.frames import simulate_frames
+from frontends.sim.simulate import SimOptions, simulate
+from frontends.sim.studentdata import studentdata_dict, write_studentdata
 from graph.runner import run
 
 ESTIMATORS = ["ekf", "smoother_online", "smoother"]

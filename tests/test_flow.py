@@ -11,12 +11,20 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from frontends.calib import Calibration
 from frontends.config import FlowConfig
-from frontends.flow import (FlowTracker, adjoint_body_cam, detect_corners, inverse_depth,
-                            motion_field_matrix, ransac_iterations, ransac_twist, solve_twist,
-                            twist_cam_to_body, twist_from_tracks)
-from frontends.geometry import euler_to_R, make_T, skew, so3_exp, so3_log
+from frontends.core.calib import Calibration
+from frontends.core.geometry import euler_to_R, make_T, skew, so3_exp, so3_log
+from frontends.flow.tracker import FlowTracker, detect_corners
+from frontends.flow.twist import (
+    adjoint_body_cam,
+    inverse_depth,
+    motion_field_matrix,
+    ransac_iterations,
+    ransac_twist,
+    solve_twist,
+    twist_cam_to_body,
+    twist_from_tracks,
+)
 
 CALIB = Calibration()
 CAM = CALIB.camera
@@ -101,7 +109,7 @@ def test_exact_flow_field_gives_the_twist():
 def test_adjoint_agrees_with_finite_differences_of_a_known_motion():
     """Body truth from the trajectory; camera twist from a central difference of
     T_world_cam(t) = T_world_body(t) T_body_cam; the adjoint must map one onto the other."""
-    from frontends import trajectory
+    from frontends.sim import trajectory
     tr = trajectory.figure_eight()
     T_bc = CALIB.T_body_cam
     h = 1e-5
@@ -200,7 +208,7 @@ def test_nees_of_the_twist_with_pixel_noise_on_the_tracks():
 
 
 def test_detect_corners_are_spread_over_the_grid():
-    from frontends.render import render_image
+    from frontends.sim.render import render_image
     T_wc = make_T(euler_to_R([0.05, -0.03, 0.4]), [1.7, 1.3, 1.0]) @ CALIB.T_body_cam
     img = render_image(CALIB, T_wc, seed=1)
     for det in ("fast", "shi-tomasi"):
@@ -219,8 +227,8 @@ def test_detect_corners_are_spread_over_the_grid():
 
 @pytest.fixture(scope="module")
 def sim_flight():
-    from frontends import trajectory
-    from frontends.simulate import SimOptions, simulate
+    from frontends.sim import trajectory
+    from frontends.sim.simulate import SimOptions, simulate
     return simulate(trajectory.figure_eight(duration=4.0), opts=SimOptions(seed=11, imu=False))
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from frontends.flight import Flight, Tags
+from frontends.core.flight import Flight, Tags
 from frontends.imu import ImuStream
 
 

@@ -1,5 +1,5 @@
 """Nothing lost: a run stages every output in its own run folder and shows it by one rename
-(graph.rundir); Ctrl-C during ``tagsmooth run`` leaves either the complete previous outputs or the
+(graph.outputs.rundir); Ctrl-C during ``tagsmooth run`` leaves either the complete previous outputs or the
 complete new ones (never a mix, never a partial or staging file), says which on stderr and exits
 130; a second run into the same directory replaces the first one whole.
 
@@ -21,12 +21,13 @@ from pathlib import Path
 
 import pytest
 
-import graph.io
-import graph.rundir
-from frontends.simulate import SimOptions, simulate, write_studentdata
-from frontends.trajectory import figure_eight
-from graph.cli import main
-from graph.rundir import HOME, RunDir, check_run_dir, read_manifest
+import graph.outputs.contract
+import graph.outputs.rundir
+from frontends.sim.simulate import SimOptions, simulate
+from frontends.sim.studentdata import write_studentdata
+from frontends.sim.trajectory import figure_eight
+from graph.app.cli import main
+from graph.outputs.rundir import HOME, RunDir, check_run_dir, read_manifest
 
 NOTHING = "tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)"
 COMPLETE = re.compile(r"tagsmooth: interrupted: the outputs in (.+) are complete \(this run's\)")
@@ -36,9 +37,9 @@ COMPLETE = re.compile(r"tagsmooth: interrupted: the outputs in (.+) are complete
 def no_figures():
     """In-process runs skip the figures (~2 s a run; they go through the same staging as every
     other file). The ``tagsmooth run`` processes draw them."""
-    import graph.report
+    import graph.outputs.report
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.report, "figures", lambda result, errs, truth: {})
+        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
         yield
 
 
@@ -91,7 +92,7 @@ def assert_complete_run(out: Path, estimators):
     assert sorted(p.stem for p in (out / "trajectories").iterdir()) == sorted(estimators)
     for name in estimators:
         lines = (out / "trajectories" / f"{name}.csv").read_text().splitlines()
-        assert lines[0] == graph.io.CSV_HEADER and len(lines) - 1 == m["estimates"][name]["frames_total"]
+        assert lines[0] == graph.outputs.contract.CSV_HEADER and len(lines) - 1 == m["estimates"][name]["frames_total"]
     assert (out / "report.html").read_text().rstrip().endswith("</html>")
     json.loads((out / "config.json").read_text())
     check_run_dir(out)
@@ -107,7 +108,7 @@ def previous_run(log: Path, out: Path, estimators=("vision", "ekf")) -> dict:
 # ---- a real process ------------------------------------------------------------------------------
 def _command():
     exe = Path(sys.executable).with_name("tagsmooth")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "graph.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "graph.app.cli"]
 
 
 class Proc:
@@ -245,7 +246,7 @@ def test_sigint_during_the_commit_is_held_until_it_is_complete(logs, tmp_path, m
         moved.append(Path(dst))
         return real(src, dst)
 
-    monkeypatch.setattr(graph.rundir.os, "replace", replace_and_ctrl_c)
+    monkeypatch.setattr(graph.outputs.rundir.os, "replace", replace_and_ctrl_c)
     capsys.readouterr()
     assert main(["-q", "run", str(logs / "short.mat"), "--out", str(out), "--estimators", "vision", "ekf"]) == 130
     err = capsys.readouterr().err.strip().splitlines()
@@ -265,7 +266,7 @@ def test_one_rename_switches_the_run(logs, tmp_path, monkeypatch):
         renames.append(Path(dst))
         return real(src, dst)
 
-    monkeypatch.setattr(graph.rundir.os, "replace", spy)
+    monkeypatch.setattr(graph.outputs.rundir.os, "replace", spy)
     for _ in range(2):
         renames.clear()
         assert main(["-q", "run", str(logs / "short.mat"), "--out", str(out), "--estimators", "vision", "ekf"]) == 0

@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from frontends import kernels as K
-from frontends.flow import motion_field_matrix
+from frontends.core import kernels as core_kernels
+from frontends.flow import kernels as K
+from frontends.flow.twist import motion_field_matrix
 
 
 def _system(rng, n=60, outliers=0.2, noise=1e-3):
@@ -111,9 +112,9 @@ def test_refit_twist_matches_a_numpy_loop():
 
 
 def test_predict_pixels_matches_the_numpy_motion_field():
-    from frontends.calib import Calibration
-    from frontends.flow import inverse_depth
-    from frontends.geometry import euler_to_R, make_T
+    from frontends.core.calib import Calibration
+    from frontends.core.geometry import euler_to_R, make_T
+    from frontends.flow.twist import inverse_depth
     rng = np.random.default_rng(4)
     cam = Calibration().camera
     p0 = rng.uniform([0, 0], [376, 240], (50, 2)).astype(np.float32)
@@ -168,6 +169,6 @@ def test_covariance_status_agrees_with_numpy_and_lapack():
         sym = finite and (np.abs(C - C.T) <= 1e-12 + 1e-6 * np.abs(C.T)).all()
         pd = sym and dpotrf(C, lower=1)[1] == 0
         expect = 1 if not finite else 2 if not sym else 3 if not pd else 0
-        assert K.covariance_status(C) == expect, (kind, C)
-    assert K.covariance_status(np.diag([1.0, 1, 1, 1, 1, 0])) == 3
-    assert K.all_finite(np.eye(4)[:3, 3]) and not K.all_finite(np.array([0.0, np.nan]))
+        assert core_kernels.covariance_status(C) == expect, (kind, C)
+    assert core_kernels.covariance_status(np.diag([1.0, 1, 1, 1, 1, 0])) == 3
+    assert core_kernels.all_finite(np.eye(4)[:3, 3]) and not core_kernels.all_finite(np.array([0.0, np.nan]))

@@ -6,7 +6,7 @@ named python3 whose argv is ``sys.executable``, put first on JUPYTER_PATH (an in
 kernel of another environment would otherwise win); every execution also asks the kernel for its
 ``sys.executable`` and ``sys.prefix`` and the tests compare them with ours.
 
-Also here: the helpers the notebooks call (``graph.evaluate.rmse_windows``,
+Also here: the helpers the notebooks call (``graph.evaluation.rmse_windows``,
 ``comparison``, ``metrics_table``) against independent computations.
 """
 import ast
@@ -23,11 +23,13 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-from frontends.flight import Truth  # noqa: E402
-from frontends.geometry import so3_exp  # noqa: E402
-from graph import evaluate, plots  # noqa: E402
-from graph.estimate import TrajectoryEstimate  # noqa: E402
-from graph.evaluate import errors, metrics  # noqa: E402
+from frontends.core.flight import Truth  # noqa: E402
+from frontends.core.geometry import so3_exp  # noqa: E402
+from graph.estimators.base import TrajectoryEstimate  # noqa: E402
+from graph.evaluation import metrics as evaluate  # noqa: E402
+from graph.evaluation.errors import errors  # noqa: E402
+from graph.evaluation.metrics import metrics  # noqa: E402
+from graph.outputs import plots  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"

@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 
 from frontends.config import Config
-from frontends.flight import Flight, Tags, VisionEstimates
-from frontends.flow import adjoint_body_cam
-from frontends.geometry import make_T, pose_error, so3_exp, so3_log
+from frontends.core.flight import Flight, Tags, VisionEstimates
+from frontends.core.geometry import make_T, pose_error, so3_exp, so3_log
+from frontends.flow.twist import adjoint_body_cam
 from frontends.pipeline import STAGES, FramePipeline, frames_list
 
 
 @pytest.fixture(scope="module")
 def flight():
-    from frontends import trajectory
-    from frontends.simulate import SimOptions, simulate
+    from frontends.sim import trajectory
+    from frontends.sim.simulate import SimOptions, simulate
     return simulate(trajectory.figure_eight(duration=3.0), opts=SimOptions(seed=21, wrong_id_rate=0.03))
 
 
@@ -80,12 +80,14 @@ def test_detection_from_images_when_the_log_has_none(flight):
 def test_warm_up_compiles_every_kernel_a_flight_uses(flight):
     """After warm_up, a flight through the frontends compiles nothing more: the one-time numba
     compilation (~20 s on a machine's first run) is never timed as a frame's processing."""
-    from frontends import kernels
+    from frontends.core import kernels as core_kernels
+    from frontends.flow import kernels as flow_kernels
     from frontends.pipeline import warm_up
+    from frontends.tags import kernels as tag_kernels
 
     def signatures():
-        return {n: len(getattr(kernels, n).signatures) for n in kernels.__all__
-                if hasattr(getattr(kernels, n), "signatures")}
+        return {n: len(getattr(k, n).signatures) for k in (core_kernels, flow_kernels, tag_kernels) for n in k.__all__
+                if hasattr(getattr(k, n), "signatures")}
     assert warm_up(flight.calib, Config()) >= 0.0
     before = signatures()
     assert before["tag_fit"] and before["refit_twist"] and before["covariance_status"]
@@ -140,8 +142,8 @@ def test_twist_uses_a_propagated_pose_when_the_previous_frame_has_none(flight):
 def _vision_flight(n=200, seed=0):
     """A measurement-level flight from a known trajectory: the course files' camera-frame
     velocities are built from the body truth with the inverse adjoint."""
-    from frontends import trajectory
-    from frontends.calib import Calibration
+    from frontends.core.calib import Calibration
+    from frontends.sim import trajectory
     calib = Calibration()
     t = 0.02 + 0.02 * np.arange(n)
     s = trajectory.lawnmower().sample(t)
@@ -184,8 +186,8 @@ def test_measurement_level_flight():
 def test_real_course_flight(rob6213):
     """The course vision estimates for flight 1: body velocities from the camera-frame ones
     agree with Vicon (DATA.md: ~5 cm/s per axis, which confirms the frame and the adjoint)."""
-    from frontends.readers import read_vision
-    from frontends.calib import Calibration
+    from frontends.core.calib import Calibration
+    from frontends.logs.vision import read_vision
     calib = Calibration.from_parameters_txt(rob6213 / "parameters.txt")
     fl = read_vision(rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat", calib=calib)
     frames = frames_list(fl)

@@ -25,15 +25,17 @@ import scipy.io
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from frontends import FlightError
-from frontends.calib import Calibration
-from frontends.flight import Flight, Tags, Truth
-from frontends.geometry import euler_to_R, make_T, rotation_angle
+from frontends.core.calib import Calibration
+from frontends.core.errors import FlightError
+from frontends.core.flight import Flight, Tags, Truth
+from frontends.core.geometry import euler_to_R, make_T, rotation_angle
 from frontends.imu import ImuStream
-from frontends.readers import load_flight, read_flight, save_flight
-from frontends.simulate import SimOptions, simulate, studentdata_dict, write_studentdata
-from frontends.tagpose import estimate_tag_pose
-from frontends.trajectory import figure_eight
+from frontends.logs import read_flight
+from frontends.logs.npz import load_flight, save_flight
+from frontends.sim.simulate import SimOptions, simulate
+from frontends.sim.studentdata import studentdata_dict, write_studentdata
+from frontends.sim.trajectory import figure_eight
+from frontends.tags.pose import estimate_tag_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 CALIB = Calibration.default()
@@ -338,7 +340,7 @@ def test_imu_stream_on_random_samples_never_raises(samples, t0, span):
 
 # ---- safe by construction ------------------------------------------------------------------------------
 def _sources():
-    # graph/sweep.py may use dask's networking (a local cluster) for parameter sweeps: excluded
+    # graph/sweep/ may use dask's networking (a local cluster) for parameter sweeps: excluded
     # from the network check, on purpose and only there
     return [p for d in ("frontends", "graph") for p in sorted((ROOT / d).rglob("*.py"))]
 
@@ -357,7 +359,7 @@ def test_no_pickle_anywhere():
 def test_no_network_modules():
     bad = []
     for p in _sources():
-        if p.relative_to(ROOT).as_posix() == "graph/sweep.py":
+        if p.relative_to(ROOT).parts[:2] == ("graph", "sweep"):
             continue
         for m in re.finditer(r"^\s*(import|from)\s+(socket|urllib|requests|http\.client|httpx|aiohttp|ftplib|"
                              r"smtplib|xmlrpc|paramiko)\b", p.read_text(), flags=re.M):

@@ -8,14 +8,18 @@ import numpy as np
 import pytest
 import scipy.io
 
-from frontends import FlightError
 from frontends.config import Config
-from frontends.flight import Truth
-from frontends.geometry import rotation_angle, so3_log
-from frontends.readers import (load_flight, read_flight, read_studentdata, read_vicon,
-                               read_vision, save_flight, truth_from_vicon)
-from frontends.simulate import SimOptions, simulate, studentdata_dict, write_studentdata
-from frontends.trajectory import figure_eight, hover
+from frontends.core.errors import FlightError
+from frontends.core.flight import Truth
+from frontends.core.geometry import rotation_angle, so3_log
+from frontends.logs import read_flight
+from frontends.logs.npz import load_flight, save_flight
+from frontends.logs.studentdata import read_studentdata
+from frontends.logs.vicon import read_vicon, truth_from_vicon
+from frontends.logs.vision import read_vision
+from frontends.sim.simulate import SimOptions, simulate
+from frontends.sim.studentdata import studentdata_dict, write_studentdata
+from frontends.sim.trajectory import figure_eight, hover
 
 
 # ---- generated files ---------------------------------------------------------------------------
@@ -89,7 +93,7 @@ def test_drpy_instead_of_omg(tmp_path, base, caplog):
 def test_acc_in_g_detected_converted_and_logged(tmp_path, base, caplog):
     p = tmp_path / "g.mat"
     write_studentdata(base, p, acc_in_g=True)
-    with caplog.at_level("INFO", logger="frontends.readers"):
+    with caplog.at_level("INFO", logger="frontends.logs"):
         f = read_flight(p)
     np.testing.assert_allclose(f.accel, base.accel, rtol=1e-12)
     assert f.meta["accel_unit_in_file"] == "g"
@@ -379,7 +383,7 @@ def test_real_vision_agrees_with_vicon_as_data_md_says(real):
     T = real.vision.T_world_body
     pos_mm = 1e3 * _rmse(T[:, :3, 3] - tr.p_world_body)
     np.testing.assert_allclose(pos_mm, [9.5, 13.8, 5.3], atol=0.5)
-    from frontends.geometry import R_to_euler
+    from frontends.core.geometry import R_to_euler
     d = R_to_euler(T[:, :3, :3]) - R_to_euler(tr.R_world_body)
     ang = _rmse(np.angle(np.exp(1j * d)))
     np.testing.assert_allclose(ang, [0.009, 0.006, 0.016], atol=0.0015)

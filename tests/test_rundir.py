@@ -13,10 +13,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from frontends.simulate import SimOptions, simulate, write_studentdata
-from frontends.trajectory import figure_eight
-from graph.cli import main
-from graph.rundir import HOME, OutputError, RunDir, check_run_dir, read_manifest
+from frontends.sim.simulate import SimOptions, simulate
+from frontends.sim.studentdata import write_studentdata
+from frontends.sim.trajectory import figure_eight
+from graph.app.cli import main
+from graph.outputs.rundir import HOME, OutputError, RunDir, check_run_dir, read_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,8 +31,8 @@ def log(tmp_path_factory):
 
 @pytest.fixture(autouse=True)
 def _no_figures(monkeypatch):
-    import graph.report
-    monkeypatch.setattr(graph.report, "figures", lambda result, errs, truth: {})
+    import graph.outputs.report
+    monkeypatch.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
 
 
 def run(*args) -> int:
@@ -203,7 +204,7 @@ def test_refusals_are_output_errors(tmp_path):
 WRITER = textwrap.dedent("""
     import signal, sys, time
     sys.path.insert(0, {root!r})
-    from graph.rundir import InterruptedAfterCommit, RunDir, Terminated, OutputError
+    from graph.outputs.rundir import InterruptedAfterCommit, RunDir, Terminated, OutputError
     def term(s, f):
         raise Terminated()
     signal.signal(signal.SIGTERM, term)
@@ -277,8 +278,8 @@ def test_interleaved_runs_and_sigterm_always_show_one_whole_run(tmp_path_factory
         seen.add(s)
     rcs = {k: p.wait() for k, p in procs.items()}
     outs = {k: p.stdout.read() for k, p in procs.items()}
-    for k, rc in rcs.items():                       # -15: killed while Python started, before any file
-        assert rc in (0, 1, 143) or (rc == -signal.SIGTERM and not outs[k]), (rcs, outs)
+    for k, rc in rcs.items():      # -15: killed while Python starts (before the handler) or shuts down
+        assert rc in (0, 1, 143) or (rc == -signal.SIGTERM and (not outs[k] or "committed" in outs[k])), (rcs, outs)
     committed = [k for k in ("a", "b") if "committed" in outs[k]]
     final = shown(out)
     if committed:

@@ -5,16 +5,23 @@ import numpy as np
 import pytest
 import scipy.io
 
-from frontends import FlightError
-from frontends import demo as demo_mod
-from frontends.calib import Calibration, Camera
 from frontends.config import ImuNoise
-from frontends.geometry import R_to_euler, inv_T, make_T, rotation_angle, euler_to_R
-from frontends.readers import read_flight
-from frontends.render import MatRenderer, aruco_dictionary, get_renderer
-from frontends.simulate import (SimOptions, packet_times, parse_trajectory, simulate,
-                                write_studentdata)
-from frontends.trajectory import figure_eight, hover, lawnmower
+from frontends.core.calib import Calibration, Camera
+from frontends.core.errors import FlightError
+from frontends.core.geometry import (
+    R_to_euler,
+    euler_to_R,
+    inv_T,
+    make_T,
+    rotation_angle,
+)
+from frontends.logs import read_flight
+from frontends.sim import demo as demo_mod
+from frontends.sim.render import MatRenderer, aruco_dictionary, get_renderer
+from frontends.sim.simulate import SimOptions, packet_times, simulate
+from frontends.sim.studentdata import write_studentdata
+from frontends.sim.trajectory import figure_eight, hover, lawnmower
+from frontends.sim.trajectory_spec import parse_trajectory
 
 DATA_MD_FIELDS = ("is_ready", "t", "img", "id", "p0", "p1", "p2", "p3", "p4", "rpy", "omg", "acc")
 NOISELESS_IMU = ImuNoise(gyro_sigma=0.0, accel_sigma=0.0, gyro_bias_walk=0.0, accel_bias_walk=0.0)
@@ -479,7 +486,7 @@ def test_demo_flight_cache(tmp_path, monkeypatch):
     assert len(calls) == 2 and path.stat().st_size > 1000
     _assert_same_flight(a, c)
     demo_mod._MEMO.clear()
-    from frontends.readers import save_flight
+    from frontends.logs.npz import save_flight
     stale = simulate(hover(duration=0.3), opts=SimOptions(images=False, seed=1))
     stale.meta.update(demo_version=demo_mod.DEMO_VERSION, sim_version=-1)
     save_flight(stale, path)                         # written by another simulator: regenerated

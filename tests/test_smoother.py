@@ -4,14 +4,15 @@ import gtsam
 import numpy as np
 import pytest
 
-from frontends import trajectory as tr
 from frontends.config import Config
-from frontends.geometry import rotation_angle
-from frontends.measurements import Frame
-from frontends.simmeas import simulate_frames
-from graph import noise
-from graph.estimate import feed
-from graph.smoother import Smoother, smooth_offline
+from frontends.core.geometry import rotation_angle
+from frontends.core.measurements import Frame
+from frontends.sim import trajectory as tr
+from frontends.sim.frames import simulate_frames
+from graph.estimators.base import feed
+from graph.estimators.smoother import models as noise
+from graph.estimators.smoother.offline import smooth_offline
+from graph.estimators.smoother.online import Smoother
 
 
 def _err(est, sim, rows=None):
@@ -58,7 +59,7 @@ def test_imu_integration_is_exact_for_a_held_sample():
     cfg = Config()
     pim = gtsam.PreintegratedCombinedMeasurements(noise.pim_params(cfg, True))
     w, f, dt = np.array([0.8, -0.5, 1.2]), np.array([0.5, -0.3, 9.9]), 0.04
-    from frontends.measurements import ImuSamples
+    from frontends.core.measurements import ImuSamples
     noise.integrate(pim, ImuSamples(0.0, dt, [0.0], w[None], f[None]))
     n = 20000
     h = dt / n
@@ -164,7 +165,7 @@ def test_duplicate_time_stamp_and_degenerate_covariance_do_not_escape():
     nearly singular: whatever gtsam makes of it, add() never raises."""
     sim = simulate_frames(tr.hover(duration=4.0), seed=6, imu=False)
     frames = list(sim.frames)
-    from frontends.measurements import TagPose
+    from frontends.core.measurements import TagPose
     f = frames[100]
     frames.insert(101, Frame(f.k, f.t, f.tag_pose, f.twist, None))
     tp = frames[150].tag_pose
@@ -220,7 +221,7 @@ def test_state_conventions():
     np.linalg.cholesky(s.cov)
     isam = sm._backend
     i = sm._n - 1
-    from gtsam.symbol_shorthand import X, V
+    from gtsam.symbol_shorthand import V, X
     np.testing.assert_allclose(s.cov[:6, :6], isam.marginalCovariance(X(i)), rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(s.cov[6:, 6:], isam.marginalCovariance(V(i)), rtol=1e-6, atol=1e-12)
     jm = isam.jointMarginalCovariance([X(i), V(i)])

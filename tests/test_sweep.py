@@ -1,6 +1,6 @@
 """Sweeps on Dask (issue 8): a real LocalCluster (no mocks), a worker killed mid-sweep, resume.
 
-Flights are 3 s measurement-level simulations (frontends.simmeas) so a run costs well under a
+Flights are 3 s measurement-level simulations (frontends.sim.frames) so a run costs well under a
 second; the cluster is started once for the module.
 """
 from __future__ import annotations
@@ -16,10 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from frontends import FlightError  # noqa: E402
-from graph import sweep  # noqa: E402
-from graph.evaluate import chi2_interval  # noqa: E402
-from graph.sweep import FlightSpec, Scenario, SweepSpec, grid, monte_carlo, random_settings, run_sweep  # noqa: E402
+from frontends.core.errors import FlightError  # noqa: E402
+from graph.app import sweep_cli as sweep  # noqa: E402
+from graph.evaluation.stats import chi2_interval  # noqa: E402
+from graph.sweep import execute as sweep_execute  # noqa: E402
+from graph.sweep import spec as sweep_spec  # noqa: E402
+from graph.sweep.execute import monte_carlo, run_sweep  # noqa: E402
+from graph.sweep.spec import FlightSpec, Scenario, SweepSpec, grid, random_settings  # noqa: E402
 
 BOTH = ("vision", "ekf", "smoother_online", "smoother")
 SCEN = Scenario("figure8", duration=3.0)
@@ -43,7 +46,7 @@ def read_csv(path) -> list:
 @pytest.fixture(scope="module")
 def client():
     from dask.distributed import Client
-    cluster = sweep._cluster(2)
+    cluster = sweep_execute._cluster(2)
     c = Client(cluster)
     yield c
     c.close()
@@ -98,7 +101,7 @@ def test_run_keys_stable_distinct_and_versioned(monkeypatch):
     default = spec_of(1, [{}]).tasks()[0]["key"]
     assert spec_of(1, [{"imu.gyro_sigma": ImuNoise().gyro_sigma}]).tasks()[0]["key"] == default
     assert spec_of(1, [{"imu.gyro_sigma": 3 * ImuNoise().gyro_sigma}]).tasks()[0]["key"] != default
-    monkeypatch.setattr(sweep, "tagsmooth_version", lambda: "9.9.9")
+    monkeypatch.setattr(sweep_spec, "tagsmooth_version", lambda: "9.9.9")
     assert not set(k1) & {t["key"] for t in s1.tasks()}  # a new version redoes everything
 
 

@@ -1,4 +1,4 @@
-"""Tag pose from homography (frontends.tagpose) and AprilTag detection (frontends.detect).
+"""Tag pose from homography (frontends.tags.pose) and AprilTag detection (frontends.tags.detect).
 
 What must hold: exact corners give the true pose (1e-6 m, 1e-6 rad); the reprojection Jacobian
 matches a central difference on the manifold; with pixel noise the covariance is honest (mean
@@ -9,12 +9,17 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from frontends.calib import Calibration, Camera
 from frontends.config import TagPoseConfig
-from frontends.detect import detect_tags, diagonal_centre
-from frontends.geometry import euler_to_R, inv_T, make_T, pose_error, so3_exp
-from frontends.tagpose import (estimate_tag_pose, homography_dlt, pose_from_homography,
-                               refine_pose, reprojection)
+from frontends.core.calib import Calibration, Camera
+from frontends.core.geometry import euler_to_R, inv_T, make_T, pose_error, so3_exp
+from frontends.tags.detect import detect_tags, diagonal_centre
+from frontends.tags.pose import (
+    estimate_tag_pose,
+    homography_dlt,
+    pose_from_homography,
+    refine_pose,
+    reprojection,
+)
 
 CALIB = Calibration()
 
@@ -329,7 +334,7 @@ def test_pixel_path_and_normalize_path_agree():
 
 
 def test_ids_of_any_integer_type_negative_ids_and_a_mat_not_starting_at_zero():
-    from frontends.calib import TagMap
+    from frontends.core.calib import TagMap
     rng = np.random.default_rng(18)
     T, ids, px = frames_with_tags(rng, 1, min_tags=3)[0]
     noisy = px + rng.normal(0, 0.5, px.shape)
@@ -350,7 +355,7 @@ def test_ids_of_any_integer_type_negative_ids_and_a_mat_not_starting_at_zero():
 def test_alternating_calibrations_use_their_own_constants():
     """Per-calibration constants are cached by object: alternating two calibrations must give
     each its own (exact) pose."""
-    from frontends.calib import course_T_body_cam
+    from frontends.core.calib import course_T_body_cam
     other = Calibration(T_body_cam=course_T_body_cam((0.02, 0.01, -0.05), yaw=-np.pi / 3))
     rng = np.random.default_rng(19)
     for T, _, _ in frames_with_tags(rng, 6, min_tags=2):
@@ -367,7 +372,7 @@ def test_gauss_newton_step_is_the_right_perturbation_of_the_jacobian():
     """The compiled Gauss-Newton steps by R' = R Exp(dtheta), p' = p + R drho (kernels.so3_exp),
     the retraction the reprojection Jacobian is defined for (geometry.so3_exp); a step that is
     below tol is applied without a new evaluation, its residual moved by J delta."""
-    from frontends import kernels
+    from frontends.tags import kernels
     rng = np.random.default_rng(20)
     for d in (rng.normal(0, 0.3, 3), rng.normal(0, 1e-9, 3), np.r_[0, 0, 1e-20], np.zeros(3)):
         np.testing.assert_allclose(kernels.so3_exp(*d), so3_exp(d), atol=1e-15)
@@ -385,7 +390,7 @@ def test_gauss_newton_step_is_the_right_perturbation_of_the_jacobian():
 
 
 def test_tag_pose_rejects_a_covariance_that_is_not_symmetric_positive_definite():
-    from frontends.measurements import TagPose
+    from frontends.core.measurements import TagPose
     T = np.eye(4)
     M = np.random.default_rng(21).normal(size=(6, 6))
     C = M @ M.T + np.eye(6)
@@ -418,7 +423,7 @@ def _truth_px(T_world_body, ids):
 
 
 def test_detector_finds_the_tags_with_corners_within_one_pixel():
-    from frontends.render import render_image
+    from frontends.sim.render import render_image
     rng = np.random.default_rng(14)
     errs, found, expected = [], 0, 0
     for i, (T, ids, _) in enumerate(frames_with_tags(rng, 12, min_tags=2, tilt=0.1)):
@@ -436,8 +441,8 @@ def test_detector_finds_the_tags_with_corners_within_one_pixel():
 
 def test_detector_output_matches_given_corners_order_and_rejects_off_mat():
     """RGB input, p0..p4 order (a pose from detected corners agrees with the truth)."""
-    from frontends.calib import TagMap
-    from frontends.render import render_image
+    from frontends.core.calib import TagMap
+    from frontends.sim.render import render_image
     rng = np.random.default_rng(15)
     T, ids, _ = frames_with_tags(rng, 1, min_tags=4, tilt=0.05)[0]
     img = render_image(CALIB, T @ CALIB.T_body_cam, seed=3)
@@ -456,8 +461,8 @@ def test_detector_output_matches_given_corners_order_and_rejects_off_mat():
 
 def test_pose_from_simulated_images_is_accurate_and_its_nees_is_reported():
     """Detection + tag pose on the images `simulate` renders (blur, sensor noise)."""
-    from frontends import trajectory
-    from frontends.simulate import SimOptions, simulate
+    from frontends.sim import trajectory
+    from frontends.sim.simulate import SimOptions, simulate
     fl = simulate(trajectory.figure_eight(duration=3.0), opts=SimOptions(seed=4, jitter=False))
     T_true = make_T(fl.meta["true_R_world_body"], fl.meta["true_p_world_body"])
     pos, rot, nees = [], [], []

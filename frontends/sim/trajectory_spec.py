@@ -1,0 +1,56 @@
+"""Trajectories named on the command line: presets with overrides, or replay files.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from frontends.core.errors import FlightError
+from frontends.sim.trajectory import PRESETS, Trajectory, make, replay
+
+
+# ---------------------------------------------------------------------------------------------
+# trajectories from the command line
+# ---------------------------------------------------------------------------------------------
+def parse_trajectory(spec: str, duration: float | None = None, height: float | None = None) -> Trajectory:
+    """A preset name (``figure8``), a preset with overrides (``figure8:duration=10,height=1.5``),
+    or the path of a replay file (``t x y z roll pitch yaw`` per row).
+
+    ``duration``/``height`` (when not None) override the preset's (and the spec's) values; a
+    replay can be shortened but not lengthened, and its height is the recorded one.
+    """
+    spec = str(spec).strip()
+    name, _, args = spec.partition(":")
+    if name in PRESETS:
+        kw = {}
+        for item in filter(None, (a.strip() for a in args.split(","))):
+            key, eq, val = item.partition("=")
+            if not eq:
+                raise FlightError(f"trajectory: {spec!r}: expected key=value, got {item!r}")
+            try:
+                kw[key.strip()] = float(val)
+            except ValueError:
+                raise FlightError(f"trajectory: {spec!r}: {key.strip()}: not a number: {val!r}") from None
+        if duration is not None:
+            kw["duration"] = float(duration)
+        if height is not None:
+            kw["height"] = float(height)
+        if not kw.get("duration", 1.0) > 0:
+            raise FlightError(f"trajectory: {spec!r}: duration must be > 0, got {kw['duration']}")
+        try:
+            return make(name, **kw)
+        except TypeError as e:
+            raise FlightError(f"trajectory: {spec!r}: {_first_line(e)}") from None
+    if Path(spec).is_file():
+        traj = replay(spec)
+        if height is not None:
+            raise FlightError(f"trajectory: {spec}: a replay flies at its recorded height (no height override)")
+        if duration is not None:
+            if not 0 < duration <= traj.duration + 1e-9:
+                raise FlightError(f"trajectory: {spec}: duration {duration} s outside the recording (0, {traj.duration:.3f}] s")
+            traj.duration = float(duration)
+        return traj
+    raise FlightError(f"trajectory: {spec!r} is neither a preset ({', '.join(PRESETS)}) nor an existing file")
+
+
+def _first_line(e) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__

@@ -1,0 +1,345 @@
+"""``tagsmooth bench``: what the online pipeline and the smoothers cost (issue 6).
+
+Measured in one run on one machine, so the ratios are meaningful even on a shared, noisy box
+(the load average is recorded before and after; OpenCV is held to one thread: "one core"):
+
+- per-stage time per frame (median / p90 / p99): read (per frame of the flight file, when one is
+  given), detection, tag pose, flow (corners, KLT, RANSAC), IMU, smoother update (iSAM2 update +
+  reading the new state) and its marginal covariance (``SmootherConfig.online_cov``) separately,
+  the EKF step; the real-time factor (flight duration / processing time) of the frontends alone,
+  of frontends + EKF, of frontends + iSAM2 (the online pipeline) and of frontends + EKF + iSAM2
+  (both estimators, as ``tagsmooth run`` compares them); peak memory (max RSS);
+- pipeline / floor: the online pipeline per frame against the bare OpenCV work on the same
+  frames -- FAST corners (the tracker's detector and threshold, its corner budget) in frame k-1
+  and one forward pyramidal KLT of them into frame k (the tracker's window, levels and
+  stopping criteria) on every frame, which no optical-flow implementation can avoid;
+- incremental / batch: iSAM2's per-frame cost around frame N (update + estimate + marginal
+  covariance) against re-solving the graph of the first N frames in batch (Levenberg-Marquardt,
+  no marginals), at N = 1,000 and 5,000, and the largest position difference between iSAM2's
+  current solution and the batch solution;
+- scaling on measurement-level simulated flights (``frontends.sim.frames``; no images): per-frame
+  cost of fixed-lag and of full iSAM2 around the start and the end of 1, 5, 20 minute flights,
+  and the offline batch smoother (with marginals) on 1, 5 and 10 minutes, each in a child
+  process so that its time and peak memory are its own. Full iSAM2 is skipped at 20 minutes
+  (it grows without bound: that is what fixed-lag is for), offline at 20 minutes (the 10-minute
+  figure is the target).
+
+``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
+and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
+numbers then mean little).
+The scripts tests/bench_frontends.py and tests/bench_estimators.py give more detail per module.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _stats(v) -> dict:
+    v = 1e3 * np.asarray(v, dtype=float)
+    if v.size == 0:
+        return {"median_ms": None, "p90_ms": None, "p99_ms": None, "n": 0}
+    return {"median_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90)),
+            "p99_ms": float(np.percentile(v, 99)), "n": int(v.size)}
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process (MB): VmHWM of /proc/self/status where there is one
+    (it starts afresh at exec; ru_maxrss keeps the high-water mark of the parent a child was
+    forked from), else ru_maxrss."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _load() -> list:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+# ----------------------------------------------------------------------------------------------
+# Images: the online pipeline and its OpenCV floor
+
+def opencv_floor(flight, flow_cfg) -> list:
+    """Per-frame seconds of FAST corners in frame k-1 + one forward pyramidal KLT into frame k,
+    with the tracker's parameters (``FlowConfig``), on every pair of consecutive images."""
+    fast = cv2.FastFeatureDetector_create(flow_cfg.fast_threshold, True)
+    win = (int(flow_cfg.klt_win_px), int(flow_cfg.klt_win_px))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(flow_cfg.klt_iters), float(flow_cfg.klt_eps))
+    out, prev = [], None
+    for img in flight.images or []:
+        if img is None:
+            prev = None
+            continue
+        img = np.ascontiguousarray(img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
+        if prev is not None:
+            t0 = time.perf_counter()
+            kps = fast.detect(prev, None)
+            kps = sorted(kps, key=lambda k: -k.response)[: flow_cfg.max_corners]
+            pts = cv2.KeyPoint_convert(kps).reshape(-1, 1, 2)
+            if len(pts):
+                cv2.calcOpticalFlowPyrLK(prev, img, pts, None, winSize=win, maxLevel=int(flow_cfg.klt_levels),
+                                         criteria=crit)
+            out.append(time.perf_counter() - t0)
+        prev = img
+    return out
+
+
+def pipeline_bench(flight, config, label: str, use_detection="auto", repeat: int = 1) -> dict:
+    """The online path of ``tagsmooth run`` (graph.runner.run): frontends frame by frame, each
+    Frame fed to the EKF and online iSAM2; every part timed on its own, per frame.
+
+    repeat: run the flight this many times and keep the run with the least total time (the
+    machine's own speed swings by up to 2x within seconds on a shared VM; the least is the
+    run the neighbours disturbed least, the usual estimator of a cost, as timeit's min);
+    ``runs_total_s`` lists every run's total."""
+    from graph.runner import run
+
+    best, totals = None, []
+    for _ in range(max(1, int(repeat))):
+        r = run(flight, config, estimators=("ekf", "smoother_online"), mode="online", use_detection=use_detection)
+        tot = float(np.sum(r.frontend_frame_s) + np.sum(r.latencies["ekf"]) + np.sum(r.latencies["smoother_online"]))
+        totals.append(tot)
+        if best is None or tot < best[0]:
+            best = (tot, r)
+    result = best[1]
+    front, t_ekf, t_sm = result.frontend_frame_s, result.latencies["ekf"], result.latencies["smoother_online"]
+    sm_stats = result.stats["smoother_online"]
+    dur = float(flight.duration)
+    n = len(front)
+    tf, te, ts = float(np.sum(front)), float(np.sum(t_ekf)), float(np.sum(t_sm))
+    stages = {k: _stats(v) for k, v in result.frontend_timings.items() if v}
+    stages["frontends_per_frame"] = _stats(front)
+    stages["ekf_step"] = _stats(t_ekf)
+    stages["smoother_online_step"] = _stats(t_sm)          # update + estimate, cov included
+    stages["smoother_update"] = _stats(sm_stats["latency_s"])
+    stages["smoother_cov"] = _stats(sm_stats["cov_s"])
+    return {"label": label, "frames": n, "duration_s": dur, "use_detection": result.use_detection,
+            "runs_total_s": totals,
+            "frontends_s": tf, "ekf_s": te, "smoother_online_s": ts,
+            # the online pipeline a vehicle runs: frontends + iSAM2; the EKF (the comparison's
+            # baseline) on top of it, and in place of it
+            "real_time_factor": {"frontends": dur / tf, "frontends_ekf": dur / (tf + te),
+                                 "frontends_isam2": dur / (tf + ts), "frontends_ekf_isam2": dur / (tf + te + ts)},
+            "per_frame_ms": {"frontends": 1e3 * tf / n, "frontends_ekf": 1e3 * (tf + te) / n,
+                             "frontends_isam2": 1e3 * (tf + ts) / n, "frontends_ekf_isam2": 1e3 * (tf + te + ts) / n},
+            "stages": stages}
+
+
+# ----------------------------------------------------------------------------------------------
+# Measurement level: incremental vs batch, scaling
+
+def _frames(minutes: float, seed: int = 0, rate_hz: float = 50.0):
+    from frontends.sim import trajectory
+    from frontends.sim.frames import simulate_frames
+
+    traj = trajectory.lawnmower(duration=60.0 * minutes)
+    return simulate_frames(traj, rate_hz=rate_hz, seed=seed).frames
+
+
+def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:
+    """iSAM2 per-frame cost (update + estimate + marginal covariance; median of the 100 frames
+    before frame N) vs a batch re-solve (LM, no marginals) of the first N frames."""
+    from graph.estimators.base import step
+    from graph.estimators.smoother.offline import smooth_offline
+    from graph.estimators.smoother.online import Smoother
+
+    N = max(sizes)
+    frames = _frames(N / 50.0 / 60.0 + 0.05)[:N]
+    sm = Smoother(config, has_imu=True, mode="online")
+    lat, snap = [], {}
+    for k, f in enumerate(frames, 1):
+        lat.append(step(sm, f)[1])
+        if k in sizes:
+            snap[k] = sm.trajectory(with_cov=False).p_world_body.copy()
+    out = {}
+    for n in sizes:
+        t0 = time.perf_counter()
+        batch = smooth_offline(frames[:n], config, has_imu=True, with_cov=False)
+        t_batch = time.perf_counter() - t0
+        inc = float(np.median(lat[max(0, n - 100):n]))
+        d = np.linalg.norm(snap[n] - batch.p_world_body[:n], axis=1)
+        out[str(n)] = {"isam2_per_frame_ms": 1e3 * inc, "batch_resolve_ms": 1e3 * t_batch,
+                       "ratio": t_batch / inc, "max_position_diff_m": float(np.nanmax(d))}
+    return out
+
+
+def _online_scaling(config, frames, mode: str) -> dict:
+    from graph.estimators.base import feed
+    from graph.estimators.smoother.online import Smoother
+
+    sm = Smoother(config, has_imu=True, mode=mode)
+    rss0 = peak_rss_mb()
+    t0 = time.perf_counter()
+    _, lat = feed(sm, frames)
+    total = time.perf_counter() - t0
+    n, w = len(lat), min(1000, len(lat) // 2)
+    first, last = _stats(lat[:w]), _stats(lat[n - w:])
+    return {"total_s": total, "first_frames": first, "last_frames": last,
+            "last_over_first_median": last["median_ms"] / first["median_ms"],
+            "peak_rss_mb_before": rss0, "peak_rss_mb_after": peak_rss_mb()}
+
+
+def offline_child(minutes: float) -> dict:
+    """Offline batch smoother (with marginals) on a simulated flight: run in a child process."""
+    from frontends.config import Config
+    from graph.estimators.smoother.offline import smooth_offline
+
+    frames = _frames(minutes)
+    rss0 = peak_rss_mb()
+    t0 = time.perf_counter()
+    smooth_offline(frames, Config(), has_imu=True, with_cov=True)
+    return {"frames": len(frames), "offline_s": time.perf_counter() - t0,
+            "peak_rss_mb_frames_only": rss0, "peak_rss_mb": peak_rss_mb()}
+
+
+def _offline_in_child(minutes: float) -> dict:
+    code = f"import json; from graph.app.bench import offline_child; print(json.dumps(offline_child({minutes!r})))"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def smoother_scaling(config, minutes=(1, 5, 20), online_max=5, offline=(1, 5, 10)) -> dict:
+    out = {}
+    for m in minutes:
+        frames = _frames(m)
+        row = {"frames": len(frames), "fixed_lag": _online_scaling(config, frames, "fixed_lag")}
+        row["online_isam2"] = _online_scaling(config, frames, "online") if m <= online_max else "skipped"
+        out[f"{m}min"] = row
+        del frames
+    if len(minutes) > 1:
+        a, b = out[f"{minutes[0]}min"]["fixed_lag"], out[f"{minutes[-1]}min"]["fixed_lag"]
+        out["fixed_lag_longest_over_shortest"] = {
+            "last_frames_median": b["last_frames"]["median_ms"] / a["last_frames"]["median_ms"],
+            "mean_per_frame": (b["total_s"] / out[f"{minutes[-1]}min"]["frames"])
+            / (a["total_s"] / out[f"{minutes[0]}min"]["frames"])}
+    out["offline"] = {f"{m}min": _offline_in_child(m) for m in offline}
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+
+def _print_summary(r: dict) -> None:
+    p = lambda *a: print(*a, file=sys.stderr)
+    p(f"machine: {r['machine']['cpus']} cpus, OpenCV threads {r['machine']['cv2_threads']}, "
+      f"load average before {r['machine']['load_before']} after {r['machine']['load_after']}")
+    for key in ("given_corners", "detection"):
+        if key not in r:
+            continue
+        b = r[key]
+        rt = b["real_time_factor"]
+        p(f"{b['label']}: {b['frames']} frames, {b['duration_s']:.1f} s, best of {len(b['runs_total_s'])} runs "
+          f"({', '.join(f'{x:.1f}' for x in b['runs_total_s'])} s); real-time factor frontends {rt['frontends']:.1f}, "
+          f"+EKF {rt['frontends_ekf']:.1f}, +iSAM2 {rt['frontends_isam2']:.1f}, +EKF+iSAM2 {rt['frontends_ekf_isam2']:.1f}")
+        p("  stage                     median /    p90 /    p99 ms  (frames)")
+        for s, v in b["stages"].items():
+            if v["n"]:
+                p(f"  {s:24s} {v['median_ms']:7.3f} / {v['p90_ms']:7.3f} / {v['p99_ms']:7.3f}  ({v['n']})")
+    if "read" in r:
+        p(f"read: {r['read']['seconds']:.2f} s, {r['read']['per_frame_ms']:.3f} ms per frame")
+    if r.get("pipeline_over_floor"):
+        f = r["pipeline_over_floor"]
+        p(f"OpenCV floor (FAST + forward KLT) {r['opencv_floor']['median_ms']:.3f} ms median per frame; "
+          f"pipeline / floor (medians): frontends {f['frontends']:.2f}, +iSAM2 {f['frontends_isam2']:.2f}, "
+          f"+EKF+iSAM2 {f['frontends_ekf_isam2']:.2f}")
+    for n, v in r["incremental_vs_batch"].items():
+        p(f"incremental vs batch at {n} frames: iSAM2 {v['isam2_per_frame_ms']:.2f} ms/frame, batch re-solve "
+          f"{v['batch_resolve_ms']:.0f} ms, ratio {v['ratio']:.0f}, max position diff {1e3 * v['max_position_diff_m']:.3f} mm")
+    for m, row in r["scaling"].items():
+        if m == "fixed_lag_longest_over_shortest":
+            p(f"fixed-lag, longest / shortest flight: last-frames median x{row['last_frames_median']:.2f}, "
+              f"mean per frame x{row['mean_per_frame']:.2f}")
+            continue
+        if m == "offline":
+            for mm, o in row.items():
+                p(f"offline {mm} ({o['frames']} frames): {o['offline_s']:.1f} s, peak RSS {o['peak_rss_mb']:.0f} MB")
+            continue
+        for mode in ("fixed_lag", "online_isam2"):
+            v = row[mode]
+            if isinstance(v, str):
+                p(f"{m} {mode}: {v}")
+                continue
+            p(f"{m} {mode} ({row['frames']} frames): {v['total_s']:.1f} s, median first {v['first_frames']['median_ms']:.3f} "
+              f"/ last {v['last_frames']['median_ms']:.3f} ms (x{v['last_over_first_median']:.2f}), "
+              f"max RSS {v['peak_rss_mb_before']:.0f} -> {v['peak_rss_mb_after']:.0f} MB")
+
+
+def main(args) -> int:
+    from dataclasses import replace
+
+    from frontends.config import Config
+
+    cv2.setNumThreads(1)      # "one core": OpenCV's worker threads would use the second core
+    t_all = time.perf_counter()
+    config = Config()
+    quick = bool(getattr(args, "quick", False))
+    report = {"machine": {"python": sys.version.split()[0], "cpus": os.cpu_count(), "opencv": cv2.__version__,
+                          "cv2_threads": cv2.getNumThreads(), "load_before": _load()},
+              "quick": quick}
+    if args.flight:
+        from frontends.logs import read_flight
+        t0 = time.perf_counter()
+        flight = read_flight(args.flight, truth=getattr(args, "truth", None), config=config)
+        t_read = time.perf_counter() - t0
+        report["read"] = {"seconds": t_read, "per_frame_ms": 1e3 * t_read / max(len(flight), 1)}
+        report["flight"] = str(args.flight)
+    else:
+        from frontends.sim import trajectory
+        from frontends.sim.simulate import SimOptions, simulate
+        dur = 4.0 if quick else 60.0
+        flight = simulate(trajectory.figure_eight(duration=dur), None, SimOptions(seed=0))
+        report["flight"] = f"simulated figure-eight, {dur:.0f} s, 50 Hz, rendered images, given corners"
+    # 1. given corners (no detection; a vision file: its given pose and twist); 2. detection
+    # from the images
+    label = ("measurement level (given pose and twist)" if flight.vision is not None
+             else "given corners" if any(len(g) for g in flight.tags) else "frontends as configured")
+    repeat = max(1, int(getattr(args, "repeat", None) or (1 if quick else 3)))
+    report["repeat"] = repeat
+    report["given_corners"] = pipeline_bench(flight, config, label, use_detection="auto", repeat=repeat)
+    if flight.has_images:
+        from frontends.core.flight import Tags
+        if any(len(g) for g in flight.tags):
+            stripped = replace(flight, tags=[Tags.empty() for _ in flight.tags])
+            report["detection"] = pipeline_bench(stripped, config, "AprilTag detection from images", use_detection=True,
+                                                 repeat=repeat)
+        # the floor as often, its least median kept (the same rule as the pipeline's runs)
+        floor = min((opencv_floor(flight, config.flow) for _ in range(repeat)), key=lambda f: float(np.median(f)) if f else 0.0)
+        report["opencv_floor"] = _stats(floor)
+        if floor:
+            fm = float(np.median(floor))
+            b = report["given_corners"]
+            report["pipeline_over_floor"] = {
+                "frontends": b["stages"]["frontends_per_frame"]["median_ms"] / (1e3 * fm),
+                "frontends_isam2": (b["stages"]["frontends_per_frame"]["median_ms"]
+                                    + b["stages"]["smoother_online_step"]["median_ms"]) / (1e3 * fm),
+                "frontends_ekf_isam2": (b["stages"]["frontends_per_frame"]["median_ms"] + b["stages"]["ekf_step"]["median_ms"]
+                                        + b["stages"]["smoother_online_step"]["median_ms"]) / (1e3 * fm),
+                "frontends_mean": b["per_frame_ms"]["frontends"] / (1e3 * float(np.mean(floor))),
+            }
+    sizes = (200, 500) if quick else (1000, 5000)
+    report["incremental_vs_batch"] = incremental_vs_batch(config, sizes)
+    if quick:
+        report["scaling"] = smoother_scaling(config, (0.1, 0.2), online_max=1, offline=(0.1,))
+    else:
+        report["scaling"] = smoother_scaling(config, (1, 5, 20), online_max=5, offline=(1, 5, 10))
+    report["peak_rss_mb"] = peak_rss_mb()
+    report["machine"]["load_after"] = _load()
+    report["wall_s"] = time.perf_counter() - t_all
+    text = json.dumps(report, indent=2)
+    print(text)
+    _print_summary(report)
+    if args.out:
+        from graph.outputs.contract import atomic_write_bytes
+        atomic_write_bytes(Path(args.out) / "bench.json", (text + "\n").encode())
+    return 0

@@ -1,0 +1,204 @@
+"""``tagsmooth sweep``: its arguments and the command.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from frontends.core.errors import FlightError
+from graph.outputs.sweep_report import _fmt
+from graph.sweep.execute import run_sweep
+from graph.sweep.spec import (
+    LEVELS,
+    FlightSpec,
+    Scenario,
+    SweepSpec,
+    _merge,
+    check_setting,
+    dotted_to_nested,
+    grid,
+    random_settings,
+)
+
+log = logging.getLogger("tagsmooth")
+
+
+def parse_value(text: str):
+    """A setting value from the command line: int, float, true/false, or a string."""
+    t = text.strip()
+    if t.lower() in ("true", "false"):
+        return t.lower() == "true"
+    for conv in (int, float):
+        try:
+            return conv(t)
+        except ValueError:
+            pass
+    return t
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-39' -> 0..39; '1,3,10-12' -> [1, 3, 10, 11, 12]."""
+    out = []
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            if "-" in part[1:]:
+                a, b = part.split("-", 1) if not part.startswith("-") else part[1:].split("-", 1)
+                a, b = int(a), int(b)
+                if b < a:
+                    raise ValueError
+                out.extend(range(a, b + 1))
+            elif part:
+                out.append(int(part))
+        except ValueError:
+            raise FlightError(f"--seeds: {part!r} is not a seed or a range like 0-39") from None
+    if not out:
+        raise FlightError("--seeds: no seeds")
+    return list(dict.fromkeys(out))
+
+
+def _key_value(text: str, flag: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise FlightError(f"{flag} {text!r}: expected KEY=VALUE")
+    k, v = text.split("=", 1)
+    return k.strip(), v
+
+
+def parse_grid(items) -> dict:
+    axes = {}
+    for it in items or []:
+        k, v = _key_value(it, "--grid")
+        axes[k] = [parse_value(x) for x in v.split(",") if x.strip()]
+    return axes
+
+
+def parse_random(items) -> dict:
+    """'imu.gyro_sigma=log:1e-4:1e-2', 'smoother.huber_k=uniform:1:3', 'ekf.variant=filter1,filter2'."""
+    space = {}
+    for it in items or []:
+        k, v = _key_value(it, "--random")
+        head = v.split(":", 1)[0]
+        if head in ("log", "uniform"):
+            parts = v.split(":")
+            if len(parts) != 3:
+                raise FlightError(f"--random {it!r}: expected {head}:LO:HI")
+            try:
+                space[k] = (head, float(parts[1]), float(parts[2]))
+            except ValueError:
+                raise FlightError(f"--random {it!r}: LO and HI must be numbers") from None
+        else:
+            space[k] = [parse_value(x) for x in v.split(",") if x.strip()]
+    return space
+
+
+def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "sweep", help="many flights x settings on Dask: Monte Carlo consistency, noise tuning",
+        description="Run flights (files, or simulated by scenario and seed) x settings (a grid or a random "
+                    "sample of configuration keys) on a Dask cluster; collect every run's metrics into "
+                    "OUT/results.csv and a summary (summary.json, summary.html, figures). Finished runs are "
+                    "kept in OUT/runs and skipped when the same command runs again.")
+    p.add_argument("flights", nargs="*", metavar="FLIGHT",
+                   help="flight files; a vision-estimate file with its Vicon file as VISION.mat,VICON.mat")
+    p.add_argument("--scenario", action="append", default=[],
+                   help="simulated flights: trajectory preset (hover, figure8, lawnmower, fast_yaw) or replay file; "
+                        "comma-separated or repeated")
+    p.add_argument("--seeds", default="0-9", help="seeds of the simulated flights, e.g. 0-39 or 1,5,7 (default: %(default)s)")
+    p.add_argument("--duration", type=float, default=None, help="simulated flight length, s (default: the preset's)")
+    p.add_argument("--height", type=float, default=None, help="simulated flight height, m")
+    p.add_argument("--level", choices=LEVELS, default="measurement",
+                   help="measurement: tag poses and twists drawn from the truth (fast); images: full simulator and "
+                        "frontends (default: %(default)s)")
+    p.add_argument("--sim", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulator option (SimOptions field, or simulate_frames argument for --level measurement)")
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
+                   help="a setting axis, e.g. imu.gyro_sigma=1e-3,2e-3; repeated axes make a grid")
+    p.add_argument("--random", action="append", default=[], metavar="KEY=DIST",
+                   help="a randomly sampled setting: log:LO:HI, uniform:LO:HI or V1,V2,... (with --samples)")
+    p.add_argument("--samples", type=int, default=10, help="random settings to draw (default: %(default)s)")
+    p.add_argument("--sample-seed", type=int, default=0, help="seed of the random settings")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="base setting under every run")
+    p.add_argument("--config", help="TOML configuration under every run")
+    p.add_argument("--estimators", nargs="+", metavar="NAME",
+                   help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother")
+    p.add_argument("--mode", choices=("online", "offline", "both"), default="both")
+    p.add_argument("--out", default="tagsmooth-sweep", help="output directory (default: %(default)s)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask scheduler (default: a LocalCluster)")
+    where.add_argument("--serial", action="store_true", help="run everything in this process (speed comparison)")
+    p.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default: %(default)s)")
+    p.add_argument("--retries", type=int, default=1, help="extra attempts for a run that raised (default: %(default)s)")
+    p.set_defaults(func=cmd_sweep)
+    return p
+
+
+def spec_from_args(args) -> SweepSpec:
+    import tomllib
+
+    base = {}
+    if args.config:
+        try:
+            base = tomllib.loads(Path(args.config).read_text())
+        except (OSError, UnicodeDecodeError) as e:
+            raise FlightError(f"{args.config}: cannot read config: {e}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise FlightError(f"{args.config}: not valid TOML: {e}") from None
+    for it in args.set:
+        k, v = _key_value(it, "--set")
+        check_setting(k, parse_value(v), base)
+        base = _merge(base, dotted_to_nested({k: parse_value(v)}))
+    flights = []
+    for f in args.flights:
+        path, _, truth = f.partition(",")
+        flights.append(FlightSpec.file(path, truth or None))
+    options = dict(_key_value(it, "--sim") for it in args.sim)
+    options = {k: [parse_value(x) for x in v.split(",")] if "," in v else parse_value(v) for k, v in options.items()}
+    scen_names = [s.strip() for item in args.scenario for s in item.split(",") if s.strip()]
+    if scen_names:
+        seeds = parse_seeds(args.seeds)
+        for name in scen_names:
+            sc = Scenario(name, args.duration, args.height, args.level, options)
+            flights += [FlightSpec.simulated(sc, s) for s in seeds]
+    if not flights:
+        raise FlightError("sweep: no flights: give FLIGHT files or --scenario NAME")
+    if args.random and args.grid:
+        raise FlightError("sweep: give --grid or --random, not both")
+    settings = random_settings(parse_random(args.random), args.samples, args.sample_seed) if args.random else grid(parse_grid(args.grid))
+    if args.workers < 1:
+        raise FlightError(f"--workers: must be >= 1, got {args.workers}")
+    name = ", ".join(scen_names) or f"{len(flights)} files"
+    return SweepSpec(flights, settings, estimators=args.estimators, mode=args.mode, base_config=base, name=name)
+
+
+def cmd_sweep(args) -> int:
+    spec = spec_from_args(args)
+    progress = None
+    if not getattr(args, "quiet", False):
+        from graph.app.progress import Progress
+        progress = Progress()
+    try:
+        res = run_sweep(spec, args.out, scheduler=args.scheduler, n_workers=args.workers, progress=progress,
+                        serial=args.serial, retries=args.retries)
+    except KeyboardInterrupt:
+        n = len(list((Path(args.out) / "runs").glob("*.json")))
+        print(f"tagsmooth sweep: interrupted: {n} finished runs are kept in {Path(args.out) / 'runs'}; "
+              "run the same command again to resume", file=sys.stderr)
+        return 130
+    if not getattr(args, "quiet", False):
+        print(f"{res.computed} runs computed, {res.skipped} already finished, {len(res.failed)} failed; "
+              f"{res.wall_s:.1f} s on {res.where or 'nothing to run'}")
+        print(f"{'scenario':<22}{'setting':<28}{'estimator':<18}{'pos RMSE [cm] mean/med/worst':>30}{'ANEES pose':>12}  verdict")
+        for s in res.summary["groups"]:
+            r = s["position_rmse_m"]
+            c = s["nees_pose"]
+            print(f"{s['scenario'][:21]:<22}{s['setting'][:27]:<28}{s['estimator']:<18}"
+                  f"{_fmt(r['mean'], 100) + ' / ' + _fmt(r['median'], 100) + ' / ' + _fmt(r['worst'], 100):>30}"
+                  f"{_fmt(c.get('anees')):>12}  {c.get('verdict', '-')}")
+        print(f"outputs in {Path(args.out).resolve()} (results.csv, summary.json, summary.html)")
+    if res.failed:
+        print(f"tagsmooth sweep: {len(res.failed)} runs failed (see {Path(args.out) / 'runs' / 'failed'}); "
+              "run the same command again to retry them", file=sys.stderr)
+        return 1
+    return 0

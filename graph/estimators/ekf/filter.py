@@ -1,0 +1,514 @@
+"""The classic 15-state EKF of the course's Project 1, fed the same Frames as the smoother. numpy only.
+
+State ``x = [p (3), q (3), v (3), b_g (3), b_a (3)]``: position of the body in the world (m),
+ZYX Euler angles ``q = [roll, pitch, yaw]`` of ``R_world_body = Rz(yaw) Ry(pitch) Rx(roll)``,
+world velocity (m/s), gyro bias (rad/s), accelerometer bias (m/s²).
+
+Process model (continuous, the course's): ``p' = v``, ``q' = G(q)^-1 (omega_m - b_g)`` (the body
+rate ``omega = G(q) q'``), ``v' = R(q) (a_m - b_a) + g``, biases random walks. The mean is
+propagated exactly for a zero-order-held IMU sample (``R <- R Exp(omega dt)``, ``v <- v +
+R J_l(omega dt) f dt + g dt``: the same integration as the smoother's preintegration, so both see
+the same model), the covariance with ``F = I + A dt`` (A the analytic Jacobian of the continuous
+model, checked numerically in the tests) and the held-sample noise ``Q`` (the white densities
+squared over dt, the bias walks times dt; the very discretisation gtsam's preintegration uses).
+
+Without IMU (``has_imu=False``) the same filter runs as a constant-velocity, constant-rate model:
+no gravity, zero "measurements", the velocity driven by white acceleration
+(``ekf.const_vel_accel_sigma``) and the gyro-bias slot holding minus the body rate (omega =
+0 - b_g), a random walk driven by white angular acceleration (``ekf.const_vel_alpha_sigma``), plus
+rotation jitter ``ekf.const_vel_omega_sigma``; the accelerometer-bias slot stays frozen at zero.
+This is the smoother's no-IMU motion model, state for state.
+
+Measurements:
+- tag pose (filter1): ``z = [p, q]``, linear; the angle residual wrapped to (-pi, pi]; its
+  covariance converted from the TagPose's right perturbation [dphi_body, dp_body] with
+  ``dp_world = R dp_body`` and ``dq = G(q)^-1 dphi_body``;
+- twist: ``h(x) = R(q)^T v`` (body velocity, nonlinear, analytic Jacobian) and, with
+  ``ekf.use_twist_omega``, the body rate ``omega_m - b_g`` (with IMU; the gyro sample's own white
+  noise added to R: the twist's rate then mostly informs the gyro bias) or ``-b_g`` (no IMU).
+  A twist averaged over [t0, t1] is the velocity at its midpoint: ``h = Exp(w tau) R^T (v - a
+  tau)`` with tau = t - t_mid and the last hold's rate w and acceleration a (without this a
+  noiseless flight at 1 m/s² is off by ~1 cm/s and 3 mm). Filter2 uses the twist only: the
+  position is dead-reckoned from the first tag pose.
+One stacked update per frame (pose, then twist), Joseph form (stays symmetric positive
+semi-definite under round-off and for any gain). ``last_innovation`` / ``last_nis`` /
+``last_update`` expose it; ``nis`` keeps each part's NIS per kind (the twist's given the pose,
+as a sequential update would see it). Optional chi-square gating (``ekf.gate_chi2_p``) rejects a
+part whose NIS exceeds the (1 - p) quantile; after ``ekf.gate_reinit_after`` consecutive
+rejections of a kind the filter re-initialises that part from the measurement, so it can never
+lock itself out.
+
+Speed: the step builds its small matrices in scalar Python from one set of sines and cosines
+and touches numpy about twenty times (0.12-0.19 ms here); the numpy functions below are the
+reference the tests hold the fast path to.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.linalg.lapack import dposv as _dposv  # noqa: E402  (Cholesky solve with little call overhead)
+
+from frontends.config import Config
+from frontends.core.measurements import Frame
+from graph.estimators.base import State, TrajectoryEstimate
+from graph.estimators.ekf.model import (
+    _F_IDX,
+    _HTW3_IDX,
+    _HTW_IDX,
+    _M_IDX,
+    _R9,
+    BA,
+    BG,
+    FROZEN_ACCEL_BIAS_SIGMA,
+    FROZEN_ACCEL_BIAS_WALK,
+    I3,
+    MIN_DT,
+    P_,
+    POSITION_FLOOR_SIGMA,
+    Q_,
+    V_,
+    R_euler,
+    _euler9,
+    _Gi9,
+    _mm,
+    _mv,
+    _rodrigues,
+    _trig,
+    _wrap1,
+    euler_R,
+    pose_meas_cov,
+    state_cov9,
+)
+
+
+def _chi2_ppf(p_tail: float, dof: int) -> float:
+    from scipy.stats import chi2
+    return float(chi2.ppf(1.0 - p_tail, dof))
+
+
+class Ekf:
+    """``Ekf(config, calib=None, has_imu=True)``; ``add(frame)``, ``estimate()``, ``trajectory()``.
+
+    Per frame: propagate over the frame's IMU samples (or the motion model), then one stacked
+    update with the frame's tag pose (filter1) and twist. ``last_innovation`` / ``last_nis`` /
+    ``last_update`` describe that update (``last_update`` names its parts, e.g. "pose+twist");
+    with ``track_nis = True`` ``nis`` keeps each part's NIS per kind: the pose's own, the twist's
+    given the pose (as in a sequential update); the gate tests these. ``stats``: per-frame ``latency_s``, ``rejected`` updates per kind,
+    ``reinit``, ``imu_gaps``, ``frames``, ``waiting`` (frames before the first tag pose).
+    """
+
+    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True):
+        self.config = config or Config()
+        self.calib = calib  # twists arrive in the body frame (the frontends apply the extrinsics)
+        self.has_imu = has_imu
+        e = self.config.ekf
+        self.variant = e.variant
+        self.name = "ekf" if e.variant == "filter1" else "ekf_filter2"
+        self.use_twist = e.use_twist or e.variant == "filter2"
+        self.use_twist_omega = e.use_twist_omega
+        self.track_nis = False  # True: keep each part's NIS per kind in ``nis`` (a few us a step)
+        imu = self.config.imu
+        if has_imu:
+            self.g = np.array([0.0, 0.0, -imu.gravity])
+            self.sig = (imu.gyro_sigma, imu.accel_sigma, imu.gyro_bias_walk, imu.accel_bias_walk)
+        else:
+            self.g = np.zeros(3)
+            self.sig = (e.const_vel_omega_sigma, e.const_vel_accel_sigma, e.const_vel_alpha_sigma,
+                        FROZEN_ACCEL_BIAS_WALK)
+        self.gate = {}
+        if e.gate_chi2_p > 0:
+            self.gate = {"pose": _chi2_ppf(e.gate_chi2_p, 6),
+                         "twist": _chi2_ppf(e.gate_chi2_p, 6 if self.use_twist_omega else 3)}
+        self.x = np.zeros(15)
+        self.P = np.eye(15)
+        self.t = None
+        self.last_sample = None  # (gyro, accel) of the last IMU sample, held over gaps
+        self.last_hold = 0.0     # s: hold time of last_sample
+        self.last_innovation = None
+        self.last_nis = float("nan")
+        self.last_update = None
+        self.nis = {"pose": [], "twist": []}
+        self._run = {"pose": 0, "twist": 0}
+        self._t: list[float] = []
+        self._states: list[State | None] = []
+        self.stats = {"latency_s": [], "rejected": {"pose": 0, "twist": 0}, "reinit": 0, "imu_gaps": 0,
+                      "frames": 0, "waiting": 0}
+        # Constants of the hot path.
+        self._I15 = np.eye(15)
+        self._H_pose = np.eye(6, 15)  # z = [p, q] picks the first six states (never written to)
+        self._M0 = np.zeros((6, 6))
+        self._masks = {}
+        self._stacks = {}
+        self._Htw3 = np.zeros((3, 15))
+        self._Htw6 = np.zeros((6, 15))
+        self._Htw6[0, 9] = self._Htw6[1, 10] = self._Htw6[2, 11] = -1.0
+        self._zero3 = np.zeros(3)
+        sg, sa, sbg, sba = self.sig
+        # Process noise of a hold of dt: Q1 dt + Q2 dt² + Q3 dt³ plus the attitude block
+        # G^-1 G^-T sg² dt: v gets sa² dt, p sa² dt³/4, p-v sa² dt²/2, the biases sb² dt.
+        Q1 = np.zeros((15, 15))
+        Q1[V_, V_] = sa**2 * I3
+        Q1[BG, BG] = sbg**2 * I3
+        Q1[BA, BA] = sba**2 * I3
+        Q2 = np.zeros((15, 15))
+        Q2[P_, V_] = Q2[V_, P_] = 0.5 * sa**2 * I3
+        Q3 = np.zeros((15, 15))
+        # with IMU the held sample's dt³/4; without, the continuous white-acceleration model's
+        # dt³/3 (as the smoother: see graph.estimators.smoother.models.integrate_zero)
+        Q3[P_, P_] = (0.25 if has_imu else 1.0 / 3.0) * sa**2 * I3
+        # Q scattered into P: its nonzeros as a basis over (dt, dt², dt³, the four attitude
+        # terms, the floor), so one small product gives every entry
+        att = np.zeros((4, 15, 15))
+        att[0, 3, 3] = 1.0
+        att[1, 3, 5] = att[1, 5, 3] = 1.0
+        att[2, 4, 4] = 1.0
+        att[3, 5, 5] = 1.0
+        floor = np.zeros((15, 15))
+        floor[P_, P_] = POSITION_FLOOR_SIGMA**2 * I3
+        basis = np.stack([Q1, Q2, Q3, *att, floor]).reshape(8, 225)
+        self._q_idx = np.flatnonzero(np.any(basis != 0, axis=0))
+        self._q_basis = basis[:, self._q_idx].T.copy()  # (nnz, 8)
+        self._g3 = tuple(self.g.tolist())
+        self._gyro_R = np.zeros((6, 6))
+        self._gyro_R[:3, :3] = sg**2 * I3
+
+    # --- interface ------------------------------------------------------------------------
+    def add(self, frame: Frame) -> None:
+        t0 = time.perf_counter()
+        self.stats["frames"] += 1
+        self._t.append(float(frame.t))
+        if self.t is None:
+            if frame.tag_pose is None:
+                self._states.append(None)
+                self.stats["waiting"] += 1
+                return
+            self._initialise(frame)
+        else:
+            w_last, a_last = self._propagate(self._segments(frame))
+            self.t = float(frame.t)
+            parts = []
+            if self.variant == "filter1" and frame.tag_pose is not None:
+                parts.append(self._pose_part(frame.tag_pose))
+            tw = frame.twist if self.use_twist else None
+            if tw is not None:
+                # A twist averaged over [t0, t1] is the body velocity at the interval's midpoint
+                # (to O(dt²); at 1 m/s² it differs from the end-point velocity by ~1 cm/s): its
+                # model maps the state back by tau = t - t_mid along the last held sample.
+                parts.append(self._twist_part(tw, max(0.0, self.t - 0.5 * (tw.t0 + tw.t1)), w_last, a_last))
+            if parts:
+                self._update(parts, frame)
+        self.stats["latency_s"].append(time.perf_counter() - t0)
+        # kept raw, converted to States when asked for (the conversion is output, not filtering)
+        self._states.append((float(frame.t), self.x.copy(), self.P.copy()))
+
+    def estimate(self) -> State | None:
+        if not self._states or self._states[-1] is None:
+            return None
+        s = self._states[-1]
+        return s if isinstance(s, State) else self._state(*s)
+
+    def trajectory(self) -> TrajectoryEstimate:
+        states = [None if s is None else s if isinstance(s, State) else self._state(*s) for s in self._states]
+        self._states = states
+        return TrajectoryEstimate.from_states(self.name, self._t, states)
+
+    # --- internals ------------------------------------------------------------------------
+    def _state(self, t: float, x=None, P=None) -> State:
+        x = self.x if x is None else x
+        P = self.P if P is None else P
+        T = np.eye(4)
+        T[:3, :3] = euler_R(x[Q_])
+        T[:3, 3] = x[P_]
+        bias = np.concatenate([x[BG], x[BA]]) if self.has_imu else None
+        return State(t, T, x[V_].copy(), bias, state_cov9(x, P))
+
+    def _initialise(self, frame: Frame, keep: bool = False) -> None:
+        """Attitude and position from the tag pose (its covariance converted), velocity from
+        the twist rotated into the world (else zero, ``prior_vel_sigma``), biases zero with
+        their priors. keep=True (re-initialisation) keeps velocity and biases."""
+        e = self.config.ekf
+        tp = frame.tag_pose
+        R = tp.T_world_body[:3, :3]
+        q = R_euler(R)
+        x_old, P_old = self.x.copy(), self.P.copy()
+        self.x = np.zeros(15)
+        self.P = np.zeros((15, 15))
+        self.x[P_] = tp.T_world_body[:3, 3]
+        self.x[Q_] = q
+        self.P[:6, :6] = pose_meas_cov(R, q, tp.cov)
+        if keep:
+            self.x[6:] = x_old[6:]
+            self.P[6:, 6:] = P_old[6:, 6:]
+        else:
+            tw = frame.twist
+            if tw is not None:
+                self.x[V_] = R @ tw.v_body
+                self.P[V_, V_] = R @ tw.cov[3:, 3:] @ R.T
+            else:
+                self.P[V_, V_] = e.prior_vel_sigma**2 * I3
+            if self.has_imu:
+                self.P[BG, BG] = e.prior_gyro_bias_sigma**2 * I3
+                self.P[BA, BA] = e.prior_accel_bias_sigma**2 * I3
+            else:
+                if tw is not None:  # no IMU: the gyro-bias slot is minus the body rate
+                    self.x[BG] = -tw.omega_body
+                    self.P[BG, BG] = tw.cov[:3, :3]
+                else:
+                    self.P[BG, BG] = e.const_vel_prior_omega_sigma**2 * I3
+                self.P[BA, BA] = FROZEN_ACCEL_BIAS_SIGMA**2 * I3
+        self.t = float(frame.t)
+        if frame.imu is not None and not keep:
+            self.last_sample = (frame.imu.gyro[-1], frame.imu.accel[-1])
+
+    def _segments(self, frame: Frame):
+        """(gyro, accel, dt) holds covering [self.t, frame.t); gaps bridged by the last sample."""
+        t_prev, t_now = self.t, float(frame.t)
+        if not self.has_imu:
+            return [(self._zero3, self._zero3, max(t_now - t_prev, MIN_DT))]
+        out = []
+        covered = 0.0
+        imu = frame.imu
+        if imu is not None:
+            lead = imu.t0 - t_prev
+            if lead > 1e-9 and self.last_sample is not None:
+                out.append((*self.last_sample, lead))
+                covered += lead
+            if imu.t.size == 1:
+                if lead <= 1e-9 and abs(imu.t1 - t_now) <= 1e-9:  # the usual case: one sample, no gap
+                    self.last_sample = (imu.gyro[0], imu.accel[0])
+                    self.last_hold = imu.t1 - imu.t0
+                    return [(imu.gyro[0], imu.accel[0], self.last_hold)]
+                out.append((imu.gyro[0], imu.accel[0], imu.t1 - imu.t0))
+            else:
+                out.extend(zip(imu.gyro, imu.accel, imu.dt))
+            covered += imu.t1 - imu.t0
+            self.last_sample = (imu.gyro[-1], imu.accel[-1])
+        rest = (t_now - t_prev) - covered
+        if rest > 1e-9 or not out:
+            self.stats["imu_gaps"] += 1
+            if self.last_sample is None:  # nothing to hold yet: assume hover
+                self.last_sample = (self._zero3, -self.g)
+            out.append((*self.last_sample, max(rest, MIN_DT)))
+        self.last_hold = out[-1][2]
+        return out
+
+    def _propagate(self, segments):
+        """Propagate over the held samples; returns the last hold's bias-corrected body rate
+        and world acceleration (for the twist's midpoint model), as float triples."""
+        sg2 = self.sig[0] ** 2
+        gx, gy, gz = self._g3
+        x, P = self.x, self.P
+        w = a_w = (0.0, 0.0, 0.0)
+        total = sum(seg[2] for seg in segments)
+        for gyro, accel, dt in segments:
+            xs = x.tolist()
+            F, (cp, tp, R, w, f) = self._transition_f(xs, gyro.tolist(), accel.tolist(), dt)
+            P = F @ P @ F.T
+            # Process noise in one scatter: the white densities and walks (dt, dt², dt³ terms),
+            # the attitude block sg² dt G^-1 G^-T = sg² dt [[1 + tan²p, 0, tan p / cos p],
+            # [0, 1, 0], [tan p / cos p, 0, 1 / cos² p]] (pitch only), and the position floor.
+            c = sg2 * dt
+            P.flat[self._q_idx] += self._q_basis @ (dt, dt * dt, dt * dt * dt, c * (1.0 + tp * tp), c * tp / cp,
+                                                    c, c / (cp * cp), dt / total)
+            # Mean: exact for the held sample (the smoother's preintegration does the same).
+            E, Jl = _rodrigues(w[0] * dt, w[1] * dt, w[2] * dt, True)
+            ax, ay, az = _mv(R, *_mv(Jl, *f))
+            ax, ay, az = ax + gx, ay + gy, az + gz
+            h = 0.5 * dt * dt
+            px, py, pz, _, _, _, vx, vy, vz = xs[:9]
+            x[:9] = (px + vx * dt + h * ax, py + vy * dt + h * ay, pz + vz * dt + h * az,
+                     *_euler9(_mm(R, E)), vx + ax * dt, vy + ay * dt, vz + az * dt)
+            a_w = (ax, ay, az)
+        self.P = P
+        return w, a_w
+
+    def _transition_f(self, xs, gyro, accel, dt: float):
+        """F = I + A dt (A = A_continuous at the start of the hold), and the kinematics the
+        mean step reuses: (cos pitch, tan pitch, R, bias-corrected rate, bias-corrected force)."""
+        cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
+        R = _R9(cr, sr, cp, sp, cy, sy)
+        tp = sp / cp
+        w0, w1, w2 = gyro[0] - xs[9], gyro[1] - xs[10], gyro[2] - xs[11]
+        f0, f1, f2 = accel[0] - xs[12], accel[1] - xs[13], accel[2] - xs[14]
+        a = sr * w1 + cr * w2
+        b = cr * w1 - sr * w2
+        # d(R f)/dq = [R (e_x x f), (Rz e_y) x (R f), e_z x (R f)]
+        u0, u1, u2 = _mv(R, 0.0, -f2, f1)
+        rx, ry, rz = _mv(R, f0, f1, f2)
+        m = -dt
+        F = self._I15.copy()
+        F.flat[_F_IDX] = (
+            # I + dt d(G^-1 w)/dq (columns roll, pitch, yaw)
+            1.0 + dt * b * tp, dt * a / (cp * cp), 0.0, -dt * a, 1.0, 0.0, dt * b / cp, dt * a * tp / cp, 1.0,
+            # -dt G^-1 (gyro bias)
+            m, m * sr * tp, m * cr * tp, 0.0, m * cr, -m * sr, 0.0, m * sr / cp, m * cr / cp,
+            # dt d(R f)/dq
+            dt * u0, dt * cy * rz, -dt * ry, dt * u1, dt * sy * rz, dt * rx, dt * u2, dt * (-sy * ry - cy * rx), 0.0,
+            # -dt R (accelerometer bias)
+            m * R[0], m * R[1], m * R[2], m * R[3], m * R[4], m * R[5], m * R[6], m * R[7], m * R[8],
+            # dt (velocity into position)
+            dt, dt, dt)
+        return F, (cp, tp, R, (w0, w1, w2), (f0, f1, f2))
+
+    def _transition(self, x, gyro, accel, dt: float) -> np.ndarray:
+        """F of a hold (for the tests: the hot path's F against I + A_continuous dt)."""
+        return self._transition_f(np.asarray(x, float).tolist(), [float(g) for g in gyro], [float(a) for a in accel], dt)[0]
+
+    def _pose_part(self, tp):
+        """(kind, residual, H, R): z = [p, q], linear; angle residual wrapped; R converted from
+        the TagPose's right perturbation (pose_meas_cov, in scalar form)."""
+        T = tp.T_world_body.tolist()
+        Rm9 = (*T[0][:3], *T[1][:3], *T[2][:3])
+        qm = _euler9(Rm9)
+        xs = self.x[:6].tolist()
+        r = np.array([T[0][3] - xs[0], T[1][3] - xs[1], T[2][3] - xs[2],
+                      _wrap1(qm[0] - xs[3]), _wrap1(qm[1] - xs[4]), _wrap1(qm[2] - xs[5])])
+        cr, sr, cp, sp = math.cos(qm[0]), math.sin(qm[0]), math.cos(qm[1]), math.sin(qm[1])
+        M = self._M0.copy()
+        M.flat[_M_IDX] = (*Rm9, *_Gi9(cr, sr, cp, sp))   # dp_world = R dp_body, dq = G^-1 dphi
+        return "pose", r, self._H_pose, M @ tp.cov @ M.T, tp
+
+    def _twist_part(self, tw, tau: float, w_last, a_last):
+        """(kind, residual, H, R) of a body twist at t - tau:
+        h(x) = Exp(w tau) R^T (v - a tau) (w, a: the last hold's rate and world acceleration,
+        held fixed in the Jacobian: O(tau) terms), and the body rate omega_m - b_g (no IMU: -b_g)."""
+        xs = self.x.tolist()
+        cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
+        R = _R9(cr, sr, cp, sp, cy, sy)
+        vx, vy, vz = xs[6:9]
+        Rt = (R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8])
+        if tau > 0:
+            vx, vy, vz = vx - a_last[0] * tau, vy - a_last[1] * tau, vz - a_last[2] * tau
+            E = _rodrigues(w_last[0] * tau, w_last[1] * tau, w_last[2] * tau, False)[0]
+            Mt = _mm(E, Rt)                                # E R^T
+            e0, e1, e2 = E[0], E[3], E[6]                  # E e_x
+        else:
+            Mt, (e0, e1, e2) = Rt, (1.0, 0.0, 0.0)
+        hv = _mv(Mt, vx, vy, vz)                           # E R^T v
+        # d(E R^T v)/dq = E [(R^T v) x e_x, R^T (v x Rz e_y), R^T (v x e_z)]; E (a x b) = Ea x Eb
+        c1 = (hv[1] * e2 - hv[2] * e1, hv[2] * e0 - hv[0] * e2, hv[0] * e1 - hv[1] * e0)
+        c2 = _mv(Mt, -vz * cy, -vz * sy, vx * cy + vy * sy)
+        c3 = _mv(Mt, vy, -vx, 0.0)
+        Hvals = (c1[0], c2[0], c3[0], c1[1], c2[1], c3[1], c1[2], c2[2], c3[2], *Mt)
+        ov = tw.v_body.tolist()
+        if not self.use_twist_omega:
+            H = self._Htw3.copy()
+            H.flat[_HTW3_IDX] = Hvals
+            r = np.array([ov[0] - hv[0], ov[1] - hv[1], ov[2] - hv[2]])
+            return "twist", r, H, tw.cov[3:, 3:], tw
+        H = self._Htw6.copy()          # rows 0-2: d(-b_g) = -I on the gyro bias
+        H.flat[_HTW_IDX] = Hvals
+        ow = tw.omega_body.tolist()
+        if self.has_imu:
+            g0, g1, g2 = self.last_sample[0].tolist()
+            hw = (g0 - xs[9], g1 - xs[10], g2 - xs[11])
+            Rm = tw.cov + self._gyro_R * (1.0 / max(self.last_hold, MIN_DT))  # + the gyro sample's noise
+        else:
+            hw = (-xs[9], -xs[10], -xs[11])
+            Rm = tw.cov
+        r = np.array([ow[0] - hw[0], ow[1] - hw[1], ow[2] - hw[2], ov[0] - hv[0], ov[1] - hv[1], ov[2] - hv[2]])
+        return "twist", r, H, Rm, tw
+
+    def _update(self, parts, frame: Frame) -> None:
+        """One stacked Joseph-form update of all parts (pose first, then twist).
+
+        One Cholesky solve S X = [H P | r] gives the gain and the state step; with S = U^T U,
+        z = U S^-1 r = U^-T r splits into the parts' NIS: the first part's own (marginal) NIS and
+        the next part's NIS given the first -- the NIS a sequential update would see. The gate
+        tests them in that order; a rejected part is dropped and the rest solved again."""
+        while parts:
+            if len(parts) == 1:
+                r, H, Rm = parts[0][1], parts[0][2], parts[0][3]
+            else:
+                (_, r1, H1, R1, _), (_, r2, H2, R2, _) = parts
+                m1 = r1.size
+                r = np.concatenate((r1, r2))
+                H, Rm = self._stack_buffers(m1, r.size)  # reused: off-diagonal blocks stay zero
+                H[:m1] = H1
+                H[m1:] = H2
+                Rm[:m1, :m1] = R1
+                Rm[m1:, m1:] = R2
+            P = self.P
+            PHt = P @ H.T
+            S = H @ PHt + Rm
+            rhs = np.empty((r.size, 16))
+            rhs[:, :15] = PHt.T
+            rhs[:, 15] = r
+            U, sol, info = _dposv(S, rhs)
+            if info != 0:
+                return
+            if not (self.gate or self.track_nis):
+                break
+            # U's strict lower triangle still holds S (LAPACK leaves it): mask it off
+            z = (U * self._triu(r.size)) @ sol[:, 15]
+            o, rejected = 0, None
+            for p in parts:
+                m = p[1].size
+                zp = z[o:o + m]
+                nis = float(zp @ zp)
+                o += m
+                if self.gate:
+                    if nis > self.gate[p[0]]:
+                        rejected = p
+                        break
+                    self._reject(p, True)
+                if self.track_nis:
+                    self.nis[p[0]].append(nis)
+            if rejected is not None:
+                if self.track_nis:
+                    self.nis[rejected[0]].append(nis)
+                parts = [p for p in parts if p is not rejected]
+                self._reject(rejected, False)
+                continue
+            break
+        if not parts:
+            return
+        self.last_innovation, self.last_nis = r, float(r @ sol[:, 15])
+        self.last_update = parts[0][0] if len(parts) == 1 else "pose+twist"
+        K = sol[:, :15].T
+        x = self.x
+        x += PHt @ sol[:, 15]
+        x[3:6] = [_wrap1(a) for a in x[3:6].tolist()]
+        # Joseph form: (I - KH) P (I - KH)^T + K R K^T stays symmetric positive definite under
+        # round-off (and for any gain), unlike (I - KH) P.
+        IKH = self._I15 - K @ H
+        P = IKH @ P @ IKH.T + (K @ Rm) @ K.T
+        P = P + P.T  # (not P += P.T: the overlap makes numpy copy anyway)
+        P *= 0.5
+        self.P = P
+
+    def _stack_buffers(self, m1: int, m: int):
+        buf = self._stacks.get((m1, m))
+        if buf is None:
+            buf = self._stacks[(m1, m)] = (np.zeros((m, 15)), np.zeros((m, m)))
+        return buf
+
+    def _triu(self, m: int) -> np.ndarray:
+        mask = self._masks.get(m)
+        if mask is None:
+            mask = self._masks[m] = np.triu(np.ones((m, m)))
+        return mask
+
+    def _reject(self, part, ok: bool) -> None:
+        """Bookkeeping of the gate; after a run of rejections re-initialise from the
+        measurement, so the filter can never lock itself out."""
+        kind, meas = part[0], part[4]
+        if ok:
+            self._run[kind] = 0
+            return
+        self.stats["rejected"][kind] += 1
+        self._run[kind] += 1
+        if self._run[kind] < self.config.ekf.gate_reinit_after:
+            return
+        self._run[kind] = 0
+        self.stats["reinit"] += 1
+        if kind == "pose":
+            self._initialise(Frame(0, self.t, meas), keep=True)
+        else:
+            R = euler_R(self.x[Q_])
+            self.x[V_] = R @ meas.v_body
+            self.P[V_, :] = 0.0
+            self.P[:, V_] = 0.0
+            self.P[V_, V_] = R @ meas.cov[3:, 3:] @ R.T

@@ -1,0 +1,155 @@
+"""The offline smoother: the whole flight's graph, batch Levenberg-Marquardt, and the
+marginal covariances of a chain in O(n).
+"""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from frontends.config import Config
+from graph.estimators.base import TrajectoryEstimate
+from graph.estimators.smoother.factors import _Builder, _state_at, _try_joint_cov
+from graph.estimators.smoother.online import Smoother
+
+_SLOT = {ord("x"): (0, 6), ord("v"): (6, 3), ord("b"): (9, 6)}   # symbol -> (offset, dim) in a 15-dim state
+
+
+def _chain_marginals(graph, values, n: int) -> np.ndarray | None:
+    """9x9 [rot, pos, vel] marginal covariances of X(i), V(i) for i < n, exact at ``values``,
+    for a graph whose factors only link the states of consecutive frames (the offline chain).
+
+    gtsam.Marginals answers a two-key joint by a shortcut to the root of the Bayes tree, which
+    is not cached: O(depth) per frame, ~4 ms per state at 6,000 frames and most of an offline
+    run on long flights (0.1 s a minute of flight squared). The information matrix of a chain
+    is block tridiagonal over the 15-dim states (X, V, B), so every diagonal block of its
+    inverse follows in O(n) from the forward Schur complements and the backward (RTS-like)
+    recursion ``Sigma_i = S_i^-1 + G_i Sigma_{i+1} G_i^T``, ``G_i = S_i^-1 H_{i,i+1}``.
+    The Hessian is the same one gtsam.Marginals factorises: the graph linearised at values,
+    each factor's whitened information (robust kernels reweighted there). Returns None when
+    some factor is not of that shape (then the caller uses gtsam.Marginals).
+    """
+    gfg = graph.linearize(values)
+    D = np.zeros((n, 15, 15))
+    U = np.zeros((max(n - 1, 0), 15, 15))        # H[i, i+1]
+    loc_cache = {}
+    for j in range(gfg.size()):
+        f = gfg.at(j)
+        if f is None:
+            continue
+        keys = f.keys()
+        parts = []
+        for k in keys:
+            c = loc_cache.get(k)
+            if c is None:
+                sym = gtsam.Symbol(k)
+                slot = _SLOT.get(sym.chr())
+                if slot is None or sym.index() >= n:
+                    return None
+                c = loc_cache[k] = (int(sym.index()), np.arange(slot[0], slot[0] + slot[1]))
+            parts.append(c)
+        s0 = min(c[0] for c in parts)
+        if max(c[0] for c in parts) - s0 > 1:
+            return None
+        loc = np.concatenate([c[1] + 15 * (c[0] - s0) for c in parts])
+        M = np.zeros((30, 30))
+        M[np.ix_(loc, loc)] = f.information()
+        D[s0] += M[:15, :15]
+        if s0 + 1 < n:
+            D[s0 + 1] += M[15:, 15:]
+            U[s0] += M[:15, 15:]
+        elif M[15:].any():
+            return None
+    Sinv = np.empty_like(D)
+    S = D[0]
+    for i in range(n):
+        if i:
+            S = D[i] - U[i - 1].T @ Sinv[i - 1] @ U[i - 1]
+        ok, Sinv[i] = _inv_spd(S)
+        if not ok:
+            return None
+    out = np.empty((n, 9, 9))
+    Sig = Sinv[n - 1]
+    out[n - 1] = Sig[:9, :9]
+    for i in range(n - 2, -1, -1):
+        G = Sinv[i] @ U[i]
+        Sig = Sinv[i] + G @ Sig @ G.T
+        out[i] = Sig[:9, :9]
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
+def _inv_spd(S: np.ndarray):
+    """(ok, S^-1) of a symmetric positive definite matrix through its Cholesky factor (False
+    when S is not positive definite: the caller falls back on gtsam.Marginals)."""
+    try:
+        L = np.linalg.cholesky(0.5 * (S + S.T))
+    except np.linalg.LinAlgError:
+        return False, S
+    Li = np.linalg.solve(L, np.eye(len(S)))
+    return True, Li.T @ Li
+
+
+def batch_graph(frames, config: Config, has_imu: bool = True):
+    """The whole flight's factor graph and initial values, as the online smoother would build
+    it frame by frame: ``(graph, initial, key, n)`` with ``key[row]`` the state index of each
+    frame (-1 before the first tag pose) and n states."""
+    b = _Builder(config, has_imu)
+    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    key = np.full(len(frames), -1)
+    n, prev, t_prev = 0, None, None
+    for row, f in enumerate(frames):
+        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
+        if built is None:
+            continue
+        g, vals, prev = built
+        graph.push_back(g)
+        init.insert(vals)
+        key[row], t_prev, n = n, f.t, n + 1
+    return graph, init, key, n
+
+
+def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bool = True,
+                   method: str = "batch", with_cov: bool = True) -> TrajectoryEstimate:
+    """Smooth a whole recorded flight: ``method='batch'`` (Levenberg-Marquardt on the full graph,
+    marginals from ``gtsam.Marginals``) or ``'isam2'`` (the online smoother run to the end, then
+    iterated to convergence). Both build the same graph and agree to well under 1 mm / 0.05 deg."""
+    config = config or Config()
+    frames = list(frames)
+    if method == "isam2":
+        sm = Smoother(config, calib, has_imu, mode="online")
+        sm.online_cov = False
+        for f in frames:
+            sm.add(f)
+        sm.finish()
+        return sm.trajectory(with_cov=with_cov)
+    if method != "batch":
+        raise ValueError(f"smooth_offline: method must be 'batch' or 'isam2', got {method!r}")
+    graph, init, key, n = batch_graph(frames, config, has_imu)
+    t = np.array([f.t for f in frames], float)
+    out = TrajectoryEstimate.empty("smoother", t, with_cov=with_cov, with_bias=has_imu)
+    if n == 0:
+        return out
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    except RuntimeError:
+        # An ill-conditioned flight: fall back on the incremental smoother, which recovers.
+        return smooth_offline(frames, config, calib, has_imu, "isam2", with_cov)
+    marg = chain = None
+    if with_cov:
+        try:
+            chain = _chain_marginals(graph, result, n)
+        except RuntimeError:
+            chain = None
+        if chain is None:
+            try:
+                marg = gtsam.Marginals(graph, result)
+            except RuntimeError:
+                marg = None
+    for row in np.flatnonzero(key >= 0):
+        i = int(key[row])
+        cov = chain[i] if chain is not None else _try_joint_cov(marg, i) if marg is not None else None
+        out.set(row, _state_at(result, i, t[row], has_imu, cov))
+    return out

@@ -1,0 +1,71 @@
+"""Per-frame errors of an estimate against the truth, and their NEES.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from frontends.core.flight import Truth
+from frontends.core.geometry import make_T, pose_error, rotation_angle
+from graph.estimators.base import TrajectoryEstimate
+
+
+@dataclass(frozen=True, eq=False)
+class Errors:
+    """Per-frame errors of one estimate (NaN where the estimate or the truth is missing).
+
+    xi: (N, 6) right pose error [rotation, translation] (body frame), matching the covariance
+    convention; dp: (N, 3) world position error (est - true); dtheta: (N,) geodesic angle (rad);
+    dv: (N, 3) world velocity error; nees_pose: (N,) 6-dof NEES; nees: (N,) 9-dof NEES (pose + vel).
+    """
+
+    t: np.ndarray
+    xi: np.ndarray
+    dp: np.ndarray
+    dtheta: np.ndarray
+    dv: np.ndarray
+    nees_pose: np.ndarray
+    nees: np.ndarray
+    both: np.ndarray
+
+
+def errors(est: TrajectoryEstimate, truth: Truth) -> Errors:
+    """``truth`` must be sampled at the estimate's times (``Truth.at(est.t)``)."""
+    n = len(est)
+    ok_truth = np.all(np.isfinite(truth.p_world_body), axis=1) & np.all(np.isfinite(truth.R_world_body), axis=(1, 2))
+    both = est.valid & ok_truth
+    xi = np.full((n, 6), np.nan)
+    dtheta = np.full(n, np.nan)
+    dp = np.full((n, 3), np.nan)
+    dv = np.full((n, 3), np.nan)
+    if both.any():
+        T_est = make_T(est.R_world_body[both], est.p_world_body[both])
+        T_true = make_T(truth.R_world_body[both], truth.p_world_body[both])
+        xi[both] = pose_error(T_est, T_true)
+        dtheta[both] = rotation_angle(est.R_world_body[both], truth.R_world_body[both])
+        dp[both] = est.p_world_body[both] - truth.p_world_body[both]
+        if truth.v_world is not None:
+            dv[both] = est.v_world[both] - truth.v_world[both]
+    nees_pose = np.full(n, np.nan)
+    nees = np.full(n, np.nan)
+    if est.cov is not None:
+        for k in np.flatnonzero(both):
+            C = est.cov[k]
+            if not np.all(np.isfinite(C[:6, :6])):
+                continue
+            e = xi[k]
+            nees_pose[k] = _mahalanobis(e, C[:6, :6])
+            e9 = np.concatenate([xi[k], -dv[k]])
+            if np.all(np.isfinite(e9)) and np.all(np.isfinite(C)):
+                nees[k] = _mahalanobis(e9, C)
+    return Errors(est.t, xi, dp, dtheta, dv, nees_pose, nees, both)
+
+
+def _mahalanobis(e, C) -> float:
+    try:
+        L = np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        return np.nan
+    z = np.linalg.solve(L, e)
+    return float(z @ z)

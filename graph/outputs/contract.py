@@ -1,0 +1,77 @@
+"""The files of the output contract (DESIGN.md): trajectory CSVs and JSON; atomic single-file writes.
+
+A run's folder as a whole (staged, then switched by one rename, owning only what it wrote) is
+``graph.outputs.rundir.RunDir``.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from graph.estimators.base import TrajectoryEstimate
+
+CSV_HEADER = "t,x,y,z,qw,qx,qy,qz,vx,vy,vz"
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write a file through a temporary sibling and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def trajectory_csv(est: TrajectoryEstimate) -> str:
+    q = est.quat_wxyz()
+    rows = np.column_stack([est.t, est.p_world_body, q, est.v_world])
+    lines = [CSV_HEADER]
+    for r in rows:
+        lines.append(",".join("nan" if not np.isfinite(v) else repr(float(v)) for v in r))
+    return "\n".join(lines) + "\n"
+
+
+def read_trajectory_csv(path) -> dict:
+    """Read a contract CSV back: {'t', 'p', 'q_wxyz', 'v'} arrays (NaN where absent)."""
+    path = Path(path)
+    with open(path) as f:
+        header = f.readline().strip()
+    if header != CSV_HEADER:
+        raise ValueError(f"{path}: header {header!r} is not {CSV_HEADER!r}")
+    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return {"t": a[:, 0], "p": a[:, 1:4], "q_wxyz": a[:, 4:8], "v": a[:, 8:11]}
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def to_json(obj) -> str:
+    def clean(o):
+        if isinstance(o, float) and not np.isfinite(o):
+            return None
+        if isinstance(o, dict):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, np.generic):
+            return clean(o.item())
+        return o
+    return json.dumps(clean(obj), indent=2, default=_json_default, allow_nan=False)

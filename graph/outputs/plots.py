@@ -1,0 +1,307 @@
+"""The figures users expect (course reports' plots, plus what a smoother/filter comparison needs).
+
+Every function takes plain arrays/containers, draws one figure and returns it; ``save_all``
+writes them as PNG. No plotting happens inside estimation loops.
+"""
+from __future__ import annotations
+
+import io
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
+from scipy.stats import chi2  # noqa: E402
+
+from frontends.core.geometry import R_to_euler  # noqa: E402
+from graph.evaluation.metrics import rmse_windows  # noqa: E402
+
+COLORS = {"truth": "k", "vision": "#999999", "ekf": "#d62728", "ekf_twist": "#ff9896",
+          "smoother_online": "#1f77b4", "smoother_fixed_lag": "#17becf", "smoother": "#2ca02c"}
+STYLE = {"vision": dict(marker=".", ms=2, lw=0, alpha=0.6)}
+
+
+def _color(name):
+    return COLORS.get(name, None)
+
+
+def _euler(R):
+    out = np.full((len(R), 3), np.nan)
+    ok = np.all(np.isfinite(R), axis=(1, 2))
+    if ok.any():
+        out[ok] = np.unwrap(R_to_euler(R[ok]), axis=0)
+    return out
+
+
+def states(estimates: dict, truth, title: str = ""):
+    """x, y, z / roll, pitch, yaw / vx, vy, vz against time, truth and every estimate overlaid."""
+    fig, axes = plt.subplots(3, 3, figsize=(14, 9), sharex=True)
+    labels = [["x [m]", "y [m]", "z [m]"], ["roll [deg]", "pitch [deg]", "yaw [deg]"], ["vx [m/s]", "vy [m/s]", "vz [m/s]"]]
+    series = []
+    if truth is not None:
+        series.append(("truth", truth.t, truth.p_world_body, _euler(truth.R_world_body), truth.v_world))
+    for name, e in estimates.items():
+        series.append((name, e.t, e.p_world_body, _euler(e.R_world_body), e.v_world))
+    for name, t, p, eul, v in series:
+        kw = dict(color=_color(name), label=name, lw=1.0 if name != "truth" else 1.6)
+        kw.update(STYLE.get(name, {}))
+        for i in range(3):
+            axes[0, i].plot(t, p[:, i], **kw)
+            axes[1, i].plot(t, np.degrees(eul[:, i]), **kw)
+            if v is not None:
+                axes[2, i].plot(t, v[:, i], **kw)
+    for r in range(3):
+        for c in range(3):
+            axes[r, c].set_ylabel(labels[r][c])
+            axes[r, c].grid(alpha=0.3)
+    for c in range(3):
+        axes[2, c].set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=8, loc="best")
+    fig.suptitle(title or "states against truth")
+    fig.tight_layout()
+    return fig
+
+
+def angular_rates(t, omega_meas, truth, title: str = "angular rates"):
+    """Body angular rates of the vision twist against the truth's (when it has them)."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2), sharex=True)
+    for i, ax in enumerate(axes):
+        if truth is not None and truth.omega is not None:
+            ax.plot(truth.t, truth.omega[:, i], "k", lw=1.4, label="truth")
+        ax.plot(t, omega_meas[:, i], ".", ms=2, color=COLORS["vision"], label="flow twist")
+        ax.set_ylabel(f"w{'xyz'[i]} [rad/s]")
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def top_view(estimates: dict, truth, tagmap):
+    """The trajectory from above, over the mat (x down the mat, y to the right, as in the course)."""
+    fig, ax = plt.subplots(figsize=(7, 8))
+    corners = tagmap.corners_world(np.arange(tagmap.first_id, tagmap.first_id + tagmap.n_tags))
+    for c in corners:
+        x0, y0 = c[4, 0], c[4, 1]
+        ax.add_patch(Rectangle((y0, x0), tagmap.tag_size, tagmap.tag_size, color="0.85", lw=0))
+    if truth is not None:
+        ax.plot(truth.p_world_body[:, 1], truth.p_world_body[:, 0], "k", lw=1.6, label="truth")
+    for name, e in estimates.items():
+        kw = dict(color=_color(name), label=name, lw=1.0)
+        kw.update(STYLE.get(name, {}))
+        ax.plot(e.p_world_body[:, 1], e.p_world_body[:, 0], **kw)
+    ax.set_xlabel("y [m]")
+    ax.set_ylabel("x [m] (down the mat)")
+    ax.invert_yaxis()
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8)
+    ax.set_title("trajectory over the mat")
+    fig.tight_layout()
+    return fig
+
+
+def errors_3sigma(errs: dict, estimates: dict):
+    """Per-axis position and rotation errors (body-frame right error) with +-3 sigma bands."""
+    names = [n for n in errs if estimates[n].cov is not None]
+    if not names:
+        names = list(errs)
+    fig, axes = plt.subplots(len(names), 2, figsize=(14, 2.6 * len(names)), squeeze=False, sharex=True)
+    for r, n in enumerate(names):
+        e, est = errs[n], estimates[n]
+        for c, (sl, unit, scale) in enumerate([(slice(3, 6), "m", 1.0), (slice(0, 3), "deg", np.degrees(1.0))]):
+            ax = axes[r, c]
+            for i, comp in enumerate("xyz"):
+                ax.plot(e.t, scale * e.xi[:, sl][:, i], lw=0.9, label=f"{comp}")
+                if est.cov is not None:
+                    sig = np.sqrt(np.abs(np.diagonal(est.cov[:, sl, sl], axis1=1, axis2=2)[:, i]))
+                    ax.fill_between(e.t, -3 * scale * sig, 3 * scale * sig, alpha=0.12, color=f"C{i}")
+            ax.set_ylabel(f"{n}\n{'position' if c == 0 else 'rotation'} err [{unit}]", fontsize=8)
+            ax.grid(alpha=0.3)
+        axes[r, 0].legend(fontsize=7, ncol=3, loc="upper right")
+    for c in range(2):
+        axes[-1, c].set_xlabel("t [s]")
+    fig.suptitle("errors (body frame) with ±3σ from the estimators' covariances")
+    fig.tight_layout()
+    return fig
+
+
+def nees(errs: dict, dof: int = 6, p: float = 0.95):
+    """Pose NEES against time with the per-frame chi-square bounds."""
+    fig, ax = plt.subplots(figsize=(14, 3.5))
+    lo, hi = chi2.ppf([(1 - p) / 2, (1 + p) / 2], dof)
+    any_line = False
+    for n, e in errs.items():
+        if np.any(np.isfinite(e.nees_pose)):
+            ax.semilogy(e.t, e.nees_pose, lw=0.8, color=_color(n), label=f"{n} (mean {np.nanmean(e.nees_pose):.1f})")
+            any_line = True
+    ax.axhline(lo, color="k", ls="--", lw=0.8)
+    ax.axhline(hi, color="k", ls="--", lw=0.8, label=f"{int(p * 100)}% χ²({dof}) bounds")
+    ax.axhline(dof, color="k", lw=0.6, alpha=0.5)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"pose NEES ({dof} dof)")
+    if any_line:
+        ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def latency_hist(latencies: dict, period_s: float | None = None):
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for n, v in latencies.items():
+        v = 1e3 * np.asarray(v)
+        if v.size:
+            ax.hist(v, bins=np.logspace(np.log10(max(v.min(), 1e-3)), np.log10(v.max() + 1e-3), 50), alpha=0.6,
+                    color=_color(n), label=f"{n}: median {np.median(v):.2f} ms, p99 {np.percentile(v, 99):.2f} ms")
+    if period_s:
+        ax.axvline(1e3 * period_s, color="k", ls="--", lw=0.8, label=f"frame period {1e3 * period_s:.0f} ms")
+    ax.set_xscale("log")
+    ax.set_xlabel("per-frame update [ms]")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=8)
+    ax.set_title("online latency per frame")
+    fig.tight_layout()
+    return fig
+
+
+def png_bytes(fig, dpi: int = 90) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------
+# Helpers of the notebooks (notebooks/tour.ipynb, notebooks/frontends.ipynb): they define nothing
+# of their own, so what they need beyond the report's figures lives here.
+
+_METRIC_COLUMNS = (("position_rmse_m", "pos RMSE [cm]", 100.0), ("rotation_rmse_deg", "rot RMSE [deg]", 1.0),
+                   ("velocity_rmse_mps", "vel RMSE [cm/s]", 100.0), ("nees_pose_mean", "pose NEES", 1.0))
+
+
+def metrics_table(m: dict) -> str:
+    """The metrics of ``graph.outputs.report.compute_metrics`` (or metrics.json) as a plain-text table:
+    one row per estimate, RMSE in cm / deg / cm/s, mean pose NEES (6 for a consistent
+    estimator), frames with truth out of all frames."""
+    head = f"{'estimate':<20}" + "".join(f"{title:>17}" for _, title, _ in _METRIC_COLUMNS) + f"{'frames':>13}"
+    rows = [head, "-" * len(head)]
+    for name, e in m["estimates"].items():
+        cells = "".join(f"{e[key] * scale:>17.3f}" if isinstance(e.get(key), float) and np.isfinite(e[key])
+                        else f"{'-':>17}" for key, _, scale in _METRIC_COLUMNS)
+        rows.append(f"{name:<20}{cells}{str(e.get('frames', 0)) + '/' + str(e.get('frames_total', 0)):>13}")
+    return "\n".join(rows)
+
+
+def window_rmse_figure(errs: dict, width_s: float = 1.0):
+    """Per-window RMSE (``rmse_windows``) of every estimate against time: position, rotation,
+    velocity side by side (log scale)."""
+    t0, per = rmse_windows(errs, width_s)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.4), sharex=True)
+    for c, (label, scale) in enumerate((("position RMSE [cm]", 100.0), ("rotation RMSE [deg]", 1.0),
+                                        ("velocity RMSE [cm/s]", 100.0))):
+        for name, v in per.items():
+            kw = dict(color=_color(name), label=name, where="post", lw=1.2)
+            if np.any(np.isfinite(v[:, c])):
+                axes[c].step(np.append(t0, t0[-1] + width_s), scale * np.append(v[:, c], v[-1, c]), **kw)
+        axes[c].set_yscale("log")
+        axes[c].set_ylabel(label)
+        axes[c].set_xlabel("t [s]")
+        axes[c].grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"RMSE per {width_s:g} s window")
+    fig.tight_layout()
+    return fig
+
+
+_POINT_STYLES = (dict(marker="o", mfc="none", ms=7, mew=1.2, color="#1f77b4"),
+                 dict(marker="+", ms=9, mew=1.4, color="#d62728"),
+                 dict(marker="x", ms=6, mew=1.2, color="#2ca02c"),
+                 dict(marker=".", ms=5, color="#ff7f0e"))
+
+
+def image_points(image, points: dict, texts=None, zoom_px=None, title: str = ""):
+    """A camera image with point sets drawn over it.
+
+    image: (H, W) uint8. points: label -> pixel array (..., 2), zero-indexed (pixel centres at
+    integers, as ``imshow`` draws them); drawn in order with distinct markers. texts: optional
+    (positions (n, 2) px, labels (n,)), e.g. tag ids at the tag centres. zoom_px: optional
+    (x, y, half_width) adds a second panel magnified around (x, y), where sub-pixel offsets show.
+    """
+    panels = 1 if zoom_px is None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 4.4), squeeze=False)
+    for j, ax in enumerate(axes[0]):
+        ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
+        for (label, px), st in zip(points.items(), _POINT_STYLES * 4):
+            px = np.asarray(px, float).reshape(-1, 2)
+            ax.plot(px[:, 0], px[:, 1], lw=0, label=label, **st)
+        if texts is not None and j == 0:
+            for (x, y), s in zip(np.asarray(texts[0], float).reshape(-1, 2), texts[1]):
+                # above the point, so that a marker drawn there stays visible
+                ax.annotate(str(s), (x, y), xytext=(0, 9), textcoords="offset points", color="yellow",
+                            fontsize=8, ha="center", va="center", bbox=dict(fc="black", alpha=0.5, lw=0, pad=1))
+        ax.set_xlim(-0.5, image.shape[1] - 0.5)
+        ax.set_ylim(image.shape[0] - 0.5, -0.5)
+    if zoom_px is not None:
+        x, y, h = zoom_px
+        axes[0, 1].set_xlim(x - h, x + h)
+        axes[0, 1].set_ylim(y + h, y - h)
+        axes[0, 1].set_title(f"around ({x:.0f}, {y:.0f}) px", fontsize=9)
+        axes[0, 0].add_patch(Rectangle((x - h, y - h), 2 * h, 2 * h, fill=False, ec="yellow", lw=1))
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    axes[0, 0].set_xlabel("u [px]")
+    axes[0, 0].set_ylabel("v [px]")
+    fig.suptitle(title or "image points")
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    return fig
+
+
+def flow_tracks(image, p0_px, p1_px, inliers=None, scale: float = 1.0, title: str = ""):
+    """KLT tracks p0 -> p1 (pixels (N, 2)) as arrows over the image of p1; arrows ``scale``
+    times their length. inliers: optional (N,) bool, inliers green, outliers red."""
+    p0 = np.asarray(p0_px, float).reshape(-1, 2)
+    d = np.asarray(p1_px, float).reshape(-1, 2) - p0
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
+    groups = [(np.ones(len(p0), bool), "#ffdd00", f"tracks ({len(p0)})")] if inliers is None else [
+        (np.asarray(inliers, bool), "#2ca02c", f"inliers ({int(np.sum(inliers))})"),
+        (~np.asarray(inliers, bool), "#d62728", f"outliers ({int(np.sum(~np.asarray(inliers, bool)))})")]
+    for sel, color, label in groups:
+        if sel.any():
+            ax.quiver(p0[sel, 0], p0[sel, 1], d[sel, 0], d[sel, 1], color=color, angles="xy",
+                      scale_units="xy", scale=1.0 / scale, width=0.004, label=label)
+            ax.plot(p0[sel, 0], p0[sel, 1], ".", ms=3, color=color)
+    ax.set_xlim(-0.5, image.shape[1] - 0.5)
+    ax.set_ylim(image.shape[0] - 0.5, -0.5)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title or f"flow tracks (arrows x{scale:g})")
+    fig.tight_layout()
+    return fig
+
+
+def imu_samples(samples, frame_times=(), reference=None, reference_label: str = "reference", title: str = ""):
+    """IMU samples (``frontends.core.measurements.ImuSamples``) as the zero-order hold the
+    estimators integrate: gyro and accelerometer, each sample held to the next (the last to t1).
+    frame_times: camera frame times drawn as vertical lines. reference: optional (t (M,),
+    gyro (M, 3), accel (M, 3)) drawn as dots, e.g. the true rate and specific force plus bias."""
+    fig, axes = plt.subplots(2, 3, figsize=(14, 5.5), sharex=True)
+    t = np.append(samples.t, samples.t1)
+    for r, (vals, unit, name) in enumerate(((samples.gyro, "rad/s", "gyro"), (samples.accel, "m/s²", "accel"))):
+        for i in range(3):
+            ax = axes[r, i]
+            ax.step(t, np.append(vals[:, i], vals[-1, i]), where="post", color="C0", label="samples (held)")
+            if reference is not None:
+                ax.plot(reference[0], np.asarray(reference[1 + r])[:, i], "k.", ms=6, label=reference_label)
+            for tf in frame_times:
+                ax.axvline(tf, color="0.6", lw=0.6, ls=":")
+            ax.set_ylabel(f"{name} {'xyz'[i]} [{unit}]")
+            ax.grid(alpha=0.3)
+    for i in range(3):
+        axes[1, i].set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title or f"IMU samples over [{samples.t0:.3f}, {samples.t1:.3f}) s")
+    fig.tight_layout()
+    return fig

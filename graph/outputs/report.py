@@ -1,0 +1,195 @@
+"""The outputs of ``tagsmooth run``: trajectories/*.csv, metrics.json, figures and report.html.
+
+``write_run`` computes everything, stages it in the run folder and switches to it at once
+(``graph.outputs.rundir``), so an output folder always shows one complete run.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import platform
+import re
+from collections import Counter
+from importlib import metadata
+
+import numpy as np
+
+from graph.evaluation.errors import errors
+from graph.evaluation.metrics import metrics
+from graph.evaluation.stats import chi2_interval
+from graph.outputs import plots
+from graph.outputs.contract import to_json, trajectory_csv
+from graph.outputs.rundir import RunDir
+
+
+def compute_metrics(result) -> tuple[dict, dict, object]:
+    """metrics.json content, per-estimate Errors, and the truth at the frame times (or None)."""
+    flight = result.flight
+    truth = None
+    if flight.truth is not None and result.estimates:
+        t = next(iter(result.estimates.values())).t
+        truth = flight.truth.at(t)
+    errs, per = {}, {}
+    for name, est in result.estimates.items():
+        if truth is not None:
+            errs[name] = errors(est, truth)
+            per[name] = metrics(est, truth, errs[name])
+        else:
+            per[name] = {"position_rmse_m": float("nan"), "rotation_rmse_deg": float("nan"),
+                         "velocity_rmse_mps": float("nan"), "frames": 0,
+                         "frames_estimated": int(np.sum(est.valid)), "frames_total": len(est)}
+        if name in result.stats:
+            per[name]["stats"] = {k: v for k, v in result.stats[name].items() if np.isscalar(v)}
+    summary = flight.summary()
+    summary["measurements_skipped"] = measurement_skips(result.frames)
+    m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
+         "timing": result.timing, "summary": summary,
+         "versions": _versions()}
+    return m, errs, truth
+
+
+def measurement_skips(frames) -> dict:
+    """Why frames lack (or flag) a measurement, by kind: the frames' ``skipped`` notes with
+    numbers and id lists blanked out ("tagpose: degenerate points ...": 5)."""
+    c = Counter(re.sub(r"\[[^\]]*\]|-?\d+(\.\d+)?", "#", s) for f in frames for s in f.skipped)
+    return dict(sorted(c.items()))
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("tagsmooth", "gtsam", "numpy", "opencv-python-headless", "scipy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def figures(result, errs: dict, truth) -> dict:
+    """name -> PNG bytes."""
+    est = result.estimates
+    figs = {}
+    truth_full = result.flight.truth
+    if truth_full is not None:
+        t0, t1 = result.flight.t[0], result.flight.t[-1]
+        keep = (truth_full.t >= t0) & (truth_full.t <= t1)
+        truth_plot = truth_full.at(truth_full.t[keep])
+    else:
+        truth_plot = None
+    figs["states.png"] = plots.png_bytes(plots.states(est, truth_plot, f"{result.flight.name}: estimates against truth"))
+    tw = [f.twist for f in result.frames]
+    if any(x is not None for x in tw):
+        om = np.array([x.omega_body if x is not None else [np.nan] * 3 for x in tw])
+        tt = np.array([f.t for f in result.frames])
+        figs["angular_rates.png"] = plots.png_bytes(plots.angular_rates(tt, om, truth_plot))
+    figs["top_view.png"] = plots.png_bytes(plots.top_view(est, truth_plot, result.flight.calib.tagmap))
+    if errs:
+        figs["errors_3sigma.png"] = plots.png_bytes(plots.errors_3sigma(errs, est))
+        figs["nees.png"] = plots.png_bytes(plots.nees(errs))
+    if result.latencies:
+        period = float(np.median(np.diff(result.flight.t))) if len(result.flight) > 1 else None
+        figs["latency.png"] = plots.png_bytes(plots.latency_hist(result.latencies, period))
+    return figs
+
+
+def _fmt(v, digits=3):
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return html.escape(str(v))
+
+
+def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
+    rows = []
+    best = {}
+    for key in ("position_rmse_m", "rotation_rmse_deg", "velocity_rmse_mps"):
+        vals = {n: e[key] for n, e in m["estimates"].items() if isinstance(e.get(key), float) and np.isfinite(e[key])}
+        if vals:
+            best[key] = min(vals, key=vals.get)
+    for n, e in m["estimates"].items():
+        nees_txt = "–"
+        if "nees_pose_mean" in e:
+            lo, hi = chi2_interval(6, max(e["frames"], 1))
+            nees_txt = f"{e['nees_pose_mean']:.2f}"
+        cells = [f"<td><b>{html.escape(n)}</b></td>"]
+        for key, scale, d in (("position_rmse_m", 100, 2), ("rotation_rmse_deg", 1, 3), ("velocity_rmse_mps", 100, 2)):
+            v = e.get(key)
+            txt = _fmt(v * scale if isinstance(v, float) else v, d)
+            cells.append(f"<td class='{'best' if best.get(key) == n else ''}'>{txt}</td>")
+        cells.append(f"<td>{nees_txt}</td><td>{e.get('frames', 0)} / {e.get('frames_total', 0)}</td>")
+        step = m["timing"].get(f"{n}_step_median_ms")
+        cells.append(f"<td>{_fmt(step, 3)}</td>")
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    s = m["summary"]
+    summary_rows = "".join(f"<tr><th>{html.escape(k.replace('_', ' '))}</th><td>{_fmt(v)}</td></tr>" for k, v in s.items()
+                           if not isinstance(v, dict))
+    for key, title in (("skipped_reasons", "skipped, why"), ("tags_dropped", "tag detections dropped, why"),
+                       ("measurements_skipped", "frames without a measurement, why")):
+        reasons = s.get(key) or {}
+        if reasons:
+            summary_rows += f"<tr><th>{title}</th><td>" + "<br>".join(
+                f"{html.escape(str(k))}: {v}" for k, v in sorted(reasons.items())) + "</td></tr>"
+    timing_rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{_fmt(v)}</td></tr>" for k, v in m["timing"].items())
+    imgs = "".join(
+        f"<figure><img alt='{html.escape(name)}' src='data:image/png;base64,{base64.b64encode(data).decode()}'>"
+        f"<figcaption>{html.escape(name)}</figcaption></figure>" for name, data in figs.items())
+    truth_note = "" if m["has_truth"] else "<p class='warn'>This flight has no ground truth: no errors can be computed.</p>"
+    import json
+    cfg = html.escape(json.dumps(config_resolved, indent=1, default=str))
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>tagsmooth: {html.escape(m['flight'])}</title>
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<style>
+body {{ font-family: system-ui, -apple-system, Segoe UI, sans-serif; margin: 1.5rem auto; max-width: 1200px; padding: 0 1rem; color: #222; }}
+h1 {{ font-size: 1.5rem; }} h2 {{ font-size: 1.15rem; margin-top: 2rem; border-bottom: 1px solid #ddd; }}
+table {{ border-collapse: collapse; margin: .5rem 0; font-size: .92rem; }}
+td, th {{ border: 1px solid #ddd; padding: .25rem .6rem; text-align: right; }}
+th {{ background: #f6f6f6; text-align: left; }}
+td.best {{ background: #e6f4ea; font-weight: 600; }}
+figure {{ margin: 1rem 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
+figcaption {{ color: #666; font-size: .85rem; }}
+.warn {{ color: #a00; }} .grid {{ display: flex; gap: 2rem; flex-wrap: wrap; align-items: flex-start; }}
+details pre {{ font-size: .8rem; background: #f8f8f8; padding: .5rem; overflow: auto; max-height: 20rem; }}
+</style></head><body>
+<h1>tagsmooth — {html.escape(m['flight'])}</h1>
+<p>Every estimate against ground truth, no alignment (the mat fixes the world frame). RMSE over the frames
+where both estimate and truth exist; best value per column in green. NEES: mean pose NEES (6 dof; a consistent
+estimator gives about 6).</p>
+{truth_note}
+<h2>Accuracy</h2>
+<table><tr><th>estimate</th><th>position RMSE [cm]</th><th>rotation RMSE [deg]</th><th>velocity RMSE [cm/s]</th>
+<th>pose NEES</th><th>frames (with truth / all)</th><th>step median [ms]</th></tr>
+{''.join(rows)}</table>
+<div class="grid">
+<div><h2>Flight</h2><table>{summary_rows}</table></div>
+<div><h2>Runtime</h2><table>{timing_rows}</table></div>
+</div>
+<h2>Figures</h2>
+{imgs}
+<details><summary>Resolved configuration</summary><pre>{cfg}</pre></details>
+<p style="color:#888;font-size:.8rem">{html.escape(', '.join(f'{k} {v}' for k, v in m['versions'].items()))}</p>
+</body></html>
+"""
+
+
+def write_run(result, out, config) -> dict:
+    """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
+    and locked before the run: it stays open); return the metrics dict."""
+    m, errs, truth = compute_metrics(result)
+    figs = figures(result, errs, truth)
+    own = not isinstance(out, RunDir)
+    rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
+    try:
+        for name, est in result.estimates.items():
+            rd.write_text(f"trajectories/{name}.csv", trajectory_csv(est))
+        rd.write_text("metrics.json", to_json(m) + "\n")
+        for name, data in figs.items():
+            rd.write_bytes(f"figures/{name}", data)
+        rd.write_text("report.html", render_html(m, figs, config.resolved()))
+        rd.write_text("config.json", to_json(config.resolved()) + "\n")
+        rd.commit()
+    finally:
+        if own:
+            rd.__exit__(None, None, None)
+    return m
