@@ -52,10 +52,13 @@ class ImuStream:
 
     @classmethod
     def from_flight(cls, flight, gap_s: float | None = None) -> "ImuStream | None":
-        """One sample per packet at the packet times; None when the log has no IMU."""
+        """The flight's IMU stream (``Flight.imu``, at its own rate), its stamps moved onto the
+        camera's clock by the calibration's ``time_offset_imu_s`` (the sample stamped t was
+        measured at t - d); None when the log has no IMU."""
         if not flight.has_imu:
             return None
-        return cls(flight.t, flight.gyro, flight.accel, gap_s)
+        d = flight.calib.time_offset_imu_s
+        return cls(flight.imu.t - d if d else flight.imu.t, flight.imu.gyro, flight.imu.accel, gap_s)
 
     def between(self, t0: float, t1: float):
         """Samples covering [t0, t1) -> ``(ImuSamples | None, info)``.

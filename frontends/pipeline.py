@@ -29,7 +29,7 @@ from collections import Counter
 import cv2
 import numpy as np
 
-from frontends.config import Config
+from frontends.config import FrontendConfig
 from frontends.core.geometry import inv_T
 from frontends.core.measurements import Frame, ImuSamples, TagPose, Twist
 from frontends.flow import kernels
@@ -58,11 +58,11 @@ class FramePipeline:
     CPU time of the process, which a loaded machine does not inflate).
     """
 
-    def __init__(self, flight, config: Config | None = None, use_detection="auto", clock=time.perf_counter):
+    def __init__(self, flight, config: FrontendConfig | None = None, use_detection="auto", clock=time.perf_counter):
         self.flight = flight
         self._clock = clock       # stage timer: wall time by default, time.process_time for CPU time
-        self.config = config if config is not None else Config()
-        self.calib = self.config.calibration_obj(default=flight.calib)
+        self.config = config if config is not None else FrontendConfig()
+        self.calib = flight.calib          # resolved once, when the flight was read
         if use_detection not in ("auto", True, False):
             raise ValueError(f"use_detection must be 'auto', True or False, got {use_detection!r}")
         if use_detection == "auto":
@@ -232,12 +232,12 @@ def _scaled_twist(w: Twist, s: float) -> Twist:
     return Twist(w.t0, w.t1, w.omega_body, w.v_body, w.cov * s, w.n_inliers)
 
 
-def frames_list(flight, config: Config | None = None, use_detection="auto") -> list:
+def frames_list(flight, config: FrontendConfig | None = None, use_detection="auto") -> list:
     """All Frames of a flight (``FramePipeline(flight, config).frames()`` as a list)."""
     return list(FramePipeline(flight, config, use_detection).frames())
 
 
-def warm_up(calib, config: Config | None = None) -> float:
+def warm_up(calib, config: FrontendConfig | None = None) -> float:
     """Run the frontends' compiled kernels (``frontends.kernels``) once, with the argument types
     of a real flight, on a small synthetic view: four tags seen straight down from 1 m, and the
     tracks of their corners moving by a pixel (tests/test_pipeline.py checks that a flight then
@@ -245,7 +245,7 @@ def warm_up(calib, config: Config | None = None) -> float:
     load of well under a second after) then is not timed as the first frame's processing.
     Returns the seconds it took."""
     t0 = time.perf_counter()
-    cfg = config or Config()
+    cfg = config or FrontendConfig()
     ids = np.arange(calib.tagmap.first_id, calib.tagmap.first_id + min(4, calib.tagmap.n_tags))
     X = calib.tagmap.corners_world(ids).reshape(-1, 3)
     T_world_cam = np.eye(4)

@@ -1,34 +1,22 @@
 """One runner for every estimator: a flight's frames go through the frontends once, online, and
 the very same ``Frame`` values are added to every estimator (DESIGN.md: one interface, one runner).
 
-Estimates produced (names of the output contract, plus optional extras):
-    vision              the raw per-frame tag pose; velocity = the flow twist rotated into the world
-    ekf                 the classic EKF ("filter 1": pose + twist), causal
-    ekf_twist           EKF "filter 2" (twist only), when asked for
-    smoother_online     iSAM2, the estimate available right after each frame's update (causal)
-    smoother_fixed_lag  bounded-window online smoother, when asked for
-    smoother            the offline smoother over the whole flight (batch LM), with marginals
+The estimates and their names: ``graph.estimators.registry``.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.flight import Flight
 from graph.estimators.base import State, TrajectoryEstimate, step
+from graph.estimators.registry import REGISTRY, select
 
 log = logging.getLogger("tagsmooth")
-
-ONLINE = ("vision", "ekf", "ekf_twist", "smoother_online", "smoother_fixed_lag")
-OFFLINE = ("smoother",)
-ALL = ONLINE + OFFLINE
-DEFAULT = ("vision", "ekf", "smoother_online", "smoother")
-
 
 @dataclass
 class RunResult:
@@ -41,22 +29,6 @@ class RunResult:
     frontend_timings: dict = field(default_factory=dict)   # stage -> per-frame seconds
     frontend_frame_s: list = field(default_factory=list)   # all frontends, per frame
     use_detection: bool = False                             # tags were detected in the images
-
-
-def select(estimators=None, mode: str = "both") -> tuple:
-    if mode not in ("online", "offline", "both"):
-        raise ValueError(f"mode must be online, offline or both, got {mode!r}")
-    names = tuple(estimators) if estimators else DEFAULT
-    unknown = [n for n in names if n not in ALL]
-    if unknown:
-        raise ValueError(f"unknown estimator {unknown[0]!r} (choose from {', '.join(ALL)})")
-    keep = {"online": ONLINE, "offline": OFFLINE + ("vision",), "both": ALL}[mode]
-    excluded = [n for n in names if n not in keep]
-    if estimators and excluded:
-        other = "offline" if mode == "online" else "online"
-        raise ValueError(f"--mode {mode} cannot run {excluded[0]!r} (an {other} estimator): "
-                         f"drop it or use --mode both")
-    return tuple(n for n in names if n in keep)
 
 
 def vision_state(frame) -> State | None:
@@ -77,24 +49,6 @@ def vision_state(frame) -> State | None:
     return State(frame.t, tp.T_world_body, v, None, cov)
 
 
-def _make_online(name: str, config: Config, flight: Flight):
-    from graph.estimators.ekf.filter import Ekf
-    from graph.estimators.smoother.online import Smoother
-
-    calib, imu = flight.calib, flight.has_imu
-    if name == "ekf":
-        cfg = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant="filter1"))
-        return Ekf(cfg, calib=calib, has_imu=imu)
-    if name == "ekf_twist":
-        cfg = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant="filter2"))
-        return Ekf(cfg, calib=calib, has_imu=imu)
-    if name == "smoother_online":
-        return Smoother(config, calib=calib, has_imu=imu, mode="online")
-    if name == "smoother_fixed_lag":
-        return Smoother(config, calib=calib, has_imu=imu, mode="fixed_lag")
-    raise ValueError(name)
-
-
 def run(flight: Flight, config: Config | None = None, estimators=None, mode: str = "both",
         progress=None, frames=None, use_detection="auto") -> RunResult:
     """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
@@ -107,7 +61,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     given = None if frames is None else list(frames)
     config = config or Config()
     names = select(estimators, mode)
-    online = {n: _make_online(n, config, flight) for n in names if n in ONLINE and n != "vision"}
+    online = {n: REGISTRY[n].make(config, flight) for n in names if REGISTRY[n].make is not None}
     states = {n: [] for n in online}
     lat = {n: [] for n in online}
     vision = []
@@ -117,7 +71,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         from frontends.pipeline import warm_up
         if progress is not None:        # compiled on a machine's first run (~20 s), loaded after
             progress("kernels", 0, 1)
-        warm_s = warm_up(config.calibration_obj(default=flight.calib), config)   # not timed as frames
+        warm_s = warm_up(flight.calib, config)   # not timed as frames
         if progress is not None:
             progress("kernels", 1, 1)
     t_start = time.perf_counter()
@@ -169,7 +123,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     dur = flight.duration
     timing["flight_duration_s"] = dur
     timing["real_time_factor_online"] = dur / t_online if t_online > 0 else float("inf")
-    ordered = {n: estimates[n] for n in ALL if n in estimates}
+    ordered = {n: estimates[n] for n in REGISTRY if n in estimates}
     return RunResult(flight, ordered, frames, timing, lat,
                      {n: getattr(e, "stats", {}) for n, e in online.items()},
                      {k: list(v) for k, v in getattr(pipe, "timings", {}).items()},

@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from frontends.config import Config  # noqa: E402
+from graph.config import Config  # noqa: E402
 from frontends.sim import trajectory as tr  # noqa: E402
 from frontends.sim.frames import simulate_frames  # noqa: E402
 from graph.estimators.ekf.filter import Ekf  # noqa: E402

@@ -74,7 +74,7 @@ def test_offline_chain_marginals_equal_gtsam_marginals():
     import gtsam
     import numpy as np
 
-    from frontends.config import Config
+    from graph.config import Config
     from frontends.sim import trajectory
     from frontends.sim.frames import simulate_frames
 

@@ -10,8 +10,8 @@ from frontends.core.calib import (
     _eval_angle,
     course_T_body_cam,
 )
-from frontends.core.errors import FlightError
-from frontends.core.flight import Flight, Tags, Truth
+from frontends.core.errors import ConfigError, FlightError
+from frontends.core.flight import Flight, ImuData, Tags, Truth
 from frontends.core.geometry import (
     R_to_euler,
     R_to_quat_wxyz,
@@ -63,15 +63,15 @@ def test_parameters_txt_gives_the_data_md_calibration(rob6213):
 
 
 def test_parameters_txt_errors(tmp_path):
-    with pytest.raises(FlightError, match="cannot read calibration"):
+    with pytest.raises(ConfigError, match="calibration: no such file"):
         Calibration.from_parameters_txt(tmp_path / "missing.txt")
     bad = tmp_path / "bad.txt"
     bad.write_text("hello world\n")
-    with pytest.raises(FlightError, match="not a course parameters file"):
+    with pytest.raises(ConfigError, match="not a course parameters file"):
         Calibration.from_parameters_txt(bad)
     rowmajor = tmp_path / "rowmajor.txt"
     rowmajor.write_text("[1 0 2; 0 1 3; 0 0 1]\nXYZ = [0, 0, 0];\nYaw = pi/2;\n[0, 1, 2; 3, 4, 5]\n")
-    with pytest.raises(FlightError, match="column-major"):
+    with pytest.raises(ConfigError, match="column-major"):
         Calibration.from_parameters_txt(rowmajor)
     ok = tmp_path / "ok.txt"
     ok.write_text("[300 0 200; 0 300 120; 0 0 1]\nXYZ = [0.01, 0.02, -0.03];\nYaw = -pi/2;\n[0, 2; 1, 3]\n")
@@ -100,13 +100,13 @@ def test_calibration_from_dict(tmp_path, rob6213):
     assert cal.camera.has_distortion
     np.testing.assert_allclose(cal.T_body_cam[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-12)
     assert cal.tagmap.n_tags == 6 and cal.tagmap.col_gaps == ((1, 0.05),)
-    with pytest.raises(FlightError, match="'focal'"):
+    with pytest.raises(ConfigError, match="'focal'"):
         Calibration.from_dict({"camera": {"focal": 3}})
-    with pytest.raises(FlightError, match="calibration"):
+    with pytest.raises(ConfigError, match="calibration"):
         Calibration.from_dict({"lens": {}})
-    with pytest.raises(FlightError):
+    with pytest.raises(ConfigError):
         Calibration(T_body_cam=np.diag([2.0, 1, 1, 1]))
-    with pytest.raises(FlightError):
+    with pytest.raises(ConfigError):
         Camera(K=np.zeros((3, 3)))
 
 
@@ -142,7 +142,7 @@ def test_tagmap_custom_layout_and_errors():
     np.testing.assert_allclose(c[:, 4, :2], [[0, 0], [0.15, 0], [0, 0.15], [0.15, 0.3]], atol=1e-12)
     with pytest.raises(KeyError):
         tm.corners_world([0])
-    with pytest.raises(FlightError):
+    with pytest.raises(ConfigError):
         TagMap(rows=0)
 
 
@@ -313,7 +313,7 @@ def test_truth_at_interpolates():
 def _tiny_flight(n=6):
     t = np.arange(n) * 0.02
     tags = [Tags(np.arange(k % 3), np.full((k % 3, 5, 2), float(k))) for k in range(n)]
-    return Flight("tiny", t, tags, gyro=np.zeros((n, 3)), accel=np.tile([0, 0, 9.81], (n, 1)),
+    return Flight("tiny", t, tags, imu=ImuData(t, np.zeros((n, 3)), np.tile([0, 0, 9.81], (n, 1))),
                   skipped=[(2, "not ready")], meta={"per": np.arange(n), "lst": list(range(n)),
                                                      "packet_arrays": ["per", "lst"], "other": np.arange(3)})
 

@@ -140,7 +140,7 @@ def test_readme_config_example_is_valid(rob6213, monkeypatch, tmp_path):
     """The TOML example in the README parses, and the config it describes is the one used."""
     import re
 
-    from frontends.config import Config
+    from graph.config import Config
     from tests.conftest import ROOT
 
     toml = re.search(r"```toml\n(.*?)```", (ROOT / "README.md").read_text(), re.S).group(1)
@@ -148,5 +148,6 @@ def test_readme_config_example_is_valid(rob6213, monkeypatch, tmp_path):
     monkeypatch.chdir(ROOT)       # its parameters_txt path is relative to the repository
     c = Config.load(tmp_path / "ex.toml")
     assert c.ekf.variant == "filter1" and c.smoother.lag_s == 2.0
-    cal = c.calibration_obj()
+    from frontends.core.calib import Calibration
+    cal = Calibration.from_dict(c.calibration)
     assert cal.camera.has_distortion and cal.tagmap.n_tags == 108

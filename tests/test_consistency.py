@@ -3,7 +3,7 @@ measurements and against each other, and the real course flight (vision estimate
 import numpy as np
 import pytest
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.geometry import make_T, pose_error, rotation_angle
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
@@ -55,7 +55,7 @@ def monte_carlo():
     for m in range(N_FLIGHTS):
         # biases drawn from the estimators' own priors, so the start is consistent too
         sim = simulate_frames(tr.make(TRAJECTORIES[m % len(TRAJECTORIES)], duration=DURATION), seed=1000 + m,
-                              bias0_sigma=(cfg.smoother.prior_gyro_bias_sigma, cfg.smoother.prior_accel_bias_sigma))
+                              bias0_sigma=(cfg.prior.gyro_bias_sigma, cfg.prior.accel_bias_sigma))
         truth = sim.truth
         T_true = make_T(truth.R_world_body, truth.p_world_body)
         sample = set()

@@ -464,15 +464,15 @@ def c_config_unknown_section(tmp, base):
 
 
 def c_config_negative_sigma(tmp, base):
-    return [*_cfg(tmp, base, "[imu]\ngyro_sigma = -0.002\n"), r"imu\.gyro_sigma: must be > 0 and finite, got -0\.002"]
+    return [*_cfg(tmp, base, "[imu]\ngyro_sigma = -0.002\n"), r"imu\.gyro_sigma: must be > 0, got -0\.002"]
 
 
 def c_config_infinite(tmp, base):
-    return [*_cfg(tmp, base, "[noise]\ncov_scale_tagpose = inf\n"), r"noise\.cov_scale_tagpose: must be > 0 and finite, got inf"]
+    return [*_cfg(tmp, base, "[noise]\ncov_scale_tagpose = inf\n"), r"noise\.cov_scale_tagpose: must be finite, got inf"]
 
 
 def c_config_probability(tmp, base):
-    return [*_cfg(tmp, base, "[flow]\nransac_eps = 1.5\n"), r"flow\.ransac_p_success and flow\.ransac_eps must lie in \(0, 1\)"]
+    return [*_cfg(tmp, base, "[flow]\nransac_eps = 1.5\n"), r"flow\.ransac_eps: must be <= 0\.999, got 1\.5"]
 
 
 def c_config_not_integer(tmp, base):
@@ -484,7 +484,7 @@ def c_config_wrong_type(tmp, base):
 
 
 def c_config_bad_choice(tmp, base):
-    return [*_cfg(tmp, base, "[imu]\naccel_unit = 'furlongs'\n"), r"imu\.accel_unit: must be 'auto', 'mps2' or 'g'"]
+    return [*_cfg(tmp, base, "[imu]\naccel_unit = 'furlongs'\n"), r"imu\.accel_unit: must be one of 'auto', 'mps2', 'g', got 'furlongs'"]
 
 
 def c_config_bad_calibration(tmp, base):
@@ -499,7 +499,7 @@ def c_config_missing(tmp, base):
     flight = tmp / "ok.mat"
     write_studentdata(base, flight)
     q = tmp / "nope.toml"
-    return [flight, "--config", q], q, r"cannot read config"
+    return [flight, "--config", q], q, r"configuration: no such file"
 
 
 CASES = [v for k, v in sorted(globals().items()) if k.startswith("c_")]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.geometry import make_T, pose_error, rotation_angle
 from frontends.core.measurements import Frame, TagPose
 from frontends.sim import trajectory as tr
@@ -205,7 +205,7 @@ def test_filter2_dead_reckons_from_the_first_pose():
     for f in sim.frames:
         f2.add(f)
         f1.add(f)
-    assert f2.name == "ekf_filter2" and f2.last_update == "twist"
+    assert f2.name == "ekf_twist" and f2.last_update == "twist"
     dp2, _ = _errors(f2.trajectory(), sim)
     dp1, _ = _errors(f1.trajectory(), sim)
     # the first pose anchors it; velocity and IMU carry it: drift, but bounded on 10 s

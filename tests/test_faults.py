@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from frontends.config import Config
-from frontends.core.flight import Flight, Tags, Truth
+from graph.config import Config
 from frontends.core.geometry import rotation_angle
 from frontends.core.measurements import Frame, ImuSamples
 from frontends.logs import read_flight
@@ -25,16 +24,8 @@ from graph.runner import run
 ESTIMATORS = ["ekf", "smoother_online", "smoother"]
 
 
-def _flight(sim) -> Flight:
-    """The Flight that carries truth, calibration and 'has an IMU' for ready-made frames."""
-    n, s = len(sim), sim.truth
-    return Flight(name=f"sim-{sim.name}", t=sim.t.copy(), tags=[Tags.empty() for _ in range(n)],
-                  gyro=np.zeros((n, 3)), accel=np.zeros((n, 3)),
-                  truth=Truth(s.t, s.p_world_body, s.R_world_body, s.v_world))
-
-
 def _run_frames(sim, frames):
-    return run(_flight(sim), Config(), estimators=ESTIMATORS, frames=frames)
+    return run(sim.flight(), Config(), estimators=ESTIMATORS, frames=frames)
 
 
 def _errors(res, t, truth):

@@ -2,7 +2,10 @@
 import numpy as np
 import pytest
 
-from frontends.core.flight import Flight, Tags
+import dataclasses
+
+from frontends.core.calib import Calibration
+from frontends.core.flight import Flight, ImuData, Tags
 from frontends.imu import ImuStream
 
 
@@ -87,7 +90,15 @@ def test_stream_starting_late_unsorted_duplicates_and_empty():
 
 def test_from_flight():
     t, g, a = packet_stream(10)
-    fl = Flight("x", t, [Tags.empty()] * 10, gyro=g, accel=a)
+    fl = Flight("x", t, [Tags.empty()] * 10, imu=ImuData(t, g, a))
     imu = ImuStream.from_flight(fl)
     np.testing.assert_array_equal(imu.between(t[2], t[3])[0].accel, a[2:3])
     assert ImuStream.from_flight(Flight("y", t, [Tags.empty()] * 10)) is None
+    # a known IMU time offset d: the sample stamped t was measured at t - d, so on the camera's
+    # clock it holds from t - d: the window [t_2, t_3) is led by the sample stamped t_2 + d's holder
+    d = 0.5 * (t[3] - t[2])
+    late = Flight("z", t, [Tags.empty()] * 10, imu=ImuData(t, g, a),
+                  calib=dataclasses.replace(Calibration.default(), time_offset_imu_s=d))
+    s, _ = ImuStream.from_flight(late).between(t[2], t[3])
+    np.testing.assert_allclose(s.t, [t[2], t[3] - d])
+    np.testing.assert_array_equal(s.gyro, g[2:4])

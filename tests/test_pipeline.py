@@ -5,8 +5,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from frontends.config import Config
-from frontends.core.flight import Flight, Tags, VisionEstimates
+from graph.config import Config
+from frontends.core.flight import ImuData, Flight, Tags, VisionEstimates
 from frontends.core.geometry import make_T, pose_error, so3_exp, so3_log
 from frontends.flow.twist import adjoint_body_cam
 from frontends.pipeline import STAGES, FramePipeline, frames_list
@@ -50,7 +50,7 @@ def test_frames_from_a_simulated_flight(flight):
             assert f.imu is None and f.twist is None
         else:
             assert f.imu.t0 == flight.t[f.k - 1] and f.imu.t1 == f.t
-            np.testing.assert_array_equal(f.imu.gyro, flight.gyro[f.k - 1:f.k])
+            np.testing.assert_array_equal(f.imu.gyro, flight.imu.gyro[f.k - 1:f.k])
     assert n_pose >= 0.95 * len(frames) and n_twist >= 0.95 * (len(frames) - 1)
     wrong = sum(int(np.sum(m)) for m in flight.meta["wrong_id_mask"])
     assert pipe.stats["tags_rejected"] >= 0.8 * wrong          # wrong ids caught (2-tag frames give none)
@@ -110,14 +110,14 @@ def test_covariance_scaling_and_frames_list(flight):
 
 
 def test_dropped_images_imu_gap_and_no_images(flight):
-    short = flight.subset(np.arange(40))
+    short = flight.slice_time(flight.t[0], flight.t[39])      # 40 packets, the IMU over them
     images = list(short.images)
     images[10] = None
-    gyro = short.gyro.copy()
+    gyro = short.imu.gyro.copy()
     keep = np.ones(len(short), bool)
     keep[15:30] = False                         # IMU missing for 0.3 s
     gyro[~keep] = np.nan
-    fl = replace(short, images=images, gyro=gyro)
+    fl = replace(short, images=images, imu=ImuData(short.imu.t, gyro, short.imu.accel))
     frames = list(FramePipeline(fl).frames())
     assert any("twist: no image" in s for s in frames[10].skipped)
     assert frames[11].twist is not None          # tracks from frame 9 across the missing image
@@ -186,10 +186,9 @@ def test_measurement_level_flight():
 def test_real_course_flight(rob6213):
     """The course vision estimates for flight 1: body velocities from the camera-frame ones
     agree with Vicon (DATA.md: ~5 cm/s per axis, which confirms the frame and the adjoint)."""
-    from frontends.core.calib import Calibration
     from frontends.logs.vision import read_vision
-    calib = Calibration.from_parameters_txt(rob6213 / "parameters.txt")
-    fl = read_vision(rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat", calib=calib)
+    fl = read_vision(rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat",
+                     calib_patches=[("parameters.txt", {"parameters_txt": str(rob6213 / "parameters.txt")})])
     frames = frames_list(fl)
     assert len(frames) == len(fl) and all(f.tag_pose is not None and f.twist is not None for f in frames)
     truth = fl.truth_at_packets()

@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 
 from frontends.core.calib import Calibration
 from frontends.core.errors import FlightError
-from frontends.core.flight import Flight, Tags, Truth
+from frontends.core.flight import ImuData, Flight, Tags, Truth
 from frontends.core.geometry import euler_to_R, make_T, rotation_angle
 from frontends.imu import ImuStream
 from frontends.logs import read_flight
@@ -94,7 +94,8 @@ def flights(draw, images=True):
         truth = Truth(tt, p, euler_to_R(ang), vel, om)
     n_skip = draw(st.integers(0, 2))
     skip_at = sorted(draw(st.lists(st.integers(0, n + n_skip - 1), min_size=n_skip, max_size=n_skip, unique=True)))
-    return Flight(name="prop", t=t, tags=tags, calib=CALIB, images=ims, gyro=gyro, accel=accel, rpy=rpy,
+    imu = None if gyro is None else ImuData(t, gyro, accel)
+    return Flight(name="prop", t=t, tags=tags, calib=CALIB, images=ims, imu=imu, rpy=rpy,
                   truth=truth, skipped=[(i, "not ready") for i in skip_at], meta={"format": "prop"})
 
 
@@ -104,14 +105,13 @@ def _same_flight(a: Flight, b: Flight, accel_rtol=0.0):
     for x, y in zip(a.tags, b.tags):
         np.testing.assert_array_equal(x.ids, y.ids)
         np.testing.assert_array_equal(x.corners_px.reshape(-1, 5, 2), y.corners_px.reshape(-1, 5, 2))
-    for k in ("gyro", "rpy"):
-        x, y = getattr(a, k), getattr(b, k)
-        assert (x is None) == (y is None), k
-        if x is not None:
-            np.testing.assert_array_equal(x, y)
-    assert (a.accel is None) == (b.accel is None)
-    if a.accel is not None:
-        np.testing.assert_allclose(b.accel, a.accel, rtol=accel_rtol, atol=1e-300 if accel_rtol else 0)   # subnormals: g round trip
+    assert (a.rpy is None) == (b.rpy is None) and (a.imu is None) == (b.imu is None)
+    if a.rpy is not None:
+        np.testing.assert_array_equal(a.rpy, b.rpy)
+    if a.imu is not None:
+        np.testing.assert_array_equal(a.imu.t, b.imu.t)
+        np.testing.assert_array_equal(a.imu.gyro, b.imu.gyro)
+        np.testing.assert_allclose(b.imu.accel, a.imu.accel, rtol=accel_rtol, atol=1e-300 if accel_rtol else 0)   # subnormals: g round trip
     assert a.has_images == b.has_images
     if a.has_images:
         for x, y in zip(a.images, b.images):
@@ -171,9 +171,11 @@ def _invariants(fl: Flight):
     for g in fl.tags:
         assert g.corners_px.shape == (len(g), 5, 2) and np.all(np.isfinite(g.corners_px))
         assert np.all(CALIB.tagmap.contains(g.ids))
-    for k in ("gyro", "accel", "rpy"):
-        a = getattr(fl, k)
-        assert a is None or (a.shape == (n, 3) and np.all(np.isfinite(a)))
+    assert fl.rpy is None or (fl.rpy.shape == (n, 3) and np.all(np.isfinite(fl.rpy)))
+    if fl.imu is not None:
+        m = len(fl.imu)
+        assert np.all(np.diff(fl.imu.t) > 0) and fl.imu.gyro.shape == fl.imu.accel.shape == (m, 3)
+        assert np.all(np.isfinite(fl.imu.gyro)) and np.all(np.isfinite(fl.imu.accel))
     if fl.images is not None:
         assert len(fl.images) == n and all(im is None or (im.shape == (H, W) and im.dtype == np.uint8) for im in fl.images)
     if fl.truth is not None:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.errors import FlightError
 from frontends.core.flight import Truth
 from frontends.core.geometry import rotation_angle, so3_log
@@ -86,7 +86,7 @@ def test_drpy_instead_of_omg(tmp_path, base, caplog):
     d["data"] = _fields(d["data"], rename={"omg": "drpy"})
     with caplog.at_level("INFO"):
         f = read_flight(_save(tmp_path, d))
-    np.testing.assert_array_equal(f.gyro, base.gyro)
+    np.testing.assert_array_equal(f.imu.gyro, base.imu.gyro)
     assert f.meta["gyro_field"] == "drpy" and "drpy" in caplog.text
 
 
@@ -95,17 +95,17 @@ def test_acc_in_g_detected_converted_and_logged(tmp_path, base, caplog):
     write_studentdata(base, p, acc_in_g=True)
     with caplog.at_level("INFO", logger="frontends.logs"):
         f = read_flight(p)
-    np.testing.assert_allclose(f.accel, base.accel, rtol=1e-12)
+    np.testing.assert_allclose(f.imu.accel, base.imu.accel, rtol=1e-12)
     assert f.meta["accel_unit_in_file"] == "g"
     assert any("in g" in r.getMessage() for r in caplog.records)
     # forced by the configuration
     forced = read_flight(p, config=Config.from_dict({"imu": {"accel_unit": "mps2"}}))
-    np.testing.assert_allclose(forced.accel, base.accel / 9.81, rtol=1e-12)
+    np.testing.assert_allclose(forced.imu.accel, base.imu.accel / 9.81, rtol=1e-12)
     q = tmp_path / "mps2.mat"
     write_studentdata(base, q)
     assert read_flight(q).meta["accel_unit_in_file"] == "mps2"
     as_g = read_flight(q, config=Config.from_dict({"imu": {"accel_unit": "g"}}))
-    np.testing.assert_allclose(as_g.accel, base.accel * 9.81)
+    np.testing.assert_allclose(as_g.imu.accel, base.imu.accel * 9.81)
 
 
 def test_acc_of_unknown_unit_is_refused(tmp_path, base):
@@ -176,7 +176,7 @@ def test_unsorted_and_duplicate_time_stamps(tmp_path, base, caplog):
         f = read_flight(_save(tmp_path, d))
     np.testing.assert_array_equal(f.t, base.t)
     np.testing.assert_array_equal(f.tags[3].ids, base.tags[3].ids)
-    np.testing.assert_array_equal(f.gyro, base.gyro)
+    np.testing.assert_array_equal(f.imu.gyro, base.imu.gyro)
     assert f.skipped == [(8, "duplicate time stamp")]
     assert f.meta["time_sorted_in_file"] is False and "sorted" in caplog.text
 
@@ -227,8 +227,8 @@ def test_read_write_read_keeps_the_file_quirks(tmp_path, base):
     pk = scipy.io.loadmat(q, squeeze_me=True, struct_as_record=False)["data"][0]
     assert "drpy" in pk._fieldnames and abs(np.linalg.norm(pk.acc) - 1) < 0.1
     again = read_flight(q)
-    np.testing.assert_allclose(again.accel, base.accel, rtol=1e-9)
-    np.testing.assert_array_equal(again.gyro, base.gyro)
+    np.testing.assert_allclose(again.imu.accel, base.imu.accel, rtol=1e-9)
+    np.testing.assert_array_equal(again.imu.gyro, base.imu.gyro)
 
 
 def test_zxy_euler_option(tmp_path):
@@ -423,11 +423,13 @@ def _same(a, b):
     for x, y in zip(a.tags, b.tags):
         np.testing.assert_array_equal(x.ids, y.ids)
         np.testing.assert_array_equal(x.corners_px, y.corners_px)
-    for k in ("gyro", "accel", "rpy"):
-        x, y = getattr(a, k), getattr(b, k)
-        assert (x is None) == (y is None)
-        if x is not None:
-            np.testing.assert_array_equal(x, y)
+    assert (a.rpy is None) == (b.rpy is None) and (a.imu is None) == (b.imu is None)
+    if a.rpy is not None:
+        np.testing.assert_array_equal(a.rpy, b.rpy)
+    if a.imu is not None:
+        for k in ("t", "gyro", "accel"):
+            np.testing.assert_array_equal(getattr(a.imu, k), getattr(b.imu, k))
+    assert a.calib.to_dict() == b.calib.to_dict()
     assert a.skipped == b.skipped and a.name == b.name
 
 
@@ -516,8 +518,9 @@ def test_own_format_refuses_broken_files(tmp_path, base):
     _rewrite(p, ver, {"version.npy": _npy(np.array(99, dtype=np.int64))})
     assert "version: 99 is newer" in _one_line_error(ver, load_flight)
     shp = tmp_path / "shape.npz"
-    _rewrite(p, shp, {"gyro.npy": _npy(np.zeros((10, 4)))})
-    assert "gyro: shape (10, 4), expected (10, 3)" in _one_line_error(shp, load_flight)
+    m = len(base.subset(range(10)).imu)
+    _rewrite(p, shp, {"imu_gyro.npy": _npy(np.zeros((m, 4)))})
+    assert f"imu_gyro: shape ({m}, 4), expected ({m}, 3)" in _one_line_error(shp, load_flight)
     cut = tmp_path / "cut.npz"
     cut.write_bytes(p.read_bytes()[:-200])
     assert "not a tagsmooth flight" in _one_line_error(cut, load_flight)

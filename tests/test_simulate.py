@@ -199,13 +199,13 @@ def _assert_same_flight(a, b, *, accel_rtol=1e-12, images=True):
     for x, y in zip(a.tags, b.tags):
         np.testing.assert_array_equal(x.ids, y.ids)
         np.testing.assert_array_equal(x.corners_px, y.corners_px)
-    for k in ("gyro", "rpy"):
-        va, vb = getattr(a, k), getattr(b, k)
-        assert (va is None) == (vb is None)
-        if va is not None:
-            np.testing.assert_array_equal(va, vb)
-    if a.accel is not None:
-        np.testing.assert_allclose(a.accel, b.accel, rtol=accel_rtol)
+    assert (a.rpy is None) == (b.rpy is None) and (a.imu is None) == (b.imu is None)
+    if a.rpy is not None:
+        np.testing.assert_array_equal(a.rpy, b.rpy)
+    if a.imu is not None:
+        np.testing.assert_array_equal(a.imu.t, b.imu.t)
+        np.testing.assert_array_equal(a.imu.gyro, b.imu.gyro)
+        np.testing.assert_allclose(a.imu.accel, b.imu.accel, rtol=accel_rtol)
     if images:
         assert (a.images is None) == (b.images is None)
         if a.images is not None:
@@ -258,7 +258,7 @@ def test_round_trip_with_file_quirks(tmp_path, quirk, caplog):
     flight = simulate(traj, opts=SimOptions(**kw))
     path = tmp_path / f"{quirk}.mat"
     write_studentdata(flight, path)
-    from frontends.config import Config
+    from graph.config import Config
     cfg = Config.from_dict({"euler": kw.get("euler", "ZYX")})
     with caplog.at_level("INFO"):
         back = read_flight(path, config=cfg)
@@ -341,14 +341,14 @@ def test_pixel_noise_and_attitude_noise():
 def test_imu_noiseless_is_exact_and_noise_has_the_discrete_sigmas():
     traj = figure_eight(duration=20.0)
     exact = simulate(traj, opts=SimOptions(images=False, imu_noise=NOISELESS_IMU, seed=4))
-    np.testing.assert_allclose(exact.gyro - exact.meta["bias_gyro"], exact.meta["true_omega_body"], atol=1e-12)
-    np.testing.assert_allclose(exact.accel - exact.meta["bias_accel"], exact.meta["true_accel_body"], atol=1e-12)
+    np.testing.assert_allclose(exact.imu.gyro - exact.meta["bias_gyro"], exact.meta["true_omega_body"], atol=1e-12)
+    np.testing.assert_allclose(exact.imu.accel - exact.meta["bias_accel"], exact.meta["true_accel_body"], atol=1e-12)
     np.testing.assert_allclose(exact.meta["bias_gyro"], np.tile([0.004, -0.003, 0.002], (len(exact), 1)))
     noise = ImuNoise()
     f = simulate(traj, opts=SimOptions(images=False, imu_noise=noise, seed=4))
     dt = 1 / 50
-    wg = f.gyro - f.meta["bias_gyro"] - f.meta["true_omega_body"]
-    wa = f.accel - f.meta["bias_accel"] - f.meta["true_accel_body"]
+    wg = f.imu.gyro - f.meta["bias_gyro"] - f.meta["true_omega_body"]
+    wa = f.imu.accel - f.meta["bias_accel"] - f.meta["true_accel_body"]
     assert np.std(wg) == pytest.approx(noise.gyro_sigma / np.sqrt(dt), rel=0.05)
     assert np.std(wa) == pytest.approx(noise.accel_sigma / np.sqrt(dt), rel=0.05)
     assert f.meta["imu_sigma_gyro"] == pytest.approx(noise.gyro_sigma / np.sqrt(dt))
@@ -395,7 +395,7 @@ def test_simulate_is_deterministic():
     c = simulate(hover(duration=1.0), opts=SimOptions(seed=8))
     _assert_same_flight(a, b)
     np.testing.assert_array_equal(a.images[3], b.images[3])
-    assert np.any(a.gyro[:10] != c.gyro[:10]) and np.any(a.images[3] != c.images[3])
+    assert np.any(a.imu.gyro[:10] != c.imu.gyro[:10]) and np.any(a.images[3] != c.images[3])
 
 
 def test_simulate_distorted_camera_projects_with_distortion():

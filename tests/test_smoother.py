@@ -4,7 +4,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.geometry import rotation_angle
 from frontends.core.measurements import Frame
 from frontends.sim import trajectory as tr

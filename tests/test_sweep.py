@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from frontends.core.errors import FlightError  # noqa: E402
+from frontends.core.errors import ConfigError, FlightError, UsageError  # noqa: E402
 from graph.app import sweep_cli as sweep  # noqa: E402
 from graph.evaluation.stats import chi2_interval  # noqa: E402
 from graph.sweep import execute as sweep_execute  # noqa: E402
@@ -63,14 +63,14 @@ def client():
     ("imu", 1.0, "'imu'"),                                 # a section given a value
 ])
 def test_unknown_or_bad_setting_rejected_by_name(key, value, needle):
-    with pytest.raises(FlightError) as e:
+    with pytest.raises(ConfigError) as e:
         spec_of(1, [{"imu.gyro_sigma": 2e-3}, {key: value}])
     msg = str(e.value)
     assert needle in msg and "\n" not in msg
 
 
 def test_unknown_key_rejected_before_any_run(tmp_path):
-    with pytest.raises(FlightError, match="'ekf.gate'"):
+    with pytest.raises(ConfigError, match="'ekf.gate'"):
         run_sweep(spec_of(1, [{"ekf.gate": 0.5}]), tmp_path / "out", serial=True)
     assert not (tmp_path / "out").exists()
 
@@ -84,7 +84,7 @@ def test_grid_and_random_settings():
     v = np.array([s["imu.gyro_sigma"] for s in a])
     assert np.all((v >= 1e-4 * 0.9999) & (v <= 1e-2 * 1.0001))
     assert {s["ekf.variant"] for s in a} == {"filter1", "filter2"}
-    with pytest.raises(FlightError, match="imu.gyro_sigma"):
+    with pytest.raises(ConfigError, match="imu.gyro_sigma"):
         random_settings({"imu.gyro_sigma": ("log", 0.0, 1.0)}, 2)
 
 
@@ -109,7 +109,7 @@ def test_parse_seeds_and_values():
     assert sweep.parse_seeds("0-3,7,9-10") == [0, 1, 2, 3, 7, 9, 10]
     assert sweep.parse_seeds("5") == [5]
     for bad in ("3-1", "a", ""):
-        with pytest.raises(FlightError, match="--seeds"):
+        with pytest.raises(UsageError, match="--seeds"):
             sweep.parse_seeds(bad)
     assert sweep.parse_value("1e-3") == 1e-3 and sweep.parse_value("200") == 200
     assert sweep.parse_value("true") is True and sweep.parse_value("filter2") == "filter2"
@@ -255,11 +255,11 @@ def test_interrupted_sweep_resumes_without_redoing(tmp_path):
 
 
 def test_unknown_simulator_option_rejected_by_name():
-    with pytest.raises(FlightError, match="'no_such_option'"):
+    with pytest.raises(ConfigError, match="'no_such_option'"):
         Scenario("figure8", duration=3.0, options={"no_such_option": 1})
-    with pytest.raises(FlightError, match="'imu_noise.gyro'"):
+    with pytest.raises(ConfigError, match="'imu_noise.gyro'"):
         Scenario("figure8", options={"imu_noise.gyro": 1e-3})
-    with pytest.raises(FlightError, match="'rgb_typo'"):
+    with pytest.raises(ConfigError, match="'rgb_typo'"):
         Scenario("figure8", level="images", options={"rgb_typo": True})
 
 
@@ -310,15 +310,15 @@ def test_cli_sweep_grid_serial(tmp_path, capsys):
 
 def test_cli_rejects_unknown_key_by_name(tmp_path):
     args = _parser().parse_args(["sweep", "--scenario", "hover", "--grid", "smoother.huberk=1,2", "--out", str(tmp_path)])
-    with pytest.raises(FlightError, match="'smoother.huberk'"):
+    with pytest.raises(ConfigError, match="'smoother.huberk'"):
         sweep.cmd_sweep(args)
     args = _parser().parse_args(["sweep", "--scenario", "hover", "--set", "ekf.bogus=1", "--out", str(tmp_path)])
-    with pytest.raises(FlightError, match="'ekf.bogus'"):
+    with pytest.raises(ConfigError, match="'ekf.bogus'"):
         sweep.cmd_sweep(args)
 
 
 def test_unknown_trajectory_rejected_and_replay_keyed_by_content(tmp_path):
-    with pytest.raises(FlightError, match="'figure9'"):
+    with pytest.raises(ConfigError, match="'figure9'"):
         Scenario("figure9")
     t = np.linspace(0, 4, 81)
     rows = np.column_stack([t, 1.7 + 0.1 * np.sin(t), 1.3 + 0.1 * np.cos(t), 1.0 + 0 * t, 0 * t, 0 * t, 0.1 * t])

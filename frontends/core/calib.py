@@ -12,10 +12,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from frontends.core.errors import FlightError
+from scipy.spatial.transform import Rotation
+
+from frontends.core.errors import ConfigError
+from frontends.core.files import read_text
 from frontends.core.geometry import make_T
+from frontends.core.settings import check_keys
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+MAX_TAGS = 100000            # a board with more tags is not a board a camera reads
 K_COURSE = np.array([[311.0520, 0.0, 201.8724], [0.0, 311.3885, 113.6210], [0.0, 0.0, 1.0]])
 
 
@@ -30,11 +35,13 @@ class Camera:
 
     def __post_init__(self):
         K = np.asarray(self.K, dtype=float)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise FlightError(f"camera: K must be a finite 3x3 matrix with positive focal lengths, got {K.tolist()}")
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K).max() > 1e6 \
+                or not np.allclose(K[2], [0, 0, 1]):
+            raise ConfigError(f"camera: K must be a finite 3x3 camera matrix (positive focal lengths, last row 0 0 1), "
+                              f"got {K.tolist()}")
         dist = np.zeros(5) if self.dist is None else np.asarray(self.dist, dtype=float).ravel()
-        if dist.size not in (4, 5, 8) or not np.all(np.isfinite(dist)):
-            raise FlightError(f"camera: distortion must have 4, 5 or 8 finite coefficients, got {dist.tolist()}")
+        if dist.size not in (4, 5, 8) or not np.all(np.isfinite(dist)) or np.abs(dist).max() > 1e3:
+            raise ConfigError(f"camera: distortion must have 4, 5 or 8 finite coefficients (|k| <= 1000), got {dist.tolist()}")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist)
         object.__setattr__(self, "K_inv", np.linalg.inv(K))
@@ -107,10 +114,22 @@ class TagMap:
     first_id: int = 0
 
     def __post_init__(self):
-        if self.rows < 1 or self.cols < 1 or not self.tag_size > 0 or not self.spacing >= 0:
-            raise FlightError(f"tag map: impossible layout rows={self.rows} cols={self.cols} "
-                              f"tag_size={self.tag_size} spacing={self.spacing}")
-        object.__setattr__(self, "col_gaps", tuple((int(c), float(g)) for c, g in self.col_gaps))
+        ok = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (self.rows, self.cols, self.first_id))
+        ok = ok and all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in (self.tag_size, self.spacing))
+        if not ok or not (1 <= self.rows <= 1000 and 1 <= self.cols <= 1000 and self.rows * self.cols <= MAX_TAGS
+                          and 0 < self.tag_size <= 10 and 0 <= self.spacing <= 10 and 0 <= self.first_id <= 10**6):
+            raise ConfigError(f"tag map: impossible layout rows={self.rows!r} cols={self.cols!r} tag_size={self.tag_size!r} "
+                              f"spacing={self.spacing!r} first_id={self.first_id!r} (rows, cols 1-1000 and at most "
+                              f"{MAX_TAGS} tags; sizes in (0, 10] m)")
+        try:
+            gaps = tuple((int(c), float(g)) for c, g in self.col_gaps)
+        except (TypeError, ValueError):
+            raise ConfigError(f"tag map: col_gaps must be [[column, gap_m], ...], got {self.col_gaps!r}") from None
+        if len(gaps) > 64 or not all(0 <= c <= 1000 and 0 <= g <= 10 for c, g in gaps):
+            raise ConfigError(f"tag map: col_gaps: at most 64 [column, gap_m] pairs with gaps in [0, 10] m, got {gaps!r}")
+        if not isinstance(self.family, str):
+            raise ConfigError(f"tag map: family must be a name like 'tag36h11', got {self.family!r}")
+        object.__setattr__(self, "col_gaps", gaps)
         object.__setattr__(self, "_corners", self._all_corners())
 
     @property
@@ -152,78 +171,195 @@ class TagMap:
         return float(c[:, 0].max()), float(c[:, 1].max())
 
 
-@dataclass(frozen=True)
+PARTS = ("camera", "T_body_cam", "tagmap", "time_offset_imu_s", "time_offset_twist_s")
+MAX_TIME_OFFSET_S = 1.0      # an offset beyond this is not a clock offset but two logs
+
+
+@dataclass(frozen=True, eq=False)
 class Calibration:
+    """Everything the frontends and estimators assume about the sensors, resolved once per run.
+
+    camera: the pinhole model. T_body_cam: the camera mount (camera in the body = IMU frame).
+    tagmap: the board. time_offset_imu_s = d: the IMU sample stored with stamp t was measured at
+    t - d (images and truth are at their stamps). time_offset_twist_s = d: a twist stored with
+    stamp t describes the motion at t - d (vision-estimate logs). ``sources``: which source gave
+    each part (``resolve``), for the start-up log.
+    """
+
     camera: Camera = field(default_factory=Camera)
     T_body_cam: np.ndarray = field(default_factory=course_T_body_cam)
     tagmap: TagMap = field(default_factory=TagMap)
+    time_offset_imu_s: float = 0.0
+    time_offset_twist_s: float = 0.0
+    sources: tuple = ()
 
     def __post_init__(self):
         T = np.asarray(self.T_body_cam, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
-            raise FlightError("calibration: T_body_cam must be a finite 4x4 rigid transform")
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
+                or not np.allclose(T[3], [0, 0, 0, 1]) or np.linalg.det(T[:3, :3]) < 0 or np.abs(T[:3, 3]).max() > 10.0:
+            raise ConfigError("calibration: T_body_cam must be a finite 4x4 rigid transform (rotation, "
+                              "translation within 10 m)")
         object.__setattr__(self, "T_body_cam", T)
+        for k in ("time_offset_imu_s", "time_offset_twist_s"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= MAX_TIME_OFFSET_S:
+                raise ConfigError(f"calibration: {k}: must be a number of seconds within "
+                                  f"+-{MAX_TIME_OFFSET_S:g}, got {v!r}")
+            object.__setattr__(self, k, float(v))
 
     @classmethod
     def default(cls) -> "Calibration":
-        return cls()
+        return cls(sources=tuple((p, "default") for p in PARTS))
+
+    # --- one dict form for every source and every file format --------------------------------
+    def to_dict(self) -> dict:
+        """The whole calibration as a ``[calibration]`` table (JSON- and TOML-able); ``from_dict``
+        gives it back exactly (every format that stores a calibration stores this)."""
+        c, tm = self.camera, self.tagmap
+        return {"camera": {"K": c.K.tolist(), "dist": c.dist.tolist(), "width_px": c.width_px, "height_px": c.height_px},
+                "extrinsics": {"T_body_cam": self.T_body_cam.tolist()},
+                "tagmap": {"rows": tm.rows, "cols": tm.cols, "tag_size": tm.tag_size, "spacing": tm.spacing,
+                           "col_gaps": [list(g) for g in tm.col_gaps], "family": tm.family, "first_id": tm.first_id},
+                "time_offset_imu_s": self.time_offset_imu_s, "time_offset_twist_s": self.time_offset_twist_s}
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "calibration") -> "Calibration":
+        """The defaults patched with a ``[calibration]`` table (``patched``)."""
+        return cls.default().patched(d, source)
+
+    def patched(self, d: dict, source: str) -> "Calibration":
+        """This calibration with the parts a table gives replaced: ``{parameters_txt: PATH,
+        camera: {K, dist, width_px, height_px}, extrinsics: {xyz, yaw} | {T_body_cam},
+        tagmap: {rows, cols, tag_size, spacing, col_gaps, family, first_id},
+        time_offset_imu_s, time_offset_twist_s}`` (each optional; a course parameters.txt first,
+        the rest on top). ConfigError names ``source`` and the key."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"{source}: must be a table")
+        check_keys(d, {"camera", "extrinsics", "tagmap", "parameters_txt", "time_offset_imu_s", "time_offset_twist_s"},
+                   source)
+        base = self
+        if "parameters_txt" in d:
+            if not isinstance(d["parameters_txt"], str):
+                raise ConfigError(f"{source}.parameters_txt: must be a path (a string), got {d['parameters_txt']!r}")
+            base = base.patched(parameters_txt_dict(d["parameters_txt"]), d["parameters_txt"])
+        parts = dict(camera=base.camera, T_body_cam=base.T_body_cam, tagmap=base.tagmap,
+                     time_offset_imu_s=base.time_offset_imu_s, time_offset_twist_s=base.time_offset_twist_s)
+        given = set()
+        try:
+            if "camera" in d:
+                c = _table(d["camera"], f"{source}.camera", {"K", "dist", "width_px", "height_px"})
+                cam = parts["camera"]
+                parts["camera"] = Camera(K=np.asarray(c.get("K", cam.K), float), dist=np.asarray(c.get("dist", cam.dist), float),
+                                         width_px=_int(c.get("width_px", cam.width_px), f"{source}.camera.width_px", 1, 20000),
+                                         height_px=_int(c.get("height_px", cam.height_px), f"{source}.camera.height_px", 1, 20000))
+                given.add("camera")
+            if "extrinsics" in d:
+                e = _table(d["extrinsics"], f"{source}.extrinsics", {"xyz", "yaw", "T_body_cam"})
+                if "T_body_cam" in e:
+                    if {"xyz", "yaw"} & set(e):
+                        raise ConfigError(f"{source}.extrinsics: give T_body_cam or xyz/yaw, not both")
+                    parts["T_body_cam"] = np.asarray(e["T_body_cam"], float)
+                else:
+                    parts["T_body_cam"] = course_T_body_cam(np.asarray(e.get("xyz", (-0.04, 0.0, -0.03)), float),
+                                                            float(e.get("yaw", np.pi / 4)))
+                given.add("T_body_cam")
+            if "tagmap" in d:
+                t = _table(d["tagmap"], f"{source}.tagmap", {"rows", "cols", "tag_size", "spacing", "col_gaps", "family", "first_id"})
+                tm = parts["tagmap"]
+                kw = {k: getattr(tm, k) for k in ("rows", "cols", "tag_size", "spacing", "col_gaps", "family", "first_id")}
+                kw.update(t)
+                kw["col_gaps"] = tuple(tuple(g) for g in kw["col_gaps"])
+                parts["tagmap"] = TagMap(**kw)
+                given.add("tagmap")
+            for k in ("time_offset_imu_s", "time_offset_twist_s"):
+                if k in d:
+                    parts[k] = d[k]
+                    given.add(k)
+            sources = dict(self.sources) if self.sources else {p: "default" for p in PARTS}
+            sources.update(dict(base.sources) if base is not self else {})
+            sources.update({p: source for p in given})
+            return Calibration(**parts, sources=tuple((p, sources.get(p, "default")) for p in PARTS))
+        except ConfigError as e:
+            msg = str(e)
+            raise ConfigError(msg if msg.startswith(source) else f"{source}: {msg}") from None
+        except (TypeError, ValueError, KeyError, OverflowError) as e:
+            raise ConfigError(f"{source}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
 
     @classmethod
     def from_parameters_txt(cls, path) -> "Calibration":
-        """Parse the course ``parameters.txt`` (camera matrix, XYZ, Yaw, tag-id layout)."""
-        path = Path(path)
-        try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as e:
-            raise FlightError(f"{path}: cannot read calibration: {e}") from None
-        blocks = re.findall(r"\[([^\]]*)\]", text)
-        def _matrix(s):
-            rows = [r for r in re.split(r";", s) if r.strip()]
-            return np.array([[float(v) for v in re.split(r"[,\s]+", r.strip()) if v] for r in rows])
-        try:
-            K = _matrix(blocks[0])
-            xyz = np.array([float(v) for v in re.split(r"[,\s]+", re.search(r"XYZ\s*=\s*\[([^\]]*)\]", text).group(1).strip())])
-            yaw_expr = re.search(r"Yaw\s*=\s*([^;\n]+)", text).group(1).strip()
-            yaw = _eval_angle(yaw_expr)
-            ids = _matrix(blocks[2]).astype(int) if len(blocks) > 2 else None
-        except (AttributeError, IndexError, ValueError) as e:
-            raise FlightError(f"{path}: not a course parameters file ({e})") from None
-        if K.shape != (3, 3) or xyz.shape != (3,):
-            raise FlightError(f"{path}: camera matrix must be 3x3 and XYZ a 3-vector")
-        tagmap = TagMap()
-        if ids is not None:
-            rows, cols = ids.shape
-            expected = np.arange(rows * cols).reshape(cols, rows).T
-            if not np.array_equal(ids, expected):
-                raise FlightError(f"{path}: tag-id layout is not column-major 0..{rows * cols - 1}")
-            tagmap = TagMap(rows=rows, cols=cols)
-        return cls(camera=Camera(K=K), T_body_cam=course_T_body_cam(xyz, yaw), tagmap=tagmap)
+        """The course ``parameters.txt`` (camera matrix, XYZ, Yaw, tag-id layout) over the defaults."""
+        return cls.default().patched(parameters_txt_dict(path), str(path))
 
-    @classmethod
-    def from_dict(cls, d: dict, source: str = "config") -> "Calibration":
-        """Build from a config section: ``{camera: {K, dist, width_px, height_px},
-        extrinsics: {xyz, yaw} | {T_body_cam}, tagmap: {rows, cols, tag_size, spacing, col_gaps}}``."""
-        from frontends.config import check_keys
-        check_keys(d, {"camera", "extrinsics", "tagmap", "parameters_txt"}, f"{source}: calibration")
-        base = cls.from_parameters_txt(d["parameters_txt"]) if "parameters_txt" in d else cls()
-        cam, T, tm = base.camera, base.T_body_cam, base.tagmap
-        if "camera" in d:
-            c = d["camera"]
-            check_keys(c, {"K", "dist", "width_px", "height_px"}, f"{source}: calibration.camera")
-            cam = Camera(K=np.asarray(c.get("K", cam.K), float), dist=np.asarray(c.get("dist", cam.dist), float),
-                         width_px=int(c.get("width_px", cam.width_px)), height_px=int(c.get("height_px", cam.height_px)))
-        if "extrinsics" in d:
-            e = d["extrinsics"]
-            check_keys(e, {"xyz", "yaw", "T_body_cam"}, f"{source}: calibration.extrinsics")
-            T = np.asarray(e["T_body_cam"], float) if "T_body_cam" in e else course_T_body_cam(e.get("xyz", (-0.04, 0.0, -0.03)), float(e.get("yaw", np.pi / 4)))
-        if "tagmap" in d:
-            t = d["tagmap"]
-            check_keys(t, {"rows", "cols", "tag_size", "spacing", "col_gaps", "family", "first_id"}, f"{source}: calibration.tagmap")
-            kw = dict(t)
-            if "col_gaps" in kw:
-                kw["col_gaps"] = tuple(tuple(g) for g in kw["col_gaps"])
-            tm = TagMap(**kw)
-        return cls(camera=cam, T_body_cam=T, tagmap=tm)
+    def describe(self) -> str:
+        """One line: what the run assumes and where each part came from."""
+        src = dict(self.sources)
+        c, tm = self.camera, self.tagmap
+        ypr = np.degrees(Rotation.from_matrix(self.T_body_cam[:3, :3]).as_euler("ZYX"))
+        return (f"calibration: camera fx {c.K[0, 0]:.1f} {c.width_px}x{c.height_px}"
+                f"{' with distortion' if c.has_distortion else ''} ({src.get('camera', '?')}); "
+                f"T_body_cam xyz {np.round(self.T_body_cam[:3, 3], 4).tolist()} m, yaw/pitch/roll "
+                f"{np.round(ypr, 2).tolist()} deg ({src.get('T_body_cam', '?')}); board {tm.rows}x{tm.cols} "
+                f"{tm.family} {tm.tag_size * 1e3:.0f} mm ({src.get('tagmap', '?')}); time offsets imu "
+                f"{self.time_offset_imu_s * 1e3:.1f} ms ({src.get('time_offset_imu_s', '?')}), twist "
+                f"{self.time_offset_twist_s * 1e3:.1f} ms ({src.get('time_offset_twist_s', '?')})")
+
+
+def resolve(base: "Calibration | None", patches=()) -> Calibration:
+    """The calibration of a run, resolved once, in this order (later wins): the defaults, the
+    log's own (``base``, when its format stores one), then each ``(source, table)`` of
+    ``patches`` -- the ``[calibration]`` table of ``--config``, then ``--calib FILE``."""
+    calib = base if base is not None else Calibration.default()
+    for source, table in patches:
+        if table:
+            calib = calib.patched(table, source)
+    return calib
+
+
+def _table(v, where: str, keys) -> dict:
+    if not isinstance(v, dict):
+        raise ConfigError(f"{where}: must be a table, got {v!r}")
+    check_keys(v, keys, where)
+    return v
+
+
+def _int(v, where: str, lo: int, hi: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer)) or not float(v).is_integer() or not lo <= v <= hi:
+        raise ConfigError(f"{where}: must be an integer in [{lo}, {hi}], got {v!r}")
+    return int(v)
+
+
+def calibration_file(path) -> dict:
+    """A calibration file (``--calib``) as a ``[calibration]`` table: a course parameters.txt."""
+    return parameters_txt_dict(path)
+
+
+def parameters_txt_dict(path) -> dict:
+    """A course ``parameters.txt`` as a ``[calibration]`` table (camera matrix, extrinsics, tag
+    layout): the one parser of that format, whichever way it is named (--calib, parameters_txt)."""
+    path = Path(path)
+    text = read_text(path, "calibration", ConfigError, 2**20)
+    blocks = re.findall(r"\[([^\]]*)\]", text)
+
+    def _matrix(s):
+        rows = [r for r in re.split(r";", s) if r.strip()]
+        return np.array([[float(v) for v in re.split(r"[,\s]+", r.strip()) if v] for r in rows])
+    try:
+        K = _matrix(blocks[0])
+        xyz = np.array([float(v) for v in re.split(r"[,\s]+", re.search(r"XYZ\s*=\s*\[([^\]]*)\]", text).group(1).strip())])
+        yaw = _eval_angle(re.search(r"Yaw\s*=\s*([^;\n]+)", text).group(1).strip())
+        ids = _matrix(blocks[2]).astype(int) if len(blocks) > 2 else None
+    except (AttributeError, IndexError, ValueError, OverflowError) as e:
+        raise ConfigError(f"{path}: not a course parameters file ({e})") from None
+    if K.shape != (3, 3) or xyz.shape != (3,):
+        raise ConfigError(f"{path}: camera matrix must be 3x3 and XYZ a 3-vector")
+    out = {"camera": {"K": K.tolist()}, "extrinsics": {"xyz": xyz.tolist(), "yaw": float(yaw)}}
+    if ids is not None:
+        rows, cols = ids.shape
+        expected = np.arange(rows * cols).reshape(cols, rows).T
+        if not np.array_equal(ids, expected):
+            raise ConfigError(f"{path}: tag-id layout is not column-major 0..{rows * cols - 1}")
+        out["tagmap"] = {"rows": int(rows), "cols": int(cols)}
+    return out
 
 
 def _eval_angle(expr: str) -> float:

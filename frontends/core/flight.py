@@ -69,6 +69,44 @@ class Truth:
 
 
 @dataclass(frozen=True, eq=False)
+class ImuData:
+    """An IMU stream at its own rate (the course logs: one sample per packet, at the packet times;
+    EuRoC folders and bags: hundreds of Hz beside a 20-50 Hz camera).
+
+    t: (M,) s, strictly increasing, on the log's clock (the IMU's own stamps: a time offset to the
+    camera is ``Calibration.time_offset_imu_s``). gyro: (M, 3) rad/s, body. accel: (M, 3) specific
+    force, m/s², body (converted from g by the reader where needed).
+    """
+
+    t: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+
+    def __post_init__(self):
+        t = np.asarray(self.t, float).ravel()
+        g = np.asarray(self.gyro, float).reshape(-1, 3)
+        a = np.asarray(self.accel, float).reshape(-1, 3)
+        if not len(t) == len(g) == len(a):
+            raise ValueError(f"ImuData: t, gyro, accel lengths differ ({len(t)}, {len(g)}, {len(a)})")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "gyro", g)
+        object.__setattr__(self, "accel", a)
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def rate_hz(self) -> float:
+        return float((len(self) - 1) / (self.t[-1] - self.t[0])) if len(self) > 1 and self.t[-1] > self.t[0] else 0.0
+
+    def slice_time(self, t0: float, t1: float) -> "ImuData":
+        """Samples with t0 <= t <= t1, led by the one holding at t0 (zero-order hold)."""
+        i0 = max(int(np.searchsorted(self.t, t0, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(self.t, t1, side="right"))
+        return ImuData(self.t[i0:i1], self.gyro[i0:i1], self.accel[i0:i1])
+
+
+@dataclass(frozen=True, eq=False)
 class VisionEstimates:
     """Per-packet vision results handed out with a log (course Project 2 files).
 
@@ -85,10 +123,10 @@ class VisionEstimates:
 class Flight:
     """One flight log.
 
-    t: (N,) packet times (s), strictly increasing after reading.
+    t: (N,) packet (camera frame) times (s), strictly increasing after reading.
     tags: list of N ``Tags``. images: list of N uint8 (H, W) arrays or None, or None for the log.
-    gyro: (N, 3) rad/s body, accel: (N, 3) m/s² body (converted from g where needed), rpy: (N, 3)
-    on-board attitude; each None when the log has no such field.
+    imu: the IMU stream at its own rate (``ImuData``), or None. rpy: (N, 3) on-board attitude per
+    packet, or None.
     vision: per-packet vision estimates (measurement-level flights) or None.
     skipped: (packet index in the file, reason) for every packet the reader dropped.
     meta: provenance and extras (JSON-able values, numpy arrays, lists of arrays); the keys named
@@ -100,8 +138,7 @@ class Flight:
     tags: list
     calib: Calibration = field(default_factory=Calibration)
     images: list | None = None
-    gyro: np.ndarray | None = None
-    accel: np.ndarray | None = None
+    imu: ImuData | None = None
     rpy: np.ndarray | None = None
     truth: Truth | None = None
     vision: VisionEstimates | None = None
@@ -113,7 +150,7 @@ class Flight:
 
     @property
     def has_imu(self) -> bool:
-        return self.gyro is not None and self.accel is not None
+        return self.imu is not None and len(self.imu) > 0
 
     @property
     def has_images(self) -> bool:
@@ -131,11 +168,15 @@ class Flight:
         return None if self.truth is None else self.truth.at(self.t)
 
     def slice_time(self, t0: float = -np.inf, t1: float = np.inf) -> "Flight":
-        """Packets with t0 <= t <= t1 (truth kept whole)."""
+        """Packets with t0 <= t <= t1, the IMU over the same span (truth kept whole)."""
         idx = np.flatnonzero((self.t >= t0) & (self.t <= t1))
-        return self.subset(idx)
+        out = self.subset(idx)
+        if out.imu is not None:
+            out.imu = out.imu.slice_time(t0, t1)
+        return out
 
     def subset(self, idx) -> "Flight":
+        """The packets ``idx`` (the IMU stream, at its own rate, is kept whole)."""
         idx = np.asarray(idx, dtype=int)
         take = lambda a: None if a is None else a[idx]
         vision = None
@@ -152,7 +193,7 @@ class Flight:
             t=self.t[idx],
             tags=[self.tags[i] for i in idx],
             images=None if self.images is None else [self.images[i] for i in idx],
-            gyro=take(self.gyro), accel=take(self.accel), rpy=take(self.rpy),
+            rpy=take(self.rpy),
             vision=vision, skipped=list(self.skipped), meta=meta,
         )
 
@@ -182,6 +223,7 @@ class Flight:
             "longest_gap_without_tags_s": round(self.longest_gap_without_tags(), 3),
             "has_images": self.has_images,
             "has_imu": self.has_imu,
+            "imu_rate_hz": round(self.imu.rate_hz, 1) if self.has_imu else 0.0,
             "has_truth": self.truth is not None,
             "measurement_level": self.vision is not None,
             "skipped_packets": len(self.skipped),
@@ -195,12 +237,13 @@ class Flight:
 
     def summary_text(self) -> str:
         s = self.summary()
+        imu = f"{s['imu_rate_hz']:.0f} Hz" if s["has_imu"] else "no"
         lines = [
             f"flight {s['name']} ({s['format']}): {s['packets']} packets over {s['duration_s']:.2f} s "
             f"({s['rate_hz']:.1f} Hz, gaps {s['dt_min_ms']:.0f}-{s['dt_max_ms']:.0f} ms)",
             f"  frames with tags {s['frames_with_tags']}/{s['packets']} ({s['tags_per_frame_mean']:.1f} tags/frame), "
             f"longest gap without tags {s['longest_gap_without_tags_s']:.2f} s",
-            f"  images {'yes' if s['has_images'] else 'no'}, IMU {'yes' if s['has_imu'] else 'no'}, "
+            f"  images {'yes' if s['has_images'] else 'no'}, IMU {imu}, "
             f"truth {'yes' if s['has_truth'] else 'no'}",
         ]
         if s["skipped_packets"]:

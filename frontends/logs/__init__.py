@@ -1,38 +1,81 @@
-"""Flight logs in: one reader per format, picked by content (``read_flight``).
+"""Flight logs in: one reader per format behind one interface, picked by content, not by name.
+
+A format is a ``LogFormat``: ``sniff(path, head)`` says from the path and its first bytes whether
+the log is of this format (cheap, no parsing), ``read(path, truth=, config=, calib_patches=)``
+reads it into a ``Flight``. ``read_flight`` tries the formats of ``FORMATS`` in order.
+
+- course MAT files (``studentdata``: a ``data`` struct array; course vision-estimate files:
+  ``time position angle linearVel angVel``), one MAT load shared by both;
+- the project's own ``.npz`` (``frontends.logs.npz``).
+
+The calibration of the flight is resolved once, here, in the order of ``frontends.core.calib.
+resolve``: the defaults, the log's own (formats that store one), then ``calib_patches`` -- by
+default the ``[calibration]`` table of ``config``. A new format: a module in this package with
+its sniff and read, and an entry in ``FORMATS``.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
-from frontends.config import Config
+from frontends.config import FrontendConfig
 from frontends.core.calib import Calibration
 from frontends.core.errors import FlightError
 from frontends.core.flight import Flight
 from frontends.logs.matfile import _head, _loadmat
 from frontends.logs.npz import load_flight
 from frontends.logs.studentdata import read_studentdata
-from frontends.logs.vicon import _resolve_truth
 from frontends.logs.vision import VISION_KEYS, read_vision
 
 
-# ---------------------------------------------------------------------------------------------
-# entry point
-# ---------------------------------------------------------------------------------------------
-def read_flight(path, truth=None, calib: Calibration | None = None, config: Config | None = None) -> Flight:
-    """Read any supported flight log (see the module docstring). ``truth``: None, a path to a
-    Vicon file (``time`` + ``vicon`` 9xN or 12xN) or a ``Truth``; it replaces the log's own."""
-    path = Path(path)
-    head = _head(path)
-    if head.startswith(b"PK"):
-        flight = load_flight(path)
-        if truth is not None:
-            flight.truth = _resolve_truth(truth, (config or Config()).euler)
-        return flight
-    mat = _loadmat(path, head)
+@dataclass(frozen=True)
+class LogFormat:
+    name: str
+    sniff: Callable[[Path, bytes], bool]
+    read: Callable[..., Flight]
+
+
+def _read_mat(path, truth=None, config=None, calib_patches=()) -> Flight:
+    mat = _loadmat(path)
     if "data" in mat:
-        return read_studentdata(path, truth=truth, calib=calib, config=config, _mat=mat)
+        return read_studentdata(path, truth=truth, config=config, calib_patches=calib_patches, _mat=mat)
     if all(k in mat for k in VISION_KEYS):
-        return read_vision(path, truth, calib=calib, config=config, _mat=mat)
+        return read_vision(path, truth, config=config, calib_patches=calib_patches, _mat=mat)
     found = ", ".join(sorted(k for k in mat if not k.startswith("__"))) or "none"
-    raise FlightError(f"{path}: data: no 'data' variable and not a vision-estimate file "
-                      f"(variables found: {found})")
+    raise FlightError(f"{path}: data: no 'data' variable and not a vision-estimate file (variables found: {found})")
+
+
+FORMATS: list[LogFormat] = [
+    LogFormat("tagsmooth .npz", lambda p, head: head.startswith(b"PK"), load_flight),
+    # the course format is the default: anything no other format claims is read as a MAT file,
+    # whose reader says what is wrong with it (no MAT header, MATLAB v7.3, ...)
+    LogFormat("course MAT (studentdata, vision estimates)", lambda p, head: True, _read_mat),
+]
+
+
+def calibration_patches(config: FrontendConfig | None, extra=(), source: str | None = None) -> list:
+    """The calibration sources of a run after the log's own: ``[calibration]`` of the
+    configuration (named ``source``), then ``extra`` ((source, table) pairs such as ``--calib FILE``)."""
+    out = []
+    if config is not None and config.calibration:
+        out.append((source or "config [calibration]", config.calibration))
+    return out + list(extra)
+
+
+def read_flight(path, truth=None, config: FrontendConfig | None = None, calib_patches=None,
+                calib: Calibration | None = None) -> Flight:
+    """Read any supported flight log. ``truth``: None, a Vicon file path or a ``Truth``; it
+    replaces the log's own. ``calib_patches``: the calibration sources after the log's own
+    (default: ``calibration_patches(config)``); ``calib``: a whole calibration to use instead of
+    the log's (tests, library callers), applied last."""
+    path = Path(path)
+    patches = calibration_patches(config) if calib_patches is None else list(calib_patches)
+    if calib is not None:
+        patches.append(("given", calib.to_dict()))
+    head = b"" if path.is_dir() else _head(path)
+    for fmt in FORMATS:
+        if fmt.sniff(path, head):
+            return fmt.read(path, truth=truth, config=config, calib_patches=patches)
+    raise FlightError(f"{path}: file: not a flight log this version reads "
+                      f"(formats: {'; '.join(f.name for f in FORMATS)})")

@@ -2,48 +2,23 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from frontends.core.calib import Calibration, Camera, TagMap
-from frontends.core.errors import FlightError
-from frontends.core.flight import Flight, Tags, Truth, VisionEstimates
+from frontends.config import FrontendConfig
+from frontends.core.calib import PARTS, Calibration, resolve
+from frontends.core.errors import ConfigError, FlightError
+from frontends.core.files import atomic_write
+from frontends.core.flight import Flight, ImuData, Tags, Truth, VisionEstimates
 from frontends.logs.matfile import MAX_LOAD_BYTES, _one_line
+from frontends.logs.vicon import _resolve_truth
 
 FORMAT_NAME = "tagsmooth-flight"
-
-
-FORMAT_VERSION = 1
-
-
-# ---------------------------------------------------------------------------------------------
-# the project's own format (.npz, no pickle)
-# ---------------------------------------------------------------------------------------------
-def _atomic_write(path: Path, write) -> None:
-    """Write through ``write(fileobj)`` into a temp file beside ``path``, then rename over it."""
-    path = Path(path)
-    d = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)   # mkstemp makes 0600; give the file the usual mode
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+FORMAT_VERSION = 2
 
 
 def _meta_encode(meta: dict, arrays: dict) -> str:
@@ -74,7 +49,9 @@ def _json_default(o):
 
 
 def save_flight(flight: Flight, path) -> None:
-    """Write ``flight`` in the project's own format (.npz, no pickle), atomically."""
+    """Write ``flight`` in the project's own format (.npz, no pickle), atomically. Version 2: the
+    calibration whole (``Calibration.to_dict``, so every part round-trips, new ones included) and
+    the IMU as its own stream (``imu_t``, ``imu_gyro``, ``imu_accel``)."""
     path = Path(path)
     n = len(flight)
     a: dict[str, np.ndarray] = {
@@ -91,10 +68,10 @@ def save_flight(flight: Flight, path) -> None:
         for i in np.flatnonzero(mask):
             stack[i] = flight.images[i]
         a["images"], a["image_mask"] = stack, mask
-    for k in ("gyro", "accel", "rpy"):
-        v = getattr(flight, k)
-        if v is not None:
-            a[k] = np.asarray(v, float)
+    if flight.rpy is not None:
+        a["rpy"] = np.asarray(flight.rpy, float)
+    if flight.imu is not None:
+        a["imu_t"], a["imu_gyro"], a["imu_accel"] = flight.imu.t, flight.imu.gyro, flight.imu.accel
     if flight.truth is not None:
         tr = flight.truth
         a["truth_t"], a["truth_p_world_body"], a["truth_R_world_body"] = tr.t, tr.p_world_body, tr.R_world_body
@@ -107,16 +84,9 @@ def save_flight(flight: Flight, path) -> None:
         a["vision_v_cam"], a["vision_omega_cam"] = flight.vision.v_cam, flight.vision.omega_cam
     a["skipped_index"] = np.array([int(i) for i, _ in flight.skipped], dtype=np.int64)
     a["skipped_reason"] = np.array([str(r) for _, r in flight.skipped], dtype=str) if flight.skipped else np.zeros(0, dtype="<U1")
-    c = flight.calib
-    a["calib_K"], a["calib_dist"] = c.camera.K, c.camera.dist
-    a["calib_size_px"] = np.array([c.camera.width_px, c.camera.height_px], dtype=np.int64)
-    a["calib_T_body_cam"] = c.T_body_cam
-    tm = c.tagmap
-    a["calib_tagmap"] = np.array(json.dumps({"rows": tm.rows, "cols": tm.cols, "tag_size": tm.tag_size,
-                                             "spacing": tm.spacing, "col_gaps": [list(g) for g in tm.col_gaps],
-                                             "family": tm.family, "first_id": tm.first_id}))
+    a["calibration"] = np.array(json.dumps({"calibration": flight.calib.to_dict(), "sources": dict(flight.calib.sources)}))
     a["meta"] = np.array(_meta_encode(flight.meta, a))
-    _atomic_write(path, lambda f: _write_npz(f, a))
+    atomic_write(path, lambda f: _write_npz(f, a))
 
 
 def _write_npz(f, arrays: dict) -> None:
@@ -163,8 +133,9 @@ def _npz_headers(path: Path, zf: zipfile.ZipFile) -> dict:
     return out
 
 
-def load_flight(path) -> Flight:
-    """Read the project's own format (see ``save_flight``)."""
+def load_flight(path, truth=None, config=None, calib_patches=()) -> Flight:
+    """Read the project's own format (see ``save_flight``; version 1 files too). The file's own
+    calibration, then ``calib_patches``; ``truth`` (a Vicon file or a Truth) replaces the file's."""
     path = Path(path)
     try:
         zf = zipfile.ZipFile(path)
@@ -179,11 +150,13 @@ def load_flight(path) -> Flight:
             raise
         except Exception as e:
             raise FlightError(f"{path}: file: corrupt zip member headers: {_one_line(e)}") from None
-    for k in ("format", "version", "t", "tag_counts", "tag_ids", "tag_corners_px", "calib_K", "meta"):
+    for k in ("format", "version", "t", "tag_counts", "tag_ids", "tag_corners_px", "meta"):
         if k not in hdr:
             raise FlightError(f"{path}: {k}: missing (not a tagsmooth flight file)")
     n = hdr["t"][0][0] if len(hdr["t"][0]) == 1 else -1
+    m = hdr["imu_t"][0][0] if "imu_t" in hdr and len(hdr["imu_t"][0]) == 1 else -1
     expect = {"t": (n,), "tag_counts": (n,), "gyro": (n, 3), "accel": (n, 3), "rpy": (n, 3), "image_mask": (n,),
+              "imu_t": (m,), "imu_gyro": (m, 3), "imu_accel": (m, 3), "calibration": (),
               "vision_T_world_body": (n, 4, 4), "vision_v_cam": (n, 3), "vision_omega_cam": (n, 3),
               "calib_K": (3, 3), "calib_T_body_cam": (4, 4), "calib_size_px": (2,)}
     for k, shp in expect.items():
@@ -199,17 +172,41 @@ def load_flight(path) -> Flight:
                 raise FlightError(f"{path}: format: {fmt!r}, expected {FORMAT_NAME!r}")
             if version > FORMAT_VERSION:
                 raise FlightError(f"{path}: version: {version} is newer than this tagsmooth reads ({FORMAT_VERSION})")
+            if version < 1:
+                raise FlightError(f"{path}: version: {version} is not a format version (1-{FORMAT_VERSION})")
             d = {k: z[k] for k in z.files}
     except FlightError:
         raise
     except Exception as e:
         raise FlightError(f"{path}: file: cannot read (truncated or corrupt?): {_one_line(e)}") from None
     try:
-        return _flight_from_arrays(path, d, n)
+        flight = _flight_from_arrays(path, d, n)
     except FlightError:
         raise
     except Exception as e:   # arrays of the right shapes but inconsistent content or dtypes
         raise FlightError(f"{path}: file: inconsistent content: {_one_line(e)}") from None
+    if calib_patches:
+        flight.calib = resolve(flight.calib, calib_patches)
+    if truth is not None:
+        flight.truth = _resolve_truth(truth, (config or FrontendConfig()).euler)
+    return flight
+
+
+def _stored_calibration(path: Path, d: dict) -> Calibration:
+    """Version 2: the whole calibration as JSON. Version 1: field by field."""
+    if "calibration" in d:
+        rec = json.loads(str(d["calibration"]))
+        calib = Calibration.from_dict(rec["calibration"], f"{path}: calibration")
+        return dataclasses.replace(calib, sources=tuple((p, rec.get("sources", {}).get(p, str(path))) for p in PARTS))
+    tm = json.loads(str(d["calib_tagmap"])) if "calib_tagmap" in d else {}
+    table = {"camera": {"K": d["calib_K"].tolist(), "dist": d["calib_dist"].tolist() if "calib_dist" in d else [0.0] * 5}}
+    if "calib_size_px" in d:
+        table["camera"].update(width_px=int(d["calib_size_px"][0]), height_px=int(d["calib_size_px"][1]))
+    if "calib_T_body_cam" in d:
+        table["extrinsics"] = {"T_body_cam": d["calib_T_body_cam"].tolist()}
+    if tm:
+        table["tagmap"] = tm
+    return Calibration.from_dict(table, f"{path}: calibration")
 
 
 def _flight_from_arrays(path: Path, d: dict, n: int) -> Flight:
@@ -221,14 +218,11 @@ def _flight_from_arrays(path: Path, d: dict, n: int) -> Flight:
     splits = np.cumsum(counts)[:-1]
     tags = [Tags(i, c) for i, c in zip(np.split(d["tag_ids"].astype(int), splits), np.split(d["tag_corners_px"], splits))]
     try:
-        tm = json.loads(str(d["calib_tagmap"])) if "calib_tagmap" in d else {}
-        if "col_gaps" in tm:
-            tm["col_gaps"] = tuple(tuple(g) for g in tm["col_gaps"])
-        w, h = (int(x) for x in d.get("calib_size_px", (376, 240)))
-        calib = Calibration(camera=Camera(K=d["calib_K"], dist=d.get("calib_dist"), width_px=w, height_px=h),
-                            T_body_cam=d.get("calib_T_body_cam", np.eye(4)), tagmap=TagMap(**tm))
+        calib = _stored_calibration(path, d)
         meta = json.loads(str(d["meta"]))
-    except (ValueError, TypeError) as e:
+    except ConfigError as e:
+        raise FlightError(str(e)) from None
+    except (ValueError, TypeError, KeyError) as e:
         raise FlightError(f"{path}: calib/meta: cannot decode: {_one_line(e)}") from None
     for k in list(d):
         if k.startswith("meta/"):
@@ -253,6 +247,10 @@ def _flight_from_arrays(path: Path, d: dict, n: int) -> Flight:
     if "vision_T_world_body" in d:
         vision = VisionEstimates(d["vision_T_world_body"], d["vision_v_cam"], d["vision_omega_cam"])
     skipped = [(int(i), str(r)) for i, r in zip(d.get("skipped_index", []), d.get("skipped_reason", []))]
+    imu = None
+    if "imu_t" in d:
+        imu = ImuData(d["imu_t"], d["imu_gyro"], d["imu_accel"])
+    elif "gyro" in d:                    # version 1: one sample per packet
+        imu = ImuData(d["t"], d["gyro"], d["accel"])
     return Flight(name=str(d.get("name", path.stem)), t=d["t"], tags=tags, calib=calib, images=images,
-                  gyro=d.get("gyro"), accel=d.get("accel"), rpy=d.get("rpy"), truth=truth, vision=vision,
-                  skipped=skipped, meta=meta)
+                  imu=imu, rpy=d.get("rpy"), truth=truth, vision=vision, skipped=skipped, meta=meta)

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import scipy.io
 
-from frontends.config import Config
-from frontends.core.calib import Calibration, Camera
+from frontends.config import FrontendConfig
+from frontends.core.calib import Camera, resolve
 from frontends.core.errors import FlightError
-from frontends.core.flight import Flight, Tags
+from frontends.core.flight import Flight, ImuData, Tags
 from frontends.logs.matfile import _loadmat
 from frontends.logs.vicon import _resolve_truth, truth_from_vicon
 
@@ -113,12 +113,13 @@ def _packet_image(img, cam: Camera, where: str):
     return np.ascontiguousarray(a), mode
 
 
-def read_studentdata(path, truth=None, calib: Calibration | None = None, config: Config | None = None, *,
+def read_studentdata(path, truth=None, config: FrontendConfig | None = None, calib_patches=(), *,
                      _mat: dict | None = None) -> Flight:
-    """A course log ``studentdata*.mat`` (DATA.md) -> Flight, every quirk handled (module docstring)."""
+    """A course log ``studentdata*.mat`` (DATA.md) -> Flight, every quirk handled (module docstring).
+    The log stores no calibration: the defaults, then ``calib_patches`` (frontends.logs)."""
     path = Path(path)
-    cfg = config if config is not None else Config()
-    calib = calib if calib is not None else cfg.calibration_obj()
+    cfg = config if config is not None else FrontendConfig()
+    calib = resolve(None, calib_patches)
     mat = _mat if _mat is not None else _loadmat(path)
     if "data" not in mat:
         raise FlightError(f"{path}: data: missing (a course log holds a 'data' struct array)")
@@ -201,11 +202,11 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
     if outside_tags:
         log.info("%s: %d tag detections with corners outside the image dropped", path, len(outside_tags))
 
-    gyro_a = acc_a = None
+    imu = None
     unit = None
-    if gyro_field is not None:
-        gyro_a = np.asarray(gyro)[sel]
+    if gyro_field is not None:       # one IMU sample per packet, at the packet time
         acc_a, unit = _accel_to_mps2(np.asarray(acc)[sel], cfg, str(path))
+        imu = ImuData(t[sel], np.asarray(gyro)[sel], acc_a)
     meta = {
         "format": "studentdata", "path": str(path), "gyro_field": gyro_field,
         "accel_unit_in_file": unit, "euler": cfg.euler, "time_sorted_in_file": was_sorted,
@@ -231,7 +232,7 @@ def read_studentdata(path, truth=None, calib: Calibration | None = None, config:
             log.info("%s: %d packets before the Vicon starts (their truth is NaN)", path, before)
     flight = Flight(
         name=path.stem, t=t[sel], tags=[tag_list[i] for i in sel], calib=calib, images=images,
-        gyro=gyro_a, accel=acc_a, rpy=None if not has_rpy else np.asarray(rpy)[sel],
+        imu=imu, rpy=None if not has_rpy else np.asarray(rpy)[sel],
         truth=truth_obj, skipped=sorted(skipped), meta=meta,
     )
     return flight
@@ -248,7 +249,7 @@ def _check_gaps(t_sorted: np.ndarray, file_idx: np.ndarray, where) -> None:
                           f"other packets (more than {MAX_PACKET_GAP_S:g} s): a broken time stamp?")
 
 
-def _accel_to_mps2(acc: np.ndarray, cfg: Config, source: str):
+def _accel_to_mps2(acc: np.ndarray, cfg: FrontendConfig, source: str):
     """Accelerometer samples -> m/s². 'auto' decides from the median norm: ~1 (0.5-2) is g,
     ~9.81 (5-20) is m/s²; anything else is refused rather than guessed."""
     g = cfg.imu.gravity

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from frontends.config import Config
-from frontends.core.calib import Calibration
+from frontends.config import FrontendConfig
+from frontends.core.calib import resolve
 from frontends.core.errors import FlightError
 from frontends.core.flight import Flight, Tags, Truth, VisionEstimates
 from frontends.core.geometry import euler_to_R, make_T
@@ -37,7 +37,7 @@ def _rows3(a, name: str, n: int, source: str) -> np.ndarray:
     return a
 
 
-def read_vision(path, vicon_path=None, calib: Calibration | None = None, config: Config | None = None, *,
+def read_vision(path, vicon_path=None, config: FrontendConfig | None = None, calib_patches=(), *,
                 _mat: dict | None = None) -> Flight:
     """A course vision-estimate file (``proj2_datasetN.mat``: time, position, angle (ZYX),
     linearVel, angVel) -> a measurement-level Flight: ``vision`` holds the per-packet body poses
@@ -48,8 +48,8 @@ def read_vision(path, vicon_path=None, calib: Calibration | None = None, config:
     otherwise the files do not belong together. A 12-row (100 Hz) Vicon stream may differ.
     """
     path = Path(path)
-    cfg = config if config is not None else Config()
-    calib = calib if calib is not None else cfg.calibration_obj()
+    cfg = config if config is not None else FrontendConfig()
+    calib = resolve(None, calib_patches)
     mat = _mat if _mat is not None else _loadmat(path)
     missing = [k for k in VISION_KEYS if k not in mat]
     if missing:

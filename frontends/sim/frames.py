@@ -64,6 +64,21 @@ class SimFrames:
     def T_world_body(self) -> np.ndarray:
         return make_T(self.truth.R_world_body, self.truth.p_world_body)
 
+    def flight(self, name: str | None = None, calib=None):
+        """The Flight that goes with these frames (what the runner reads beside them: frame
+        times, truth, calibration, and the IMU stream the frames' samples come from)."""
+        from frontends.core.flight import Flight, ImuData, Tags, Truth
+        tr = self.truth
+        imu = None
+        parts = [f.imu for f in self.frames if f.imu is not None]
+        if parts:
+            imu = ImuData(np.concatenate([p.t for p in parts]), np.concatenate([p.gyro for p in parts]),
+                          np.concatenate([p.accel for p in parts]))
+        kw = {} if calib is None else {"calib": calib}
+        return Flight(name=name or f"sim-{self.name}", t=self.t.copy(), tags=[Tags.empty() for _ in self.frames],
+                      imu=imu, truth=Truth(tr.t, tr.p_world_body, tr.R_world_body, tr.v_world, tr.omega_body),
+                      meta={"format": "simmeas"}, **kw)
+
 
 # --- SE(3) exponential and logarithm, batched (gtsam Pose3 Expmap/Logmap, [rotation, translation]) ---
 

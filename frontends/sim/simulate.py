@@ -44,7 +44,7 @@ import numpy as np
 from frontends.config import ImuNoise
 from frontends.core.calib import Calibration
 from frontends.core.errors import FlightError
-from frontends.core.flight import Flight, Tags
+from frontends.core.flight import Flight, ImuData, Tags
 from frontends.core.geometry import R_to_euler, inv_T, make_T
 from frontends.logs.vicon import truth_from_vicon
 from frontends.sim.trajectory import Trajectory
@@ -261,5 +261,6 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
     return Flight(
         name=f"sim-{traj.name}", t=t_all[sel], tags=[tags[k] for k in sel], calib=calib,
         images=None if images is None else [images[k] for k in sel],
-        gyro=take(gyro), accel=take(accel), rpy=rpy[sel], truth=truth, skipped=skipped, meta=meta,
+        imu=None if gyro is None else ImuData(t_all[sel], gyro[sel], accel[sel]), rpy=rpy[sel], truth=truth,
+        skipped=skipped, meta=meta,
     )

@@ -2,6 +2,8 @@
 """
 from __future__ import annotations
 
+import logging
+
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +12,9 @@ import scipy.io
 from frontends.core.errors import FlightError
 from frontends.core.flight import Flight, Tags
 from frontends.core.geometry import R_to_euler
-from frontends.logs.npz import _atomic_write
+from frontends.core.files import atomic_write
+
+log = logging.getLogger(__name__)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -23,6 +27,20 @@ def _mat_tags(tags: Tags):
         e = np.zeros((0, 0))
         return e, [e] * 5
     return tags.ids.astype(float).reshape(1, n), [np.ascontiguousarray(tags.corners_px[:, i, :].T) for i in range(5)]
+
+
+def imu_at_packets(flight: Flight):
+    """The IMU as the course format stores it, one sample per packet: the flight's own samples
+    when they are at the packet times, else the sample holding at each packet time (a faster IMU
+    loses its other samples: the format has no place for them; the writers of formats that do are
+    the better choice then)."""
+    imu = flight.imu
+    if len(imu) == len(flight) and np.array_equal(imu.t, flight.t):
+        return imu.gyro, imu.accel
+    i = np.clip(np.searchsorted(imu.t, flight.t, side="right") - 1, 0, len(imu) - 1)
+    log.info("%s: the IMU at %.0f Hz is written as one sample per packet (%.0f Hz): the course format "
+             "holds no more", flight.name, imu.rate_hz, len(flight) / max(flight.duration, 1e-9))
+    return imu.gyro[i], imu.accel[i]
 
 
 def studentdata_dict(flight: Flight, *, acc_in_g: bool | None = None, gyro_field: str | None = None,
@@ -52,6 +70,9 @@ def studentdata_dict(flight: Flight, *, acc_in_g: bool | None = None, gyro_field
     if flight.has_imu:
         fields += [gyro_field, "acc"]
     n = len(flight)
+    gyro = accel = None
+    if flight.has_imu:
+        gyro, accel = imu_at_packets(flight)
     placeholders = sorted(int(i) for i, _ in flight.skipped)
     n_file = n + len(placeholders)
     is_placeholder = np.zeros(n_file, bool)
@@ -71,8 +92,8 @@ def studentdata_dict(flight: Flight, *, acc_in_g: bool | None = None, gyro_field
         if flight.rpy is not None:
             rec["rpy"] = flight.rpy[k].reshape(3, 1)
         if flight.has_imu:
-            rec[gyro_field] = flight.gyro[k].reshape(3, 1)
-            rec["acc"] = (flight.accel[k] / g if acc_in_g else flight.accel[k]).reshape(3, 1)
+            rec[gyro_field] = gyro[k].reshape(3, 1)
+            rec["acc"] = (accel[k] / g if acc_in_g else accel[k]).reshape(3, 1)
         data[0, i] = tuple(rec[f] for f in fields)
     for i in np.flatnonzero(is_placeholder):
         # a placeholder's time: between its neighbours (the reader never looks at it)
@@ -101,6 +122,6 @@ def write_studentdata(flight: Flight, path, **quirks) -> None:
     path = Path(path)
     d = studentdata_dict(flight, **quirks)
     try:
-        _atomic_write(path, lambda f: scipy.io.savemat(f, d, format="5", oned_as="row"))
+        atomic_write(path, lambda f: scipy.io.savemat(f, d, format="5", oned_as="row"))
     except OSError as e:
         raise FlightError(f"{path}: file: cannot write: {e.strerror or e}") from None

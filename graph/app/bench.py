@@ -193,7 +193,7 @@ def _online_scaling(config, frames, mode: str) -> dict:
 
 def offline_child(minutes: float) -> dict:
     """Offline batch smoother (with marginals) on a simulated flight: run in a child process."""
-    from frontends.config import Config
+    from graph.config import Config
     from graph.estimators.smoother.offline import smooth_offline
 
     frames = _frames(minutes)
@@ -278,7 +278,7 @@ def _print_summary(r: dict) -> None:
 def main(args) -> int:
     from dataclasses import replace
 
-    from frontends.config import Config
+    from graph.config import Config
 
     cv2.setNumThreads(1)      # "one core": OpenCV's worker threads would use the second core
     t_all = time.perf_counter()
@@ -340,6 +340,6 @@ def main(args) -> int:
     print(text)
     _print_summary(report)
     if args.out:
-        from graph.outputs.contract import atomic_write_bytes
+        from frontends.core.files import atomic_write_bytes
         atomic_write_bytes(Path(args.out) / "bench.json", (text + "\n").encode())
     return 0

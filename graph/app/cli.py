@@ -13,7 +13,7 @@ import threading
 from importlib import metadata
 from pathlib import Path
 
-from frontends.core.errors import FlightError
+from frontends.core.errors import FlightError, InputError, UsageError
 from graph.app.progress import Progress
 
 log = logging.getLogger("tagsmooth")
@@ -88,23 +88,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load_flight(args, config):
-    from frontends.core.calib import Calibration
-    calib = Calibration.from_parameters_txt(args.calib) if getattr(args, "calib", None) else config.calibration_obj()
+    """The flight, its calibration resolved once from its sources in order (the defaults, the
+    log's own, ``[calibration]`` of --config, --calib FILE) and logged."""
+    from frontends.core.calib import calibration_file, resolve
+    from frontends.logs import calibration_patches
+    extra = [(f"--calib {args.calib}", calibration_file(args.calib))] if getattr(args, "calib", None) else []
+    patches = calibration_patches(config, extra, source=f"{args.config} [calibration]" if args.config else None)
     if args.flight is None:
         if args.truth:
-            raise FlightError("--truth needs a FLIGHT")
+            raise UsageError("--truth needs a FLIGHT")
         from frontends.sim.demo import demo_flight
         flight = demo_flight()
+        flight.calib = resolve(flight.calib, patches)
     else:
         from frontends.logs import read_flight
-        flight = read_flight(args.flight, truth=args.truth, calib=calib, config=config)
+        flight = read_flight(args.flight, truth=args.truth, config=config, calib_patches=patches)
+    log.info("%s", flight.calib.describe())
     return flight
 
 
 def cmd_run(args) -> int:
-    from frontends.config import Config
+    from graph.config import Config
     from graph.outputs.rundir import RunDir
-    from graph.runner import select
+    from graph.estimators.registry import select
 
     config = Config.load(args.config) if args.config else Config()
     try:
@@ -112,7 +118,9 @@ def cmd_run(args) -> int:
     except ValueError as e:
         print(f"tagsmooth run: error: {e}", file=sys.stderr)
         return 2
-    log.info("configuration: %s", json.dumps(config.resolved(), default=str))
+    diff = config.changed()
+    log.info("configuration: %s", f"defaults but {json.dumps(diff, default=str)}" if diff else "the defaults "
+             "(all of it goes to config.json)")
     # the output folder is checked and locked before any work: a folder that cannot take the
     # run fails now, not after the estimators
     with RunDir(args.out, inputs=[args.flight, args.truth]) as out:
@@ -198,9 +206,12 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
         return {"run": cmd_run, "simulate": cmd_simulate, "bench": cmd_bench, "sweep": cmd_sweep}[args.command](args)
-    except FlightError as e:
+    except InputError as e:
         print(f"tagsmooth: error: {e}", file=sys.stderr)
         return 1
+    except UsageError as e:
+        print(f"tagsmooth {args.command}: error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt as e:
         from graph.outputs.rundir import InterruptedAfterCommit, Terminated
         term = isinstance(e, Terminated) or getattr(e, "signum", None) == signal.SIGTERM

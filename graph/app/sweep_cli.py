@@ -7,7 +7,8 @@ import logging
 import sys
 from pathlib import Path
 
-from frontends.core.errors import FlightError
+from frontends.core.errors import UsageError
+from frontends.core.settings import load_toml
 from graph.outputs.sweep_report import _fmt
 from graph.sweep.execute import run_sweep
 from graph.sweep.spec import (
@@ -53,15 +54,15 @@ def parse_seeds(text: str) -> list[int]:
             elif part:
                 out.append(int(part))
         except ValueError:
-            raise FlightError(f"--seeds: {part!r} is not a seed or a range like 0-39") from None
+            raise UsageError(f"--seeds: {part!r} is not a seed or a range like 0-39") from None
     if not out:
-        raise FlightError("--seeds: no seeds")
+        raise UsageError("--seeds: no seeds")
     return list(dict.fromkeys(out))
 
 
 def _key_value(text: str, flag: str) -> tuple[str, str]:
     if "=" not in text:
-        raise FlightError(f"{flag} {text!r}: expected KEY=VALUE")
+        raise UsageError(f"{flag} {text!r}: expected KEY=VALUE")
     k, v = text.split("=", 1)
     return k.strip(), v
 
@@ -83,11 +84,11 @@ def parse_random(items) -> dict:
         if head in ("log", "uniform"):
             parts = v.split(":")
             if len(parts) != 3:
-                raise FlightError(f"--random {it!r}: expected {head}:LO:HI")
+                raise UsageError(f"--random {it!r}: expected {head}:LO:HI")
             try:
                 space[k] = (head, float(parts[1]), float(parts[2]))
             except ValueError:
-                raise FlightError(f"--random {it!r}: LO and HI must be numbers") from None
+                raise UsageError(f"--random {it!r}: LO and HI must be numbers") from None
         else:
             space[k] = [parse_value(x) for x in v.split(",") if x.strip()]
     return space
@@ -135,16 +136,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def spec_from_args(args) -> SweepSpec:
-    import tomllib
-
-    base = {}
-    if args.config:
-        try:
-            base = tomllib.loads(Path(args.config).read_text())
-        except (OSError, UnicodeDecodeError) as e:
-            raise FlightError(f"{args.config}: cannot read config: {e}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise FlightError(f"{args.config}: not valid TOML: {e}") from None
+    base = load_toml(args.config) if args.config else {}
     for it in args.set:
         k, v = _key_value(it, "--set")
         check_setting(k, parse_value(v), base)
@@ -162,12 +154,12 @@ def spec_from_args(args) -> SweepSpec:
             sc = Scenario(name, args.duration, args.height, args.level, options)
             flights += [FlightSpec.simulated(sc, s) for s in seeds]
     if not flights:
-        raise FlightError("sweep: no flights: give FLIGHT files or --scenario NAME")
+        raise UsageError("sweep: no flights: give FLIGHT files or --scenario NAME")
     if args.random and args.grid:
-        raise FlightError("sweep: give --grid or --random, not both")
+        raise UsageError("sweep: give --grid or --random, not both")
     settings = random_settings(parse_random(args.random), args.samples, args.sample_seed) if args.random else grid(parse_grid(args.grid))
     if args.workers < 1:
-        raise FlightError(f"--workers: must be >= 1, got {args.workers}")
+        raise UsageError(f"--workers: must be >= 1, got {args.workers}")
     name = ", ".join(scen_names) or f"{len(flights)} files"
     return SweepSpec(flights, settings, estimators=args.estimators, mode=args.mode, base_config=base, name=name)
 

@@ -5,10 +5,7 @@ A run's folder as a whole (staged, then switched by one rename, owning only what
 """
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -16,23 +13,6 @@ import numpy as np
 from graph.estimators.base import TrajectoryEstimate
 
 CSV_HEADER = "t,x,y,z,qw,qx,qy,qz,vx,vy,vz"
-
-
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write a file through a temporary sibling and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
 
 
 def trajectory_csv(est: TrajectoryEstimate) -> str:

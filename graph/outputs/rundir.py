@@ -43,16 +43,12 @@ import threading
 import time
 from pathlib import Path
 
-from frontends.core.errors import FlightError
+from frontends.core.errors import OutputError
 
 HOME = ".tagsmooth"
 MANIFEST = "manifest.json"
 FORMAT = "tagsmooth-run"
 VERSION = 1
-
-
-class OutputError(FlightError):
-    """The output folder cannot be used (one line naming it and why)."""
 
 
 class InterruptedAfterCommit(KeyboardInterrupt):

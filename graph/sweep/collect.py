@@ -110,7 +110,8 @@ def summarize(records: list) -> dict:
 def collect(spec: SweepSpec, out_dir, res: SweepResult | None = None, tasks=None) -> SweepResult:
     """Read the records of ``spec``'s runs from ``out_dir`` and write results.csv (+ parquet),
     summary.json, figures/*.png and summary.html. Runs without a record are left out (and listed)."""
-    from graph.outputs.contract import atomic_write_bytes, to_json
+    from frontends.core.files import atomic_write_bytes
+    from graph.outputs.contract import to_json
 
     out_dir = Path(out_dir)
     res = res or SweepResult([], {}, out_dir)

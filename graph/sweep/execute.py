@@ -15,7 +15,8 @@ log = logging.getLogger(__name__)
 
 
 def _failure(task: dict, err: str, out_dir) -> tuple:
-    from graph.outputs.contract import atomic_write_bytes, to_json
+    from frontends.core.files import atomic_write_bytes
+    from graph.outputs.contract import to_json
     rec = {"key": task["key"], "flight": task["flight_label"], "setting": task["setting"], "error": err,
            "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     try:
@@ -53,7 +54,8 @@ def run_sweep(spec: SweepSpec, out_dir, scheduler: str | None = None, n_workers:
     """
     out_dir = Path(out_dir)
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
-    from graph.outputs.contract import atomic_write_bytes, to_json
+    from frontends.core.files import atomic_write_bytes
+    from graph.outputs.contract import to_json
     atomic_write_bytes(out_dir / "sweep.json", (to_json(spec.to_dict()) + "\n").encode())
     tasks = spec.tasks(out_dir)
     todo = [t for t in tasks if read_record(_record_path(out_dir, t["key"]), t["key"]) is None]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from frontends.core.errors import FlightError
+from frontends.core.errors import ConfigError, FlightError
 
 log = logging.getLogger(__name__)
 
@@ -124,23 +124,23 @@ class Scenario:
 
     def __post_init__(self):
         if self.level not in LEVELS:
-            raise FlightError(f"scenario {self.trajectory}: level must be one of {', '.join(LEVELS)}, got {self.level!r}")
+            raise ConfigError(f"scenario {self.trajectory}: level must be one of {', '.join(LEVELS)}, got {self.level!r}")
         opts = self.options.items() if isinstance(self.options, dict) else self.options
         object.__setattr__(self, "options", tuple(sorted((str(k), v) for k, v in opts)))
         for name, value in (("duration", self.duration), ("height", self.height)):
             if value is not None and not (isinstance(value, (int, float)) and value > 0):
-                raise FlightError(f"scenario {self.trajectory}: {name} must be > 0, got {value!r}")
+                raise ConfigError(f"scenario {self.trajectory}: {name} must be > 0, got {value!r}")
         from frontends.sim.trajectory import PRESETS
         if self.trajectory not in PRESETS:
             path = Path(self.trajectory)
             if not path.is_file():
-                raise FlightError(f"scenario {self.trajectory!r}: not a trajectory preset ({', '.join(PRESETS)}) "
+                raise ConfigError(f"scenario {self.trajectory!r}: not a trajectory preset ({', '.join(PRESETS)}) "
                                   "nor a trajectory file")
             object.__setattr__(self, "trajectory", str(path.resolve()))
         allowed = simulator_options(self.level)
         for k, _ in self.options:
             if k not in allowed:
-                raise FlightError(f"scenario {self.trajectory}: unknown simulator option {k!r} "
+                raise ConfigError(f"scenario {self.trajectory}: unknown simulator option {k!r} "
                                   f"(allowed: {', '.join(sorted(allowed))})")
 
     @property
@@ -171,7 +171,7 @@ class FlightSpec:
 
     def __post_init__(self):
         if (self.scenario is None) == (self.path is None):
-            raise FlightError("sweep flight: give either a file or a scenario, not both or neither")
+            raise ConfigError("sweep flight: give either a file or a scenario, not both or neither")
 
     @classmethod
     def file(cls, path, truth=None) -> "FlightSpec":
@@ -219,7 +219,7 @@ def dotted_to_nested(settings: dict) -> dict:
         for p in parts[:-1]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
-                raise FlightError(f"sweep setting {key!r}: {p!r} is both a value and a section")
+                raise ConfigError(f"sweep setting {key!r}: {p!r} is both a value and a section")
         node[parts[-1]] = value
     return out
 
@@ -236,14 +236,14 @@ def _merge(base: dict, over: dict) -> dict:
 
 def check_setting(key: str, value, base: dict | None = None) -> None:
     """Reject an unknown or ill-typed setting with the dotted key in the message."""
-    from frontends.config import Config
+    from graph.config import Config
 
     if not isinstance(key, str) or not key or any(not p for p in key.split(".")):
-        raise FlightError(f"sweep setting {key!r}: not a dotted configuration key like 'imu.gyro_sigma'")
+        raise ConfigError(f"sweep setting {key!r}: not a dotted configuration key like 'imu.gyro_sigma'")
     try:
         Config.from_dict(_merge(base or {}, dotted_to_nested({key: value})), source="config")
-    except FlightError as e:
-        raise FlightError(f"sweep setting {key!r}: {e}") from None
+    except ConfigError as e:
+        raise ConfigError(f"sweep setting {key!r}: {e}") from None
 
 
 def grid(axes: dict) -> list[dict]:
@@ -254,7 +254,7 @@ def grid(axes: dict) -> list[dict]:
     vals = [list(v) if isinstance(v, (list, tuple)) else [v] for v in axes.values()]
     for k, v in zip(keys, vals):
         if not v:
-            raise FlightError(f"sweep grid {k!r}: no values")
+            raise ConfigError(f"sweep grid {k!r}: no values")
     return [dict(zip(keys, combo)) for combo in itertools.product(*vals)]
 
 
@@ -273,13 +273,13 @@ def random_settings(space: dict, n: int, seed: int = 0) -> list[dict]:
                 kind, lo, hi = d
                 lo, hi = float(lo), float(hi)
                 if not lo < hi or (kind == "log" and lo <= 0):
-                    raise FlightError(f"sweep random {k!r}: need 0 < lo < hi for log, lo < hi for uniform, got {lo}, {hi}")
+                    raise ConfigError(f"sweep random {k!r}: need 0 < lo < hi for log, lo < hi for uniform, got {lo}, {hi}")
                 x = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if kind == "log" else float(rng.uniform(lo, hi))
                 s[k] = float(f"{x:.4g}")
             elif isinstance(d, (list, tuple)) and d:
                 s[k] = d[int(rng.integers(len(d)))]
             else:
-                raise FlightError(f"sweep random {k!r}: expected ('log'|'uniform', lo, hi) or a list of choices, got {d!r}")
+                raise ConfigError(f"sweep random {k!r}: expected ('log'|'uniform', lo, hi) or a list of choices, got {d!r}")
         out.append(s)
     return out
 
@@ -307,11 +307,11 @@ class SweepSpec:
     name: str = "sweep"
 
     def __post_init__(self):
-        from frontends.config import Config
-        from graph.runner import select
+        from graph.config import Config
+        from graph.estimators.registry import select
 
         if not self.flights:
-            raise FlightError("sweep: no flights")
+            raise ConfigError("sweep: no flights")
         self.settings = [dict(s) for s in (self.settings or [{}])]
         Config.from_dict(self.base_config, source="sweep base config")
         for s in self.settings:
@@ -324,14 +324,14 @@ class SweepSpec:
         try:
             self.estimators = tuple(select(self.estimators, self.mode))
         except ValueError as e:
-            raise FlightError(f"sweep: {e}") from None
+            raise ConfigError(f"sweep: {e}") from None
 
     def config_dict(self, settings: dict) -> dict:
         return _merge(self.base_config, dotted_to_nested(settings))
 
     def tasks(self, out_dir=None) -> list[dict]:
         """One plain-dict task per run, in a stable order (flights outer, settings inner)."""
-        from frontends.config import Config
+        from graph.config import Config
 
         version = tagsmooth_version()
         resolved = {}

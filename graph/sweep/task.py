@@ -34,7 +34,7 @@ def build_flight(fd: dict, config):
     simulator produced the measurements itself (then the frontends are skipped)."""
     if fd["kind"] == "file":
         from frontends.logs import read_flight
-        return read_flight(fd["path"], truth=fd.get("truth"), calib=config.calibration_obj(), config=config), None
+        return read_flight(fd["path"], truth=fd.get("truth"), config=config), None
     from frontends.config import ImuNoise
 
     traj = _trajectory(fd)
@@ -54,24 +54,11 @@ def build_flight(fd: dict, config):
 
 
 def _sim_flight(sim, fd: dict):
-    """The Flight that goes with measurement-level frames: their times, the truth, and the IMU
-    samples nearest each frame (the runner asks the flight whether there is an IMU)."""
-    from frontends.core.flight import Flight, Tags, Truth
-
-    frames = sim.frames
-    t = np.array([f.t for f in frames], dtype=float)
-    tr = sim.truth
-    truth = Truth(tr.t, tr.p_world_body, tr.R_world_body, tr.v_world, tr.omega_body)
-    gyro = accel = None
-    with_imu = [k for k, f in enumerate(frames) if f.imu is not None]
-    if with_imu:
-        gyro, accel = np.zeros((len(t), 3)), np.zeros((len(t), 3))
-        for k in with_imu:
-            gyro[k], accel[k] = frames[k].imu.gyro[-1], frames[k].imu.accel[-1]
-        gyro[0], accel[0] = gyro[with_imu[0]], accel[with_imu[0]]
-    return Flight(name=f"{getattr(sim, 'name', fd['trajectory'])}-seed{fd['seed']}", t=t,
-                  tags=[Tags.empty() for _ in t], gyro=gyro, accel=accel, truth=truth,
-                  meta={"format": "simmeas", "seed": fd["seed"]})
+    """The Flight that goes with measurement-level frames (the runner asks it for the truth and
+    whether there is an IMU)."""
+    flight = sim.flight(f"{getattr(sim, 'name', fd['trajectory'])}-seed{fd['seed']}")
+    flight.meta["seed"] = fd["seed"]
+    return flight
 
 
 def _record_path(out_dir, key: str) -> Path:
@@ -97,7 +84,8 @@ def read_record(path, key: str | None = None) -> dict | None:
 
 
 def write_record(out_dir, rec: dict) -> Path:
-    from graph.outputs.contract import atomic_write_bytes, to_json
+    from frontends.core.files import atomic_write_bytes
+    from graph.outputs.contract import to_json
 
     path = _record_path(out_dir, rec["key"])
     atomic_write_bytes(path, (to_json(rec) + "\n").encode())
@@ -120,7 +108,7 @@ def run_task(task: dict) -> dict:
         old = read_record(_record_path(out_dir, task["key"]), task["key"])
         if old is not None:
             return dict(old, reused=True, written=True)
-    from frontends.config import Config
+    from graph.config import Config
     from graph.outputs.report import compute_metrics
     from graph.runner import run
 

@@ -14,9 +14,9 @@ squared over dt, the bias walks times dt; the very discretisation gtsam's preint
 
 Without IMU (``has_imu=False``) the same filter runs as a constant-velocity, constant-rate model:
 no gravity, zero "measurements", the velocity driven by white acceleration
-(``ekf.const_vel_accel_sigma``) and the gyro-bias slot holding minus the body rate (omega =
-0 - b_g), a random walk driven by white angular acceleration (``ekf.const_vel_alpha_sigma``), plus
-rotation jitter ``ekf.const_vel_omega_sigma``; the accelerometer-bias slot stays frozen at zero.
+(``[motion] accel_sigma``) and the gyro-bias slot holding minus the body rate (omega =
+0 - b_g), a random walk driven by white angular acceleration (``[motion] alpha_sigma``), plus
+rotation jitter ``[motion] omega_sigma``; the accelerometer-bias slot stays frozen at zero.
 This is the smoother's no-IMU motion model, state for state.
 
 Measurements:
@@ -50,7 +50,7 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv  # noqa: E402  (Cholesky solve with little call overhead)
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.measurements import Frame
 from graph.estimators.base import State, TrajectoryEstimate
 from graph.estimators.ekf.model import (
@@ -99,13 +99,13 @@ class Ekf:
     ``reinit``, ``imu_gaps``, ``frames``, ``waiting`` (frames before the first tag pose).
     """
 
-    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True):
+    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, name: str | None = None):
         self.config = config or Config()
         self.calib = calib  # twists arrive in the body frame (the frontends apply the extrinsics)
         self.has_imu = has_imu
         e = self.config.ekf
         self.variant = e.variant
-        self.name = "ekf" if e.variant == "filter1" else "ekf_filter2"
+        self.name = name or ("ekf" if e.variant == "filter1" else "ekf_twist")
         self.use_twist = e.use_twist or e.variant == "filter2"
         self.use_twist_omega = e.use_twist_omega
         self.track_nis = False  # True: keep each part's NIS per kind in ``nis`` (a few us a step)
@@ -115,7 +115,8 @@ class Ekf:
             self.sig = (imu.gyro_sigma, imu.accel_sigma, imu.gyro_bias_walk, imu.accel_bias_walk)
         else:
             self.g = np.zeros(3)
-            self.sig = (e.const_vel_omega_sigma, e.const_vel_accel_sigma, e.const_vel_alpha_sigma,
+            m = self.config.motion
+            self.sig = (m.omega_sigma, m.accel_sigma, m.alpha_sigma,
                         FROZEN_ACCEL_BIAS_WALK)
         self.gate = {}
         if e.gate_chi2_p > 0:
@@ -226,9 +227,9 @@ class Ekf:
 
     def _initialise(self, frame: Frame, keep: bool = False) -> None:
         """Attitude and position from the tag pose (its covariance converted), velocity from
-        the twist rotated into the world (else zero, ``prior_vel_sigma``), biases zero with
+        the twist rotated into the world (else zero, ``[prior] vel_sigma``), biases zero with
         their priors. keep=True (re-initialisation) keeps velocity and biases."""
-        e = self.config.ekf
+        pr = self.config.prior
         tp = frame.tag_pose
         R = tp.T_world_body[:3, :3]
         q = R_euler(R)
@@ -247,16 +248,16 @@ class Ekf:
                 self.x[V_] = R @ tw.v_body
                 self.P[V_, V_] = R @ tw.cov[3:, 3:] @ R.T
             else:
-                self.P[V_, V_] = e.prior_vel_sigma**2 * I3
+                self.P[V_, V_] = pr.vel_sigma**2 * I3
             if self.has_imu:
-                self.P[BG, BG] = e.prior_gyro_bias_sigma**2 * I3
-                self.P[BA, BA] = e.prior_accel_bias_sigma**2 * I3
+                self.P[BG, BG] = pr.gyro_bias_sigma**2 * I3
+                self.P[BA, BA] = pr.accel_bias_sigma**2 * I3
             else:
                 if tw is not None:  # no IMU: the gyro-bias slot is minus the body rate
                     self.x[BG] = -tw.omega_body
                     self.P[BG, BG] = tw.cov[:3, :3]
                 else:
-                    self.P[BG, BG] = e.const_vel_prior_omega_sigma**2 * I3
+                    self.P[BG, BG] = self.config.motion.prior_omega_sigma**2 * I3
                 self.P[BA, BA] = FROZEN_ACCEL_BIAS_SIGMA**2 * I3
         self.t = float(frame.t)
         if frame.imu is not None and not keep:

@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.measurements import Frame
 from graph.estimators.base import State
 from graph.estimators.smoother import models as noise
@@ -50,8 +50,9 @@ class _Builder:
         self._huber = noise.huber(s.huber_k)
         self._dt_cov = None                # the interval the PIM's integration covariance is set for
         self.use_twist = s.use_twist
-        self.prior_pose = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[s.prior_rot_sigma] * 3, [s.prior_pos_sigma] * 3])
-        self.prior_vel_sigma = s.prior_vel_sigma
+        pr = config.prior
+        self.prior_pose = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[pr.rot_sigma] * 3, [pr.pos_sigma] * 3])
+        self.prior_vel_sigma = pr.vel_sigma
         self.prior_bias = gtsam.noiseModel.Diagonal.Sigmas(noise.bias_prior_sigmas(config, has_imu))
         self.last_sample = None  # (gyro, accel) of the last IMU sample: held over IMU gaps
         self.imu_gaps = 0
@@ -87,7 +88,7 @@ class _Builder:
         gbias = prev.gtsam_bias()
         pim.resetIntegrationAndSetBias(gbias)
         if self._dt_cov is None or abs(dt - self._dt_cov) > 1e-9 * dt:   # a steady camera's frames share it
-            noise.set_integration_cov(self.params, dt, None if self.has_imu else self.config.smoother.const_vel_accel_sigma)
+            noise.set_integration_cov(self.params, dt, None if self.has_imu else self.config.motion.accel_sigma)
             self._dt_cov = dt
         if self.has_imu:
             self._integrate_imu(frame, t_prev, dt, prev.bias)

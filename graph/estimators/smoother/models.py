@@ -9,8 +9,7 @@ IMU densities are continuous-time (datasheet style); gtsam's preintegration take
 as covariances and discretises them itself (checked: one sample of dt adds sigma_g² dt to the
 rotation block and sigma_bg² dt to the bias block).
 
-How to tune (both estimators read the same numbers; keep ``[smoother]`` and ``[ekf]`` equal for
-a fair comparison):
+How to tune (both estimators read the same numbers; both read ``[prior]`` and ``[motion]``):
 
 1. Measurements first. A frontend covariance should match its errors: on a flight with truth the
    raw estimate's mean NEES (the ``vision`` row of ``metrics.json``; 6 for a pose) should be
@@ -23,13 +22,13 @@ a fair comparison):
    ``vision_vel_sigma`` 0.05 -> 29 mm/s, 0.1 -> 25.5, 0.2 -> 28; ``vision_omega_sigma`` 0.1 ->
    1.159 deg (worse than raw), 0.2 -> 1.124, 0.3 -> 1.114, 0.4 -> 1.110, 1.0 -> 1.106.
 2. Then the motion model. With IMU: the datasheet densities in ``[imu]``, and bias priors
-   (``prior_*_bias_sigma``) that cover the turn-on bias; check the Monte Carlo NEES
+   (``[prior] *_bias_sigma``) that cover the turn-on bias; check the Monte Carlo NEES
    (tests/test_consistency.py): 9 for pose + velocity. Without IMU the motion model is a
-   modelling choice, tuned on a flight with truth: ``const_vel_accel_sigma`` (white
+   modelling choice, tuned on a flight with truth: ``[motion] accel_sigma`` (white
    acceleration, m/s²/sqrt(Hz)) sets how fast the velocity may change -- dataset1 velocity RMSE
    34 mm/s at 0.05 (too stiff), 25 at 0.1, 25.5 at 0.25, 29 at 0.5, 32 at 1.0, 36 at 2.0, with
    position and rotation nearly unchanged; 0.25 leaves margin for livelier flights.
-   ``const_vel_alpha_sigma`` (body-rate random walk) and ``const_vel_omega_sigma`` (rotation
+   ``[motion] alpha_sigma`` (body-rate random walk) and ``[motion] omega_sigma`` (rotation
    jitter) hardly matter there.
 3. ``huber_k`` (Mahalanobis threshold on a 6-D pose residual; 4.0 leaves 99 % of consistent
    residuals untouched) only needs changing if outliers are frequent; with frontend covariances
@@ -45,7 +44,7 @@ import math
 import gtsam
 import numpy as np
 
-from frontends.config import Config
+from graph.config import Config
 
 I3 = np.eye(3)
 
@@ -64,10 +63,10 @@ def pim_params(config: Config, has_imu: bool) -> gtsam.PreintegrationCombinedPar
 
     Without IMU the same CombinedImuFactor, fed zero "measurements" and no gravity, is exactly
     a kinematic motion model in native code: the velocity is a random walk driven by white
-    acceleration (density ``const_vel_accel_sigma``), and the "gyro bias" is minus the body
+    acceleration (density ``[motion] accel_sigma``), and the "gyro bias" is minus the body
     angular rate (omega = 0 - b_g), itself a random walk driven by white angular acceleration
-    (``const_vel_alpha_sigma``) -- a constant-velocity, constant-rate model -- with a white
-    rotation jitter ``const_vel_omega_sigma`` on top. No Python CustomFactor involved.
+    (``[motion] alpha_sigma``) -- a constant-velocity, constant-rate model -- with a white
+    rotation jitter ``[motion] omega_sigma`` on top. No Python CustomFactor involved.
     """
     if has_imu:
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(config.imu.gravity)
@@ -76,22 +75,21 @@ def pim_params(config: Config, has_imu: bool) -> gtsam.PreintegrationCombinedPar
         p.setBiasOmegaCovariance(config.imu.gyro_bias_walk**2 * I3)
         p.setBiasAccCovariance(config.imu.accel_bias_walk**2 * I3)
     else:
-        s = config.smoother
+        m = config.motion
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(0.0)
-        p.setGyroscopeCovariance(s.const_vel_omega_sigma**2 * I3)
-        p.setAccelerometerCovariance(s.const_vel_accel_sigma**2 * I3)
-        p.setBiasOmegaCovariance(s.const_vel_alpha_sigma**2 * I3)
+        p.setGyroscopeCovariance(m.omega_sigma**2 * I3)
+        p.setAccelerometerCovariance(m.accel_sigma**2 * I3)
+        p.setBiasOmegaCovariance(m.alpha_sigma**2 * I3)
         p.setBiasAccCovariance(FROZEN_ACCEL_BIAS_WALK**2 * I3)
-    set_integration_cov(p, 0.02, None if has_imu else config.smoother.const_vel_accel_sigma)
+    set_integration_cov(p, 0.02, None if has_imu else config.motion.accel_sigma)
     return p
 
 
 def bias_prior_sigmas(config: Config, has_imu: bool) -> np.ndarray:
     """Sigmas of the prior on B(0), in gtsam's order [accel (3), gyro (3)]."""
-    s = config.smoother
     if has_imu:
-        return np.r_[[s.prior_accel_bias_sigma] * 3, [s.prior_gyro_bias_sigma] * 3]
-    return np.r_[[FROZEN_ACCEL_BIAS_SIGMA] * 3, [s.const_vel_prior_omega_sigma] * 3]
+        return np.r_[[config.prior.accel_bias_sigma] * 3, [config.prior.gyro_bias_sigma] * 3]
+    return np.r_[[FROZEN_ACCEL_BIAS_SIGMA] * 3, [config.motion.prior_omega_sigma] * 3]
 
 
 def to_gtsam_bias(b_gyro_accel) -> gtsam.imuBias.ConstantBias:

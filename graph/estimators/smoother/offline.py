@@ -6,7 +6,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from frontends.config import Config
+from graph.config import Config
 from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.smoother.factors import _Builder, _state_at, _try_joint_cov
 from graph.estimators.smoother.online import Smoother

@@ -5,9 +5,9 @@ world<-body, ``V(i)`` world velocity, ``B(i)`` ``imuBias.ConstantBias``. Factors
 bottom like the maths:
 
 - priors on X(0), V(0), B(0): they fix the start (X(0) at the first tag pose, loose:
-  ``prior_rot_sigma`` / ``prior_pos_sigma``; V(0) from the first twist rotated into the world
-  with its covariance, else zero with ``prior_vel_sigma``; biases at zero with
-  ``prior_*_bias_sigma``; without IMU the body rate from the first twist);
+  ``[prior] rot_sigma`` / ``pos_sigma``; V(0) from the first twist rotated into the world
+  with its covariance, else zero with ``vel_sigma``; biases at zero with
+  ``*_bias_sigma``; without IMU the body rate from the first twist);
 - every tag pose: ``PriorFactorPose3`` with the frontend covariance ([rotation, translation],
   right perturbation -- gtsam's own convention) under a Huber kernel, so a wrong tag id cannot
   drag the trajectory;
@@ -39,7 +39,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from frontends.config import Config
+from graph.config import Config
 from frontends.core.measurements import Frame
 from graph.estimators.base import State, TrajectoryEstimate
 from graph.estimators.smoother import models as noise

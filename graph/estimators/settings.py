@@ -1,0 +1,54 @@
+"""Settings of the estimators. Both estimators read ``[prior]`` (the first state) and
+``[motion]`` (the model without IMU) from one place, so a fair comparison needs no care; each has
+its own section for what only it does. Sigmas are 1-sigma, SI units.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from frontends.core.settings import setting
+
+
+@dataclass
+class PriorSettings:
+    """The prior on the first state (the smoother's X(0), V(0), B(0); the EKF's initial P). The
+    pose comes from the first tag pose: the smoother puts these loose sigmas on it, the EKF takes
+    the tag pose's own covariance. The velocity: from the first twist where there is one."""
+    rot_sigma: float = setting(0.05, 0, 10, lo_open=True)              # rad
+    pos_sigma: float = setting(0.05, 0, 1e3, lo_open=True)             # m
+    vel_sigma: float = setting(0.5, 0, 1e3, lo_open=True)              # m/s, when the first frame has no twist
+    gyro_bias_sigma: float = setting(0.02, 0, 10, lo_open=True)        # rad/s
+    accel_bias_sigma: float = setting(0.2, 0, 100, lo_open=True)       # m/s²
+
+
+@dataclass
+class MotionSettings:
+    """The motion model of a log without IMU: constant velocity and body rate, both random walks."""
+    accel_sigma: float = setting(0.25, 0, 1e3, lo_open=True)           # m/s²/sqrt(Hz): white acceleration
+    alpha_sigma: float = setting(4.0, 0, 1e3, lo_open=True)            # rad/s²/sqrt(Hz): walk of the body rate
+    omega_sigma: float = setting(0.02, 0, 100, lo_open=True)           # rad/s/sqrt(Hz): white rotation jitter
+    prior_omega_sigma: float = setting(1.0, 0, 100, lo_open=True)      # rad/s: the body rate at the first frame
+
+
+@dataclass
+class SmootherSettings:
+    """The factor-graph smoother (graph.estimators.smoother)."""
+    huber_k: float = setting(4.0, 0, 1e6, lo_open=True)                # Huber threshold on the Mahalanobis norm of
+    #                                                                   a 6-D tag-pose residual (99 % below 4.0)
+    use_twist: bool = setting(True)
+    relinearize_threshold: float = setting(0.05, 0, 10, lo_open=True)  # iSAM2 relinearises a variable whose delta
+    #                                                                   exceeds this (rad, m, m/s, bias units)
+    relinearize_skip: int = setting(1, 1, 1000000)                     # iSAM2: check every n updates
+    online_cov: bool = setting(True)                                   # marginal of the newest state each update
+    lag_s: float = setting(2.0, 0, 3600, lo_open=True)                 # fixed-lag window (s)
+    fixed_lag: str = setting("incremental", choices=("incremental", "batch"))
+
+
+@dataclass
+class EkfSettings:
+    """The classic EKF (graph.estimators.ekf)."""
+    variant: str = setting("filter1", choices=("filter1", "filter2"))   # filter1: pose + twist; filter2: twist only
+    use_twist: bool = setting(True)
+    use_twist_omega: bool = setting(True)                              # fuse the twist's angular rate too
+    gate_chi2_p: float = setting(0.0, 0, 0.5)                          # 0: no gate; else the chi-square tail
+    gate_reinit_after: int = setting(10, 1, 1000000)                   # rejected pose updates that re-initialise
