@@ -22,7 +22,6 @@ vision) to the list of its per-frame times (s), one entry per frame where the st
 from __future__ import annotations
 
 import dataclasses
-import re
 import time
 from collections import Counter
 
@@ -31,7 +30,7 @@ import numpy as np
 
 from frontends.config import FrontendConfig
 from frontends.core.geometry import inv_T
-from frontends.core.measurements import Frame, ImuSamples, TagPose, Twist
+from frontends.core.measurements import Frame, ImuSamples, Skip, TagPose, Twist
 from frontends.flow import kernels
 from frontends.flow.tracker import FlowTracker
 from frontends.flow.twist import adjoint_body_cam, twist_from_tracks
@@ -101,20 +100,20 @@ class FramePipeline:
                 samples, info = imu.between(float(fl.t[k - 1]), t)
                 self.timings["imu"].append(self._clock() - t0)
                 if samples is None:
-                    skipped.append(f"imu: {info.get('reason', 'none')}")
+                    skipped.append(Skip("imu", info.get("reason", "none")))
                 elif info["gap"]:
-                    skipped.append(f"imu: gap, a sample held {info['max_hold_s']:.3f} s")
+                    skipped.append(Skip("imu", "gap, a sample held", f"{info['max_hold_s']:.3f} s"))
                     self.stats["imu_gaps"] += 1
                 if info.get("nan_skipped"):
-                    skipped.append(f"imu: {info['nan_skipped']} non-finite sample(s) skipped")
+                    skipped.append(Skip("imu", "non-finite samples skipped", f"{info['nan_skipped']}"))
             tag_pose, twist = make(k, t, skipped)
             self.stats["frames"] += 1
             self.stats["tag_poses"] += tag_pose is not None
             self.stats["twists"] += twist is not None
             self.stats["imu"] += samples is not None
-            for s in skipped:   # counted by kind: numbers and id lists blanked out
-                self.reasons[re.sub(r"\[[^\]]*\]|-?\d+(\.\d+)?", "#", s)] += 1
-            yield Frame(k, t, tag_pose, twist, samples, tuple(skipped))
+            for s in skipped:
+                self.reasons[s.kind] += 1
+            yield Frame(k=k, t=t, tag_pose=tag_pose, twist=twist, imu=samples, skipped=tuple(skipped))
 
     # ------------------------------------------------------------------------------------------
     def _image_frame(self, k, t, skipped):
@@ -133,19 +132,18 @@ class FramePipeline:
             tag_pose, why = estimate_tag_pose(t, tags.ids, tags.corners_px, self.calib, self._tagpose_cfg)
             self.timings["tagpose"].append(self._clock() - t0)
             if tag_pose is None:
-                skipped.append(f"tagpose: {why}")
+                skipped.append(why)
             else:
                 self.stats["tags_rejected"] += tag_pose.n_rejected
-                if tag_pose.n_rejected:
-                    skipped.append(f"tagpose: {why}")
+                skipped.extend(why)          # what was dropped from the pose (ids off the mat, wrong ids)
                 tag_pose = _scaled_pose(tag_pose, cfg.noise.cov_scale_tagpose)
         else:
-            skipped.append("tagpose: no tags" if image is not None or not self.use_detection else "tagpose: no image")
+            skipped.append(Skip("tagpose", "no tags" if image is not None or not self.use_detection else "no image"))
         # flow
         twist = None
         if self._tracker is not None:
             if image is None:
-                skipped.append("twist: no image")
+                skipped.append(Skip("twist", "no image"))
             else:
                 T_prev = self._pose_at(float(fl.t[k - 1])) if k > 0 else None
                 T_now = tag_pose.T_world_body if tag_pose is not None else None
@@ -157,7 +155,7 @@ class FramePipeline:
                     self.timings["flow_ransac"].append(info["t_ransac"])
                 if twist is None:
                     if k > 0:
-                        skipped.append(f"twist: {info['reason']}")
+                        skipped.append(Skip("twist", info["reason"], info.get("detail", "")))
                 else:
                     twist = _scaled_twist(twist, cfg.noise.cov_scale_twist)
                     self._last_twist = twist
@@ -206,16 +204,16 @@ class FramePipeline:
             try:
                 tag_pose = TagPose(t, T, self._vis_pose_cov)
             except ValueError as e:
-                skipped.append(f"tagpose: {e}")
+                skipped.append(Skip("tagpose", "invalid vision pose", str(e)))
         else:
-            skipped.append("tagpose: vision pose not finite")
+            skipped.append(Skip("tagpose", "vision pose not finite"))
         xi_c = np.concatenate((v.omega_cam[k], v.v_cam[k]))
         if np.all(np.isfinite(xi_c)):
             # the adjoint of T_body_cam: the same map as twist_cam_to_body, one product
             xi_b = self._vis_Ad @ xi_c
             twist = Twist(t, t, xi_b[:3], xi_b[3:], self._vis_twist_cov)
         else:
-            skipped.append("twist: vision velocity not finite")
+            skipped.append(Skip("twist", "vision velocity not finite"))
         self.timings["vision"].append(self._clock() - t0)
         return tag_pose, twist
 

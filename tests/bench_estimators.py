@@ -20,9 +20,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from graph.config import Config  # noqa: E402
 from frontends.sim import trajectory as tr  # noqa: E402
 from frontends.sim.frames import simulate_frames  # noqa: E402
+from graph.config import Config  # noqa: E402
 from graph.estimators.ekf.filter import Ekf  # noqa: E402
 from graph.estimators.smoother.offline import smooth_offline  # noqa: E402
 from graph.estimators.smoother.online import Smoother  # noqa: E402

@@ -33,11 +33,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cv2  # noqa: E402
 
-from graph.config import Config  # noqa: E402
 from frontends.core.geometry import make_T, pose_error, so3_exp, so3_log  # noqa: E402
 from frontends.pipeline import FramePipeline  # noqa: E402
 from frontends.sim import trajectory  # noqa: E402
 from frontends.sim.simulate import SimOptions, simulate  # noqa: E402
+from graph.config import Config  # noqa: E402
 
 
 def interval_twist(T0, T1, dt):

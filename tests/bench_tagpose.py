@@ -36,9 +36,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from graph.config import Config  # noqa: E402
 from frontends.core.geometry import pose_error  # noqa: E402
 from frontends.tags import pose as new  # noqa: E402
+from graph.config import Config  # noqa: E402
 
 
 def load_reference(rev="HEAD"):

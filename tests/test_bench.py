@@ -69,14 +69,14 @@ def test_offline_chain_marginals_equal_gtsam_marginals():
     """The O(n) block-tridiagonal marginals of smooth_offline (the speed-up of issue 6) are the
     covariances gtsam.Marginals gives on the same graph, at the same linearisation point.
     (Belongs with tests/test_smoother.py; kept here with the benchmark that motivated it.)"""
-    import graph.estimators.smoother.factors as SF
-    import graph.estimators.smoother.offline as S
     import gtsam
     import numpy as np
 
-    from graph.config import Config
+    import graph.estimators.smoother.factors as SF
+    import graph.estimators.smoother.offline as S
     from frontends.sim import trajectory
     from frontends.sim.frames import simulate_frames
+    from graph.config import Config
 
     frames = simulate_frames(trajectory.figure_eight(duration=8.0), seed=3, drop_tagpose=0.2).frames
     graph, init, _, n = S.batch_graph(frames, Config(), True)

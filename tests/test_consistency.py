@@ -3,10 +3,10 @@ measurements and against each other, and the real course flight (vision estimate
 import numpy as np
 import pytest
 
-from graph.config import Config
 from frontends.core.geometry import make_T, pose_error, rotation_angle
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
+from graph.config import Config
 from graph.estimators.base import State, TrajectoryEstimate
 from graph.estimators.ekf.filter import Ekf
 from graph.estimators.smoother.offline import smooth_offline
@@ -154,8 +154,8 @@ def _frames_from_mat(vision, vicon, cfg):
     for k, t in enumerate(d["time"]):
         w_b = R_bc @ d["angVel"][k]
         v_b = R_bc @ d["linearVel"][k] - np.cross(w_b, p_bc)
-        frames.append(Frame(k, float(t), TagPose(float(t), make_T(R[k], d["position"][k]), C_pose),
-                            Twist(float(t), float(t), w_b, v_b, 0.5 * (C_tw + C_tw.T))))
+        frames.append(Frame(k=k, t=float(t), tag_pose=TagPose(float(t), make_T(R[k], d["position"][k]), C_pose),
+                            twist=Twist(float(t), float(t), w_b, v_b, 0.5 * (C_tw + C_tw.T))))
     return frames, g[:3].T, euler_to_R(g[3:6].T), g[6:9].T
 
 

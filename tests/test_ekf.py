@@ -1,14 +1,16 @@
 """The classic EKF: analytic Jacobians against central differences, conventions of its output
 covariance, noiseless flights reproduce the truth, filter 2, gating that never locks out."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from graph.config import Config
 from frontends.core.geometry import make_T, pose_error, rotation_angle
-from frontends.core.measurements import Frame, TagPose
+from frontends.core.measurements import TagPose
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
+from graph.config import Config
 from graph.estimators.base import feed
 from graph.estimators.ekf import filter as ekf_filter
 from graph.estimators.ekf import model as E
@@ -255,7 +257,7 @@ def test_gate_rejects_wrong_ids_and_never_locks_out():
     for f in simulate_frames(tr.hover(duration=6.0), seed=5).frames:
         if f.t > 3.0 and f.tag_pose is not None:
             tp = f.tag_pose
-            f = Frame(f.k, f.t, TagPose(tp.t, shift @ tp.T_world_body, tp.cov), f.twist, f.imu)
+            f = replace(f, tag_pose=TagPose(tp.t, shift @ tp.T_world_body, tp.cov))
         jumpy.add(f)
     assert jumpy.stats["reinit"] >= 1
     last = jumpy.estimate()
@@ -269,7 +271,7 @@ def test_gaps_missing_imu_and_start_without_tags():
                           drop_frame=0.05, drop_twist=0.1)
     frames = list(sim.frames)
     k = 200
-    frames[k] = Frame(frames[k].k, frames[k].t, frames[k].tag_pose, frames[k].twist, None)  # IMU block lost
+    frames[k] = replace(frames[k], imu=None)  # IMU block lost
     ekf = ekf_filter.Ekf(Config())
     states, _ = feed(ekf, frames)
     n_wait = sum(1 for f in frames if f.t < 0.3)

@@ -7,18 +7,20 @@ written by ``simulate`` and read back (``read_flight`` -> frontends) for the wro
 duplicated-packet cases. The bounds were set from measured errors (printed with ``-s``; the
 numbers are in each docstring, in cm, cm/s, deg) with a margin of about 1.5-2x.
 """
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.io
 
-from graph.config import Config
 from frontends.core.geometry import rotation_angle
-from frontends.core.measurements import Frame, ImuSamples
+from frontends.core.measurements import ImuSamples
 from frontends.logs import read_flight
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
 from frontends.sim.simulate import SimOptions, simulate
 from frontends.sim.studentdata import studentdata_dict, write_studentdata
+from graph.config import Config
 from graph.runner import run
 
 ESTIMATORS = ["ekf", "smoother_online", "smoother"]
@@ -125,7 +127,7 @@ def test_one_second_imu_gap(fig8):
     RMSE 0.47 / 0.47 / 0.22 cm and 2.3 / 2.3 / 1.0 cm/s (clean: 0.48 / 0.47 / 0.22 cm).
     Bounds: 2 cm and 15 / 15 / 5 cm/s in the gap; after it 1.0 / 1.0 / 0.5 cm and
     4 / 4 / 2 cm/s; both online estimators count every frame without IMU as a gap."""
-    frames = [Frame(f.k, f.t, f.tag_pose, f.twist, None if 4.0 <= f.t < 5.0 else f.imu, f.skipped)
+    frames = [replace(f, imu=None if 4.0 <= f.t < 5.0 else f.imu)
               for f in fig8.frames]
     res = _run_frames(fig8, frames)
     _all_valid(res)
@@ -156,7 +158,7 @@ def test_sudden_bias_jump():
         if f.imu is None or f.t < 4.0:
             return f
         m = f.imu
-        return Frame(f.k, f.t, f.tag_pose, f.twist, ImuSamples(m.t0, m.t1, m.t, m.gyro + dg, m.accel + da), f.skipped)
+        return replace(f, imu=ImuSamples(m.t0, m.t1, m.t, m.gyro + dg, m.accel + da))
 
     res = _run_frames(sim, [jump(f) for f in sim.frames])
     _all_valid(res)

@@ -1,8 +1,8 @@
 """IMU samples between camera frames (frontends.imu): zero-order hold, gaps, bad samples."""
+import dataclasses
+
 import numpy as np
 import pytest
-
-import dataclasses
 
 from frontends.core.calib import Calibration
 from frontends.core.flight import Flight, ImuData, Tags

@@ -5,11 +5,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from graph.config import Config
-from frontends.core.flight import ImuData, Flight, Tags, VisionEstimates
+from frontends.core.flight import Flight, ImuData, Tags, VisionEstimates
 from frontends.core.geometry import make_T, pose_error, so3_exp, so3_log
 from frontends.flow.twist import adjoint_body_cam
 from frontends.pipeline import STAGES, FramePipeline, frames_list
+from graph.config import Config
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +119,9 @@ def test_dropped_images_imu_gap_and_no_images(flight):
     gyro[~keep] = np.nan
     fl = replace(short, images=images, imu=ImuData(short.imu.t, gyro, short.imu.accel))
     frames = list(FramePipeline(fl).frames())
-    assert any("twist: no image" in s for s in frames[10].skipped)
+    assert any(s.kind == "twist: no image" for s in frames[10].skipped)
     assert frames[11].twist is not None          # tracks from frame 9 across the missing image
-    assert any("gap" in s for f in frames for s in f.skipped)
+    assert any(s.kind == "imu: gap, a sample held" for f in frames for s in f.skipped)
     assert all(f.imu is not None for f in frames[1:])
     no_img = replace(short, images=None)
     frames = frames_list(no_img)
@@ -179,7 +179,7 @@ def test_measurement_level_flight():
     bad.T_world_body[3] = np.nan
     bad.v_cam[5, 1] = np.inf
     frames = frames_list(replace(fl, vision=bad))
-    assert frames[3].tag_pose is None and frames[3].twist is not None and "tagpose" in frames[3].skipped[0]
+    assert frames[3].tag_pose is None and frames[3].twist is not None and frames[3].skipped[0].stage == "tagpose"
     assert frames[5].twist is None and frames[5].tag_pose is not None
 
 

@@ -27,8 +27,9 @@ from hypothesis import strategies as st
 
 from frontends.core.calib import Calibration
 from frontends.core.errors import FlightError
-from frontends.core.flight import ImuData, Flight, Tags, Truth
+from frontends.core.flight import Flight, ImuData, Tags, Truth
 from frontends.core.geometry import euler_to_R, make_T, rotation_angle
+from frontends.core.measurements import Skip
 from frontends.imu import ImuStream
 from frontends.logs import read_flight
 from frontends.logs.npz import load_flight, save_flight
@@ -303,7 +304,7 @@ def test_tag_pose_from_exact_corners_is_the_pose(view):
     T_wb, ids, corners = view
     pose, why = estimate_tag_pose(0.0, ids, corners, CALIB)
     assert pose is not None, why
-    assert why.startswith("ok") and pose.n_rejected == 0
+    assert why == () and pose.n_rejected == 0
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_wb[:3, 3]) < 1e-6
     assert rotation_angle(pose.T_world_body[:3, :3], T_wb[:3, :3]) < 1e-6
     assert pose.reproj_rmse_px < 1e-6
@@ -319,7 +320,8 @@ def test_tag_pose_on_garbage_gives_a_pose_or_a_reason(det):
     corners = np.array(flat, dtype=float).reshape(len(ids), 5, 2)
     with np.errstate(all="ignore"):
         pose, why = estimate_tag_pose(0.0, np.array(ids, dtype=float), corners, CALIB)
-    assert isinstance(why, str) and why
+    assert (pose is None and isinstance(why, Skip) and why.stage == "tagpose" and why.reason) or \
+        (pose is not None and all(isinstance(w, Skip) for w in why))
     if pose is not None:
         assert np.all(np.isfinite(pose.T_world_body)) and np.all(np.isfinite(pose.cov))
 

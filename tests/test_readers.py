@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import scipy.io
 
-from graph.config import Config
 from frontends.core.errors import FlightError
 from frontends.core.flight import Truth
 from frontends.core.geometry import rotation_angle, so3_log
@@ -20,6 +19,7 @@ from frontends.logs.vision import read_vision
 from frontends.sim.simulate import SimOptions, simulate
 from frontends.sim.studentdata import studentdata_dict, write_studentdata
 from frontends.sim.trajectory import figure_eight, hover
+from graph.config import Config
 
 
 # ---- generated files ---------------------------------------------------------------------------

@@ -1,14 +1,15 @@
 """The gtsam smoother: noiseless flights reproduce the truth, batch LM and iSAM2-to-the-end
 agree, robust to wrong tag ids, gaps and failures, fixed-lag stays bounded."""
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
 
-from graph.config import Config
 from frontends.core.geometry import rotation_angle
-from frontends.core.measurements import Frame
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
+from graph.config import Config
 from graph.estimators.base import feed
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.offline import smooth_offline
@@ -116,7 +117,7 @@ def test_off_the_mat_dropped_frames_and_late_start(has_imu):
     frames = list(sim.frames)
     if has_imu:
         k = 300
-        frames[k] = Frame(frames[k].k, frames[k].t, frames[k].tag_pose, frames[k].twist, None)
+        frames[k] = replace(frames[k], imu=None)
     sm = Smoother(Config(), has_imu=has_imu)
     states, _ = feed(sm, frames)
     n_wait = sum(1 for f in frames if f.t < 0.3)
@@ -167,10 +168,9 @@ def test_duplicate_time_stamp_and_degenerate_covariance_do_not_escape():
     frames = list(sim.frames)
     from frontends.core.measurements import TagPose
     f = frames[100]
-    frames.insert(101, Frame(f.k, f.t, f.tag_pose, f.twist, None))
+    frames.insert(101, replace(f, imu=None))
     tp = frames[150].tag_pose
-    frames[150] = Frame(frames[150].k, frames[150].t, TagPose(tp.t, tp.T_world_body, np.eye(6) * 1e-24),
-                        frames[150].twist, None)
+    frames[150] = replace(frames[150], tag_pose=TagPose(tp.t, tp.T_world_body, np.eye(6) * 1e-24), imu=None)
     sm = Smoother(Config(), has_imu=False)
     for f in frames:
         sm.add(f)
@@ -244,7 +244,7 @@ def test_fixed_lag_survives_a_rough_flight(has_imu):
     frames = list(sim.frames)
     # a stretch with neither tag pose nor twist: the motion model alone carries the states
     for k in range(1200, 1260):
-        frames[k] = Frame(frames[k].k, frames[k].t, None, None, frames[k].imu)
+        frames[k] = replace(frames[k], tag_pose=None, twist=None)
     fl = _run(frames, cfg, mode="fixed_lag")
     assert fl.stats["recovered"] == 0
     est = fl.trajectory(with_cov=False)

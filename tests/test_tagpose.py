@@ -202,7 +202,7 @@ def test_wrong_id_is_caught_and_removed():
         tp, why = estimate_tag_pose(0.0, bad, noisy, CALIB)
         assert tp is not None, why
         assert bad[j] not in tp.tag_ids and tp.n_rejected == 1, why
-        assert "rejected" in why
+        assert [w.reason for w in why] == ["wrong ids rejected"] and str(bad[j]) in why[0].detail
         e = pose_error(tp.T_world_body, T)
         assert e @ np.linalg.solve(tp.cov, e) < chi2.ppf(0.9999, 6)
         caught += 1
@@ -230,7 +230,7 @@ def test_two_tags_that_disagree_give_no_pose_but_one_tag_works():
     assert tp is not None and np.abs(pose_error(tp.T_world_body, T)).max() < 1e-6
     ids2[1] = np.setdiff1d(np.arange(108), ids)[0]
     tp, why = estimate_tag_pose(0.0, ids2, px2, CALIB)
-    assert tp is None and "disagree" in why
+    assert tp is None and "disagree" in why.reason
 
 
 @pytest.mark.parametrize("case", ["empty", "nan", "collinear", "three_points", "off_mat_only",
@@ -261,7 +261,7 @@ def test_degenerate_input_gives_none_and_a_reason(case):
         cfg = TagPoseConfig(min_tags=len(ids) + 1)
     tp, why = estimate_tag_pose(0.0, ids, px, CALIB, cfg)
     assert tp is None
-    assert isinstance(why, str) and why and not why.startswith("ok")
+    assert tp is None and why.stage == "tagpose" and why.reason
 
 
 def test_off_mat_ids_and_missing_points_are_dropped_not_fatal():
@@ -272,7 +272,7 @@ def test_off_mat_ids_and_missing_points_are_dropped_not_fatal():
     px2[0, 2] = np.nan                     # one corner of the first tag lost
     tp, why = estimate_tag_pose(0.0, ids2, px2, CALIB)
     assert tp is not None, why
-    assert tp.n_rejected == 1 and 5000 not in tp.tag_ids and "not on the mat" in why
+    assert tp.n_rejected == 1 and 5000 not in tp.tag_ids and why[0].reason == "ids not on the mat dropped"
     assert np.abs(pose_error(tp.T_world_body, T)).max() < 1e-6
 
 
@@ -341,12 +341,12 @@ def test_ids_of_any_integer_type_negative_ids_and_a_mat_not_starting_at_zero():
     ref, _ = estimate_tag_pose(0.0, ids, noisy, CALIB)
     for dtype in (np.int32, np.uint16, np.int64, float):
         tp, why = estimate_tag_pose(0.0, ids.astype(dtype), noisy, CALIB)
-        assert why == "ok" and np.array_equal(tp.T_world_body, ref.T_world_body), dtype
+        assert why == () and np.array_equal(tp.T_world_body, ref.T_world_body), dtype
     tp, why = estimate_tag_pose(0.0, np.append(ids, -3), np.concatenate([noisy, noisy[:1]]), CALIB)
-    assert tp.n_rejected == 1 and "[-3]" in why and np.array_equal(tp.T_world_body, ref.T_world_body)
+    assert tp.n_rejected == 1 and why[0].detail == "[-3]" and np.array_equal(tp.T_world_body, ref.T_world_body)
     shifted = Calibration(tagmap=TagMap(first_id=100))
     tp, why = estimate_tag_pose(0.0, ids + 100, noisy, shifted)
-    assert why == "ok" and tp.tag_ids == tuple(ids + 100)
+    assert why == () and tp.tag_ids == tuple(ids + 100)
     assert np.abs(pose_error(tp.T_world_body, ref.T_world_body)).max() < 1e-12
     tp, why = estimate_tag_pose(0.0, ids, noisy, shifted)     # ids below the first: off the mat
     assert tp is None or tp.n_rejected > 0

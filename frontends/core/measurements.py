@@ -116,12 +116,35 @@ class ImuSamples:
         return self._dt
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True)
+class Skip:
+    """Why a frame lacks a measurement (or what was dropped from one): the stage (``tagpose``,
+    ``twist``, ``imu``), the reason -- a fixed text, what the reports count -- and this frame's
+    particulars (numbers, ids) in ``detail``."""
+
+    stage: str
+    reason: str
+    detail: str = ""
+
+    @property
+    def kind(self) -> str:
+        """``stage: reason``: the key the reports count by."""
+        return f"{self.stage}: {self.reason}"
+
+    def __str__(self) -> str:
+        return self.kind + (f" ({self.detail})" if self.detail else "")
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Frame:
-    """Everything one camera frame k contributes: what both estimators ``add``.
+    """Everything one camera frame k contributes: what both estimators ``add``. Built by keyword.
 
     imu covers [t_{k-1}, t_k) (None for k == 0 or a log without IMU); tag_pose and twist may be
-    None (no tags, too few flow inliers, dropped frame). ``skipped`` names why, where known.
+    None (no tags, too few flow inliers, dropped frame). ``skipped``: ``Skip`` records, why.
+
+    A new kind of measurement: its value class here (frozen, time-stamped, with its covariance), a
+    field below, its producer in ``frontends.pipeline``, and its factor / update in each estimator
+    (``graph.estimators.smoother.factors``, ``graph.estimators.ekf.filter``).
     """
 
     k: int

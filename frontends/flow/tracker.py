@@ -187,7 +187,7 @@ class FlowTracker:
         dt = float(t) - t_prev
         if not dt > 0:
             self._remember(t, img, info)
-            info["reason"] = f"time did not advance (dt = {dt} s)"
+            info["reason"], info["detail"] = "time did not advance", f"dt {dt} s"
             return None, info
         t0 = self._clock()
         p0, p1 = self.track(img, dt, T_world_body_prev)
@@ -199,9 +199,9 @@ class FlowTracker:
         if T_world_body_prev is None:
             info["reason"] = "no pose at the previous frame (depth unknown)"
         elif dt > self.cfg.max_dt:
-            info["reason"] = f"frames {dt:.3f} s apart > max_dt {self.cfg.max_dt} s"
+            info["reason"], info["detail"] = "frames further apart than max_dt", f"{dt:.3f} s > {self.cfg.max_dt} s"
         elif len(p0) < self.cfg.min_inliers:
-            info["reason"] = f"only {len(p0)} tracks survive KLT"
+            info["reason"], info["detail"] = "too few tracks survive KLT", f"{len(p0)}"
         else:
             t0 = self._clock()
             T_bc = self.calib.T_body_cam
@@ -219,7 +219,7 @@ class FlowTracker:
                 try:
                     twist = Twist(t_prev, float(t), xb[:3], xb[3:], 0.5 * (cov_b + cov_b.T), int(inl.sum()))
                 except ValueError as e:
-                    info["reason"] = f"invalid twist: {e}"
+                    info["reason"], info["detail"] = "invalid twist", str(e)
             info["t_ransac"] = self._clock() - t0
         self._remember(t, img, info, kept)
         return twist, info

@@ -189,7 +189,7 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     rng = np.random.default_rng(cfg.seed) if rng is None else rng
     info = {"n_tracks": int(len(xy0))}
     if not dt > 0:
-        return None, None, np.zeros(len(xy0), bool), {**info, "reason": f"dt {dt} s not positive"}
+        return None, None, np.zeros(len(xy0), bool), {**info, "reason": "time did not advance", "detail": f"dt {dt} s"}
     scale = focal_px * dt                       # normalised flow (1/s) -> pixels of displacement
     mid = 0.5 * (xy0 + xy1)
     flow = (xy1 - xy0) / dt
@@ -199,7 +199,7 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     n_valid = int(valid.sum())
     info["n_depth"] = n_valid
     if n_valid < max(cfg.min_inliers, 3):
-        return None, None, np.zeros(len(xy0), bool), {**info, "reason": f"only {n_valid} tracks see the mat"}
+        return None, None, np.zeros(len(xy0), bool), {**info, "reason": "too few tracks see the mat", "detail": f"{n_valid}"}
     # RANSAC on the system of the tracks that see the mat (usually all of them: no copies then);
     # its best hypothesis' inliers start the refit below (a refit inside RANSAC first would be
     # the loop's first pass anyway)
@@ -238,7 +238,7 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
         inliers = np.zeros(len(xy0), bool)
         inliers[idx[inl]] = True
     if n_in < cfg.min_inliers:
-        return None, None, inliers, {**info, "reason": f"{n_in} inliers < min_inliers {cfg.min_inliers}"}
+        return None, None, inliers, {**info, "reason": "fewer inliers than min_inliers", "detail": f"{n_in} < {cfg.min_inliers}"}
     if status == 2:
         return None, None, inliers, {**info, "reason": "twist not observable from the inliers"}
     return xi, s2 * Ninv, inliers, {**info, "reason": "ok"}

@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from frontends.config import ImuNoise
 from frontends.core.geometry import inv_T, make_T
-from frontends.core.measurements import Frame, ImuSamples, TagPose, Twist
+from frontends.core.measurements import Frame, ImuSamples, Skip, TagPose, Twist
 from frontends.sim.trajectory import Trajectory, TrajectorySample
 
 
@@ -281,18 +281,18 @@ def simulate_frames(
         if has_pose[j]:
             tag = TagPose(float(t_all[k]), T_meas[j], C_pose)
         else:
-            skipped.append("no tags")
+            skipped.append(Skip("tagpose", "no tags"))
         tw = None
         if has_twist[j]:
             t0 = float(t_all[k]) if twist_instant else float(t_all[idx[j - 1]])
             tw = Twist(t0, float(t_all[k]), tw_meas[j - 1, :3], tw_meas[j - 1, 3:], C_tw, n_inliers=100)
         elif j > 0:
-            skipped.append("no twist")
+            skipped.append(Skip("twist", "no twist"))
         ims = None
         if imu and j > 0:
             a, b = idx[j - 1], k  # packets a..b-1 cover [t_a, t_b)
             ims = ImuSamples(float(t_all[a]), float(t_all[b]), t_all[a:b], gyro[a:b], accel[a:b])
-        frames.append(Frame(j, float(t_all[k]), tag, tw, ims, tuple(skipped)))
+        frames.append(Frame(k=j, t=float(t_all[k]), tag_pose=tag, twist=tw, imu=ims, skipped=tuple(skipped)))
 
     truth = traj.sample(t_all[idx])
     return SimFrames(frames, truth, bias[idx], outlier, name=traj.name)

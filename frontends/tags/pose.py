@@ -44,7 +44,7 @@ import numpy as np
 
 from frontends.config import TagPoseConfig
 from frontends.core.geometry import inv_T
-from frontends.core.measurements import TagPose
+from frontends.core.measurements import Skip, TagPose
 from frontends.tags import kernels
 
 __all__ = ["estimate_tag_pose", "homography_dlt", "pose_from_homography", "reprojection",
@@ -261,28 +261,33 @@ def _per_tag_rms(r: np.ndarray, tag_of: np.ndarray, n_tags: int) -> np.ndarray:
     return np.sqrt((e2 @ onehot) / counts)
 
 
+def _why(reason: str, detail: str = "") -> Skip:
+    return Skip("tagpose", reason, detail)
+
+
 def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = TagPoseConfig()):
     """Body pose from the tags of one frame.
 
     t: frame time (s). ids (n,) tag ids; corners_px (n, 5, 2) pixels in the order p0 (centre),
     p1..p4 (DATA.md); non-finite points are ignored. calib: ``frontends.core.calib.Calibration``.
-    Returns ``(TagPose | None, reason)``: reason starts with "ok" (followed by what was dropped)
-    or says why there is no pose (no tags, too few points, collinear, disagreeing tags, ...).
+    Returns ``(TagPose, notes)`` -- notes: ``Skip`` records of what was dropped (ids off the
+    mat, wrong ids), often empty -- or ``(None, Skip)`` saying why there is no pose (no tags, too
+    few points, disagreeing tags, ...).
     """
     ids = np.asarray(ids).ravel()
     corners = np.asarray(corners_px, dtype=float)
     if ids.size == 0:
-        return None, "no tags"
+        return None, _why("no tags")
     if corners.size != ids.size * 10:
-        return None, f"{ids.size} ids but corners of shape {corners.shape}"
+        return None, _why("ids and corners do not match", f"{ids.size} ids, corners of shape {corners.shape}")
     corners = corners.reshape(ids.size, 5, 2)
     if ids.dtype.kind not in "iu":                      # integer arrays need no check
         try:
             ids_f = ids.astype(float)
         except (TypeError, ValueError):
-            return None, "tag ids are not numbers"
+            return None, _why("tag ids are not numbers")
         if not np.isfinite(ids_f).all() or (ids_f != np.round(ids_f)).any():
-            return None, "tag ids are not integers"
+            return None, _why("tag ids are not integers")
         ids = ids_f.astype(int)
     elif ids.dtype != np.int64:
         ids = ids.astype(np.int64)
@@ -297,10 +302,10 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
     except IndexError:
         off = (ids < C.lo) | (ids >= C.hi)              # ~TagMap.contains(ids)
         n_off = int(np.count_nonzero(off))
-        notes.append(f"dropped id(s) {ids[off].tolist()} (not on the mat)")
+        notes.append(_why("ids not on the mat dropped", f"{ids[off].tolist()}"))
         ids, corners = ids[~off], corners[~off]
         if ids.size == 0:
-            return None, "no tag on the mat"
+            return None, _why("no tag on the mat")
         Xw = table.take(ids - C.lo, 0)
     first = 0 if cfg.use_centre else 1
     px = corners[:, first:, :]                          # (n, m, 2)
@@ -313,9 +318,9 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
         Xw_f, px_f = Xw_f[sel], px_f[sel]
     n_pts = len(px_f)
     if n_pts < 4:
-        return None, f"only {n_pts} finite points (need 4)"
+        return None, _why("fewer than 4 finite points", f"{n_pts}")
     if n_tags < cfg.min_tags:
-        return None, f"{n_tags} tag(s) < min_tags {cfg.min_tags}"
+        return None, _why("fewer tags than min_tags", f"{n_tags} < {cfg.min_tags}")
     xy = calib.camera.normalize(px_f)
 
     def fit(mask):
@@ -323,17 +328,17 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
         reason (``kernels.tag_fit``)."""
         Xm, xym = (Xw_f, xy) if mask is None else (Xw_f[mask], xy[mask])
         if len(Xm) < 4:
-            return f"only {len(Xm)} points (need 4)"
+            return _why("fewer than 4 points", f"{len(Xm)}")
         status, T, r, JtJ, ssr = kernels.tag_fit(Xm, xym, C.R_cb, C.t_cb, C.fx, C.fy, bool(cfg.refine),
                                                  _GN_MAX_ITERS, _GN_TOL)
         if status:
-            return _FIT_FAILED[status]
+            return _why(_FIT_FAILED[status])
         return T, r, JtJ, ssr
 
     res = fit(None)
-    if isinstance(res, str) and n_tags < 3:
+    if isinstance(res, Skip) and n_tags < 3:
         return None, res
-    if not isinstance(res, str):
+    if not isinstance(res, Skip):
         T, r, G, ssr = res
         if tag_of is None and 0 <= cfg.outlier_px and ssr <= m * cfg.outlier_px**2:
             err_max = 0.0    # no tag's sum of squares (<= ssr) can exceed m outlier_px^2
@@ -342,11 +347,11 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
         else:
             err_max = float(_per_tag_rms(r.reshape(-1, 2), tag_of, n_tags).max())
         if n_tags < 3 and err_max > cfg.outlier_px:
-            what = "tag's corners do not fit a square" if n_tags == 1 else "tags disagree"
-            return None, (f"{n_tags} {what} (reprojection {err_max:.1f} px > {cfg.outlier_px} px);"
-                          " cannot tell which id is wrong")
+            what = "a tag's corners do not fit a square" if n_tags == 1 else "two tags disagree"
+            return None, _why(f"{what}: cannot tell which id is wrong",
+                              f"reprojection {err_max:.1f} px > {cfg.outlier_px} px")
     keep = None                                         # None: all tags kept
-    if isinstance(res, str) or err_max > cfg.outlier_px:
+    if isinstance(res, Skip) or err_max > cfg.outlier_px:
         # Some tag does not fit: a wrong id (or broken corners). Every pair of tags gives a
         # hypothesis, all evaluated at once; a tag agrees with a hypothesis when its points
         # reproject within hypothesis_gate_px (looser than outlier_px: two tags fix the pose less
@@ -357,16 +362,16 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
         T_h, valid_h = _tag_hypotheses(Xw, px, np.isfinite(px).all(axis=-1), calib,
                                        C.T_cam_body)
         if not valid_h.any():
-            return None, "no pair of tags gives a usable pose"
+            return None, _why("no pair of tags gives a usable pose")
         e_h = _per_tag_rms(_reproject_batch(T_h, Xw_f, xy, C.T_body_cam, C.focal), tag_of, n_tags)
         agree = (e_h < cfg.hypothesis_gate_px) & valid_h[:, None]
         score = agree.sum(axis=1) - 1e-6 * np.minimum(e_h, cfg.hypothesis_gate_px).sum(axis=1)
         keep = agree[int(np.argmax(score))]
         for _ in range(3):  # refit on the consensus, then re-check every tag against the refit
             if keep.sum() * 2 <= n_tags:
-                return None, f"no majority of the {n_tags} tags agrees on one pose (wrong ids?)"
+                return None, _why("no majority of the tags agrees on one pose (wrong ids?)", f"{n_tags} tags")
             res = fit(keep[tag_of])
-            if isinstance(res, str):
+            if isinstance(res, Skip):
                 return None, res
             T, r, G, ssr = res
             r_all, _, _ = reprojection(T, Xw_f, xy, C.T_body_cam, C.focal, jacobian=False)
@@ -375,8 +380,8 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
                 break
             keep = new_keep
         else:
-            return None, "consensus over tags did not settle"
-        notes.append(f"rejected id(s) {ids[~keep].tolist()} (reprojection > {cfg.outlier_px} px)")
+            return None, _why("consensus over tags did not settle")
+        notes.append(_why("wrong ids rejected", f"{ids[~keep].tolist()}, reprojection > {cfg.outlier_px} px"))
 
     # Covariance sigma^2 (J^T J)^-1. sigma^2 pools the residual (dof = 2N - 6) with a prior of
     # nu0 = sigma_prior_dof pseudo-residuals at pixel_sigma_px (a scaled-inverse-chi^2 prior):
@@ -390,7 +395,7 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
     sigma2 = (cfg.sigma_prior_dof * cfg.pixel_sigma_px**2 + ssr) / max(nu - 2.0, 1.0)
     det_ok, info = cv2.invert(G, flags=cv2.DECOMP_CHOLESKY)            # G = J^T J
     if not det_ok:
-        return None, "pose not observable (singular Jacobian)"
+        return None, _why("pose not observable (singular Jacobian)")
     info += info.T                  # exactly symmetric (numpy buffers the overlapping operand)
     info *= sigma2 * 0.5
     cov = info
@@ -400,8 +405,8 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
                        reproj_rmse_px=math.sqrt(ssr / (r.size // 2)),
                        n_rejected=n_tags - len(used) + n_off)
     except ValueError as e:
-        return None, f"invalid pose: {e}"
-    return pose, "; ".join(["ok"] + notes) if notes else "ok"
+        return None, _why("invalid pose", str(e))
+    return pose, tuple(notes)
 
 
 _MAX_PAIRS = 120

@@ -8,7 +8,6 @@ from __future__ import annotations
 import base64
 import html
 import platform
-import re
 from collections import Counter
 from importlib import metadata
 
@@ -49,9 +48,8 @@ def compute_metrics(result) -> tuple[dict, dict, object]:
 
 
 def measurement_skips(frames) -> dict:
-    """Why frames lack (or flag) a measurement, by kind: the frames' ``skipped`` notes with
-    numbers and id lists blanked out ("tagpose: degenerate points ...": 5)."""
-    c = Counter(re.sub(r"\[[^\]]*\]|-?\d+(\.\d+)?", "#", s) for f in frames for s in f.skipped)
+    """Why frames lack (or flag) a measurement, counted by kind (``Skip.kind``: "stage: reason")."""
+    c = Counter(s.kind for f in frames for s in f.skipped)
     return dict(sorted(c.items()))
 
 

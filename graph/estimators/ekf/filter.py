@@ -506,7 +506,7 @@ class Ekf:
         self._run[kind] = 0
         self.stats["reinit"] += 1
         if kind == "pose":
-            self._initialise(Frame(0, self.t, meas), keep=True)
+            self._initialise(Frame(k=0, t=self.t, tag_pose=meas), keep=True)
         else:
             R = euler_R(self.x[Q_])
             self.x[V_] = R @ meas.v_body
