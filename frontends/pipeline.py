@@ -25,27 +25,22 @@ import dataclasses
 import time
 from collections import Counter
 
-import cv2
 import numpy as np
 
 from frontends.config import FrontendConfig
-from frontends.core.geometry import inv_T
+from frontends.core.geometry import adjoint, inv_T, so3_exp
 from frontends.core.measurements import Frame, ImuSamples, Skip, TagPose, Twist
 from frontends.flow import kernels
 from frontends.flow.tracker import FlowTracker
-from frontends.flow.twist import adjoint_body_cam, twist_from_tracks
+from frontends.flow.twist import twist_from_tracks
 from frontends.imu import ImuStream
 from frontends.tags.detect import detect_tags
 from frontends.tags.pose import estimate_tag_pose, reprojection
 
-__all__ = ["FramePipeline", "frames_list", "warm_up", "STAGES"]
+__all__ = ["FramePipeline", "warm_up", "STAGES"]
 
 STAGES = ("detection", "tagpose", "flow_corners", "flow_klt", "flow_ransac", "imu", "vision")
 MAX_POSE_AGE_S = 1.0     # a pose older than this is not used for the depth of the flow
-
-
-def _so3_exp(w):
-    return cv2.Rodrigues(np.ascontiguousarray(w, dtype=float))[0]
 
 
 class FramePipeline:
@@ -177,7 +172,7 @@ class FramePipeline:
             T = T.copy()
             R = T[:3, :3]
             T[:3, 3] = T[:3, 3] + R @ (self._last_twist.v_body * age)
-            T[:3, :3] = R @ _so3_exp(self._last_twist.omega_body * age)
+            T[:3, :3] = R @ so3_exp(self._last_twist.omega_body * age)
         return T
 
     # ------------------------------------------------------------------------------------------
@@ -188,7 +183,7 @@ class FramePipeline:
         nz = self.config.noise
         self._vis_pose_cov = (np.diag([nz.vision_rot_sigma**2] * 3 + [nz.vision_pos_sigma**2] * 3)
                               * nz.cov_scale_tagpose)
-        Ad = adjoint_body_cam(self.calib.T_body_cam)
+        Ad = adjoint(self.calib.T_body_cam)
         C = np.diag([nz.vision_omega_sigma**2] * 3 + [nz.vision_vel_sigma**2] * 3)
         cov = Ad @ C @ Ad.T * nz.cov_scale_twist
         self._vis_Ad = Ad
@@ -209,7 +204,7 @@ class FramePipeline:
             skipped.append(Skip("tagpose", "vision pose not finite"))
         xi_c = np.concatenate((v.omega_cam[k], v.v_cam[k]))
         if np.all(np.isfinite(xi_c)):
-            # the adjoint of T_body_cam: the same map as twist_cam_to_body, one product
+            # the adjoint of T_body_cam: the camera twist as the body's
             xi_b = self._vis_Ad @ xi_c
             twist = Twist(t, t, xi_b[:3], xi_b[3:], self._vis_twist_cov)
         else:
@@ -228,11 +223,6 @@ def _scaled_twist(w: Twist, s: float) -> Twist:
     if s == 1.0:
         return w
     return Twist(w.t0, w.t1, w.omega_body, w.v_body, w.cov * s, w.n_inliers)
-
-
-def frames_list(flight, config: FrontendConfig | None = None, use_detection="auto") -> list:
-    """All Frames of a flight (``FramePipeline(flight, config).frames()`` as a list)."""
-    return list(FramePipeline(flight, config, use_detection).frames())
 
 
 def warm_up(calib, config: FrontendConfig | None = None) -> float:

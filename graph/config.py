@@ -9,10 +9,27 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from frontends.config import FlowConfig, FrontendConfig, ImuNoise, MeasurementNoise, TagPoseConfig
+from frontends.config import (
+    FlowConfig,
+    FrontendConfig,
+    ImuNoise,
+    MeasurementNoise,
+    TagPoseConfig,
+)
 from frontends.core.errors import ConfigError
-from frontends.core.settings import changed, check_keys, check_section, load_toml, section_from_dict
-from graph.estimators.settings import EkfSettings, MotionSettings, PriorSettings, SmootherSettings
+from frontends.core.settings import (
+    changed,
+    check_keys,
+    check_section,
+    load_toml,
+    section_from_dict,
+)
+from graph.estimators.settings import (
+    EkfSettings,
+    MotionSettings,
+    PriorSettings,
+    SmootherSettings,
+)
 
 SECTIONS = {"tagpose": TagPoseConfig, "flow": FlowConfig, "imu": ImuNoise, "noise": MeasurementNoise,
             "prior": PriorSettings, "motion": MotionSettings, "smoother": SmootherSettings, "ekf": EkfSettings}

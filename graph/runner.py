@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from graph.config import Config
 from frontends.core.flight import Flight
+from graph.config import Config
 from graph.estimators.base import State, TrajectoryEstimate, step
 from graph.estimators.registry import REGISTRY, select
 

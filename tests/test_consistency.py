@@ -125,12 +125,12 @@ def _real_frames(rob6213, cfg):
     vision, vicon = rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat"
     try:
         from frontends.logs import read_flight
-        from frontends.pipeline import frames_list
+        from frontends.pipeline import FramePipeline
     except ImportError:  # before the readers existed: the same frames, built here
         return _frames_from_mat(vision, vicon, cfg)
     flight = read_flight(vision, truth=vicon)
     truth = flight.truth_at_packets()
-    return frames_list(flight, cfg), truth.p_world_body, truth.R_world_body, truth.v_world
+    return list(FramePipeline(flight, cfg).frames()), truth.p_world_body, truth.R_world_body, truth.v_world
 
 
 def _frames_from_mat(vision, vicon, cfg):

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from frontends.core.geometry import make_T, pose_error, rotation_angle
+from frontends.core.geometry import (
+    make_T,
+    pose_error,
+    rodrigues9,
+    rotation_angle,
+    se3_exp,
+    so3_left_jacobian,
+)
 from frontends.core.measurements import TagPose
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
@@ -111,8 +118,9 @@ def test_euler_rate_matrix_is_the_right_perturbation():
 
 def test_rodrigues_exp_and_left_jacobian():
     for phi in [np.zeros(3), np.array([1e-7, -2e-7, 0]), RNG.normal(0, 0.5, 3), RNG.normal(0, 2, 3)]:
-        Ex, Jl = (np.array(m).reshape(3, 3) for m in E._rodrigues(*phi, True))
+        Ex, Jl = (np.array(m).reshape(3, 3) for m in rodrigues9(*phi, True))
         np.testing.assert_allclose(Ex, so3_exp(phi), atol=1e-12)
+        np.testing.assert_allclose(Jl, so3_left_jacobian(phi), atol=1e-12)
         u = np.linspace(0, 1, 2001)
         integral = np.trapezoid(np.stack([so3_exp(s * phi) for s in u]), u, axis=0)
         np.testing.assert_allclose(Jl, integral, atol=1e-6)
@@ -165,7 +173,6 @@ def test_state_covariance_is_the_project_convention():
 
 
 def _se3_exp(xi):
-    from frontends.sim.frames import se3_exp
     return se3_exp(xi[None])[0]
 
 

@@ -13,20 +13,24 @@ from scipy.stats import chi2
 
 from frontends.config import FlowConfig
 from frontends.core.calib import Calibration
-from frontends.core.geometry import euler_to_R, make_T, skew, so3_exp, so3_log
+from frontends.core.geometry import adjoint, euler_to_R, make_T, skew, so3_exp, so3_log
 from frontends.flow.tracker import FlowTracker, detect_corners
 from frontends.flow.twist import (
-    adjoint_body_cam,
     inverse_depth,
     motion_field_matrix,
+    ransac,
     ransac_iterations,
-    ransac_twist,
-    solve_twist,
-    twist_cam_to_body,
     twist_from_tracks,
 )
 
 CALIB = Calibration()
+
+
+def lstsq_twist(xy, flow, inv_depth):
+    """The motion field solved by plain least squares (the reference the tests compare with)."""
+    M = motion_field_matrix(xy, inv_depth)
+    xi = np.linalg.lstsq(M.reshape(-1, 6), np.asarray(flow).reshape(-1), rcond=None)[0]
+    return xi, M, (M.reshape(-1, 6) @ xi).reshape(-1, 2) - flow
 CAM = CALIB.camera
 F = 0.5 * (CAM.K[0, 0] + CAM.K[1, 1])
 
@@ -99,11 +103,10 @@ def test_exact_flow_field_gives_the_twist():
         xy, Pc = observe(T_wc, Pw)
         Pd = -xi[3:] - np.cross(xi[:3], Pc)            # static point seen from the moving camera
         flow = (Pd[:, :2] * Pc[:, 2:] - Pc[:, :2] * Pd[:, 2:]) / Pc[:, 2:] ** 2
-        est, M, res = solve_twist(xy, flow, 1 / Pc[:, 2])
+        est, M, res = lstsq_twist(xy, flow, 1 / Pc[:, 2])
         assert np.abs(est - xi).max() < 1e-6
         assert np.abs(res).max() < 1e-6
-    est, _, _ = solve_twist(xy[:2], flow[:2], 1 / Pc[:2, 2])
-    assert np.all(np.isnan(est))                       # two points cannot fix six unknowns
+    assert np.linalg.matrix_rank(motion_field_matrix(xy[:2], 1 / Pc[:2, 2]).reshape(-1, 6)) == 4  # two points: rank 4
 
 
 def test_adjoint_agrees_with_finite_differences_of_a_known_motion():
@@ -118,18 +121,14 @@ def test_adjoint_agrees_with_finite_differences_of_a_known_motion():
         T_wc = make_T(s.R_world_body, s.p_world_body) @ T_bc
         omega_cam = so3_log(T_wc[0, :3, :3].T @ T_wc[2, :3, :3]) / (2 * h)
         v_cam = T_wc[1, :3, :3].T @ (T_wc[2, :3, 3] - T_wc[0, :3, 3]) / (2 * h)
-        w_b, v_b = twist_cam_to_body(omega_cam, v_cam, T_bc)
+        w_b = T_bc[:3, :3] @ omega_cam                          # the rigid-body relation, written out
+        v_b = T_bc[:3, :3] @ v_cam + np.cross(T_bc[:3, 3], w_b)
         v_body_true = s.R_world_body[1].T @ s.v_world[1]
         np.testing.assert_allclose(w_b, s.omega_body[1], atol=1e-6)
         np.testing.assert_allclose(v_b, v_body_true, atol=1e-6)
         # the lever arm matters here: without it the error is |omega x p_bc| ~ cm/s
         assert np.linalg.norm(T_bc[:3, :3] @ v_cam - v_body_true) > 10 * np.linalg.norm(v_b - v_body_true)
-        np.testing.assert_allclose(adjoint_body_cam(T_bc) @ np.r_[omega_cam, v_cam], np.r_[w_b, v_b], atol=1e-12)
-    # batched form
-    w = np.random.default_rng(3).normal(size=(5, 3))
-    v = np.random.default_rng(4).normal(size=(5, 3))
-    wb, vb = twist_cam_to_body(w, v, T_bc)
-    np.testing.assert_allclose(np.column_stack([wb, vb]), np.r_["1", w, v] @ adjoint_body_cam(T_bc).T, atol=1e-12)
+        np.testing.assert_allclose(adjoint(T_bc) @ np.r_[omega_cam, v_cam], np.r_[w_b, v_b], atol=1e-12)
 
 
 def test_finite_tracks_give_the_twist_to_second_order():
@@ -145,7 +144,7 @@ def test_finite_tracks_give_the_twist_to_second_order():
             assert info["reason"] == "ok" and inl.all()
             assert np.abs(est - xi).max() < 1e-3, (est - xi)
         # first-order alternative for comparison: flow evaluated at the start of the tracks
-        naive, _, _ = solve_twist(x0, (x1 - x0) / 0.02, inverse_depth(x0, T_wc))
+        naive, _, _ = lstsq_twist(x0, (x1 - x0) / 0.02, inverse_depth(x0, T_wc))
         assert np.abs(naive - xi).max() > np.abs(est - xi).max()
 
 
@@ -175,16 +174,19 @@ def test_ransac_keeps_the_right_twist_with_30_percent_outliers():
         assert d @ np.linalg.solve(cov, d) < chi2.ppf(0.999, 6), d
 
 
-def test_ransac_twist_direct():
+def test_ransac_stage_alone():
+    """The hypothesis stage on an exact motion field with a third of the tracks off: its best
+    3-track hypothesis is the twist itself, and exactly the good tracks are within the radius."""
     rng = np.random.default_rng(7)
     T_wc, xi = scene(rng)
     Pw = ground_points(T_wc, 60, rng)
     xy, Pc = observe(T_wc, Pw)
-    flow = motion_field_matrix(xy, 1 / Pc[:, 2]) @ xi
+    A = motion_field_matrix(xy, 1 / Pc[:, 2]).reshape(-1, 6)
+    flow = (A @ xi).reshape(-1, 2)
     flow[:20] += rng.normal(0, 0.5, (20, 2))
-    est, inl, n_hyp = ransac_twist(xy, flow, 1 / Pc[:, 2], 0.01, rng)
+    est, e2, n_hyp = ransac(A, flow.reshape(-1), 0.01**2, rng, 0.99, 0.7, 300)
     assert np.abs(est - xi).max() < 1e-9
-    assert not inl[:20].any() and inl[20:].all() and n_hyp >= 11
+    assert not (e2[:20] < 1e-4).any() and (e2[20:] < 1e-4).all() and n_hyp >= 11
 
 
 def test_nees_of_the_twist_with_pixel_noise_on_the_tracks():
@@ -192,7 +194,7 @@ def test_nees_of_the_twist_with_pixel_noise_on_the_tracks():
     NEES over 400 frames inside the 95 % interval, for the [omega, v] body twist."""
     rng = np.random.default_rng(8)
     cfg = FlowConfig()
-    Ad = adjoint_body_cam(CALIB.T_body_cam)
+    Ad = adjoint(CALIB.T_body_cam)
     nees = []
     for _ in range(400):
         T_wc, xi = scene(rng)

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from frontends.core.flight import Flight, ImuData, Tags, VisionEstimates
-from frontends.core.geometry import make_T, pose_error, so3_exp, so3_log
-from frontends.flow.twist import adjoint_body_cam
-from frontends.pipeline import STAGES, FramePipeline, frames_list
+from frontends.core.geometry import adjoint, make_T, pose_error, so3_exp, so3_log
+from frontends.pipeline import STAGES, FramePipeline
 from graph.config import Config
 
 
@@ -95,12 +94,12 @@ def test_warm_up_compiles_every_kernel_a_flight_uses(flight):
     assert signatures() == before
 
 
-def test_covariance_scaling_and_frames_list(flight):
+def test_covariance_scaling(flight):
     short = flight.subset(np.arange(15))
     cfg = Config()
     cfg.noise.cov_scale_tagpose = 4.0
     cfg.noise.cov_scale_twist = 9.0
-    a, b = frames_list(short), frames_list(short, cfg)
+    a, b = list(FramePipeline(short).frames()), list(FramePipeline(short, cfg).frames())
     for fa, fb in zip(a, b):
         if fa.tag_pose is not None:
             np.testing.assert_allclose(fb.tag_pose.cov, 4.0 * fa.tag_pose.cov)
@@ -124,7 +123,7 @@ def test_dropped_images_imu_gap_and_no_images(flight):
     assert any(s.kind == "imu: gap, a sample held" for f in frames for s in f.skipped)
     assert all(f.imu is not None for f in frames[1:])
     no_img = replace(short, images=None)
-    frames = frames_list(no_img)
+    frames = list(FramePipeline(no_img).frames())
     assert all(f.twist is None for f in frames) and all(f.tag_pose is not None for f in frames)
 
 
@@ -132,7 +131,7 @@ def test_twist_uses_a_propagated_pose_when_the_previous_frame_has_none(flight):
     short = flight.subset(np.arange(30))
     tags = list(short.tags)
     tags[12] = Tags.empty()
-    frames = frames_list(replace(short, tags=tags))
+    frames = list(FramePipeline(replace(short, tags=tags)).frames())
     assert frames[12].tag_pose is None and frames[13].twist is not None
     T = true_poses(short)
     w, v = interval_twist(T[12], T[13], frames[13].twist.t1 - frames[13].twist.t0)
@@ -149,7 +148,7 @@ def _vision_flight(n=200, seed=0):
     s = trajectory.lawnmower().sample(t)
     T_wb = make_T(s.R_world_body, s.p_world_body)
     v_body = np.einsum("nji,nj->ni", s.R_world_body, s.v_world)
-    Ad_inv = np.linalg.inv(adjoint_body_cam(calib.T_body_cam))
+    Ad_inv = np.linalg.inv(adjoint(calib.T_body_cam))
     cam = np.column_stack([s.omega_body, v_body]) @ Ad_inv.T
     vision = VisionEstimates(T_wb, cam[:, 3:], cam[:, :3])
     fl = Flight("vision-sim", t, [Tags.empty()] * n, calib=calib, vision=vision)
@@ -171,14 +170,14 @@ def test_measurement_level_flight():
         np.testing.assert_allclose(f.twist.v_body, v_body[f.k], atol=1e-9)
         assert f.imu is None
     # the camera-frame noise moves through the adjoint (lever arm couples omega into v)
-    Ad = adjoint_body_cam(fl.calib.T_body_cam)
+    Ad = adjoint(fl.calib.T_body_cam)
     C = np.diag([cfg.noise.vision_omega_sigma**2] * 3 + [cfg.noise.vision_vel_sigma**2] * 3)
     np.testing.assert_allclose(frames[0].twist.cov, 2.0 * Ad @ C @ Ad.T, atol=1e-15)
     # non-finite values: that measurement is skipped with a reason, the frame stays
     bad = VisionEstimates(fl.vision.T_world_body.copy(), fl.vision.v_cam.copy(), fl.vision.omega_cam.copy())
     bad.T_world_body[3] = np.nan
     bad.v_cam[5, 1] = np.inf
-    frames = frames_list(replace(fl, vision=bad))
+    frames = list(FramePipeline(replace(fl, vision=bad)).frames())
     assert frames[3].tag_pose is None and frames[3].twist is not None and frames[3].skipped[0].stage == "tagpose"
     assert frames[5].twist is None and frames[5].tag_pose is not None
 
@@ -189,7 +188,7 @@ def test_real_course_flight(rob6213):
     from frontends.logs.vision import read_vision
     fl = read_vision(rob6213 / "dataset1_vision.mat", rob6213 / "dataset1_vicon.mat",
                      calib_patches=[("parameters.txt", {"parameters_txt": str(rob6213 / "parameters.txt")})])
-    frames = frames_list(fl)
+    frames = list(FramePipeline(fl).frames())
     assert len(frames) == len(fl) and all(f.tag_pose is not None and f.twist is not None for f in frames)
     truth = fl.truth_at_packets()
     ok = np.all(np.isfinite(truth.v_world), axis=1)

@@ -6,7 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from frontends.core.geometry import rotation_angle
+from frontends.core.geometry import rotation_angle, so3_left_jacobian
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
 from graph.config import Config
@@ -259,4 +259,4 @@ def test_left_jacobian_applied_without_matrices_equals_the_matrix_product(scale)
     rng = np.random.default_rng(7)
     for _ in range(20):
         phi, f = scale * rng.normal(size=3), rng.normal(size=3) * 9.81
-        assert np.allclose(noise._left_jacobian_times(phi, f), noise.left_jacobian(phi) @ f, rtol=1e-12, atol=1e-12)
+        assert np.allclose(noise._left_jacobian_times(phi, f), so3_left_jacobian(phi) @ f, rtol=1e-12, atol=1e-12)

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from scipy.spatial.transform import Rotation
 
 from frontends.core.errors import ConfigError

@@ -6,6 +6,9 @@ says otherwise (UPenn logs: ZXY). Euler angles appear only at the edges (readers
 """
 from __future__ import annotations
 
+import math
+
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -74,7 +77,101 @@ def so3_log(R) -> np.ndarray:
 
 
 def so3_exp(w) -> np.ndarray:
-    return Rotation.from_rotvec(np.asarray(w, dtype=float)).as_matrix()
+    """Rotation vector(s) (3,) or (N, 3) -> rotation matrices. One vector goes through OpenCV's
+    Rodrigues (a few microseconds: the frontends call it per frame), a batch through scipy."""
+    w = np.asarray(w, dtype=float)
+    if w.shape == (3,):
+        return cv2.Rodrigues(np.ascontiguousarray(w))[0]
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+def so3_left_jacobian(phi) -> np.ndarray:
+    """SO(3) left Jacobian ``J_l(phi) = integral_0^1 Exp(u phi) du``, (3,) -> (3, 3) or batched
+    (N, 3) -> (N, 3, 3): a held body-frame vector rotating with the body integrates to
+    ``R J_l(omega dt) f dt``; the translation of ``se3_exp`` is ``J_l(phi) rho``."""
+    phi = np.asarray(phi, float)
+    one = phi.ndim == 1
+    phi = np.atleast_2d(phi)
+    th = np.linalg.norm(phi, axis=-1)[:, None, None]
+    K = np.zeros((len(phi), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th**2 / 24, (1 - np.cos(ths)) / ths**2)
+    b = np.where(small, 1 / 6 - th**2 / 120, (ths - np.sin(ths)) / ths**3)
+    J = np.eye(3) + a * K + b * (K @ K)
+    return J[0] if one else J
+
+
+def se3_exp(xi) -> np.ndarray:
+    """xi (N, 6) [rotation, translation] -> T (N, 4, 4) (gtsam's Pose3.Expmap, batched)."""
+    xi = np.atleast_2d(np.asarray(xi, float))
+    R = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+    t = np.einsum("nij,nj->ni", so3_left_jacobian(xi[:, :3]), xi[:, 3:])
+    return make_T(R, t)
+
+
+def se3_log(T) -> np.ndarray:
+    """T (N, 4, 4) -> xi (N, 6) [rotation, translation] (gtsam's Pose3.Logmap, batched)."""
+    T = np.asarray(T, float).reshape(-1, 4, 4)
+    phi = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+    rho = np.linalg.solve(so3_left_jacobian(phi), T[:, :3, 3][..., None])[..., 0]
+    return np.concatenate([phi, rho], axis=1)
+
+
+def adjoint(T) -> np.ndarray:
+    """6x6 adjoint of T_a_b for twists in the order [omega; v]: ``xi_a = adjoint(T_a_b) @ xi_b``.
+
+    For the camera mount, the map of a camera-frame twist [omega_cam; v_cam] to the body-frame
+    twist of the same rigid body: omega_body = R_bc omega_cam; the camera origin moves with
+    v_body + omega_body x p_bc, so ``v_body = R_bc v_cam + [p_bc]x R_bc omega_cam``. This is
+    gtsam's ``Pose3.AdjointMap`` in its [rotation, translation] order."""
+    T = np.asarray(T, float)
+    R, p = T[:3, :3], T[:3, 3]
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = R
+    Ad[3:, 3:] = R
+    Ad[3:, :3] = skew(p) @ R
+    return Ad
+
+
+# --- scalar forms for the per-frame hot paths: at 3x3 a product in Python floats costs what one
+#     numpy call does. Matrices are row-major 9-tuples. ------------------------------------------
+
+def rodrigues9(a: float, b: float, c: float, with_jl: bool):
+    """Exp and (optionally) the left Jacobian J_l of the rotation vector (a, b, c), 9 floats each
+    (the scalar form of ``so3_exp`` / ``so3_left_jacobian``; the tests hold them to each other)."""
+    th2 = a * a + b * b + c * c
+    if th2 < 1e-12:
+        s1, c1, s2 = 1.0, 0.5, 1.0 / 6.0  # sin(t)/t, (1-cos t)/t², (t-sin t)/t³
+    else:
+        th = math.sqrt(th2)
+        sn = math.sin(th)
+        s1, c1, s2 = sn / th, (1 - math.cos(th)) / th2, (th - sn) / (th2 * th)
+    # K = skew(a, b, c); K² = phi phi^T - th² I
+    aa, bb, cc, ab, ac, bc = a * a - th2, b * b - th2, c * c - th2, a * b, a * c, b * c
+    E = (1 + c1 * aa, -s1 * c + c1 * ab, s1 * b + c1 * ac,
+         s1 * c + c1 * ab, 1 + c1 * bb, -s1 * a + c1 * bc,
+         -s1 * b + c1 * ac, s1 * a + c1 * bc, 1 + c1 * cc)
+    if not with_jl:
+        return E, None
+    J = (1 + s2 * aa, -c1 * c + s2 * ab, c1 * b + s2 * ac,
+         c1 * c + s2 * ab, 1 + s2 * bb, -c1 * a + s2 * bc,
+         -c1 * b + s2 * ac, c1 * a + s2 * bc, 1 + s2 * cc)
+    return E, J
+
+
+def mv9(M, x, y, z):
+    """M (9-tuple) times the vector (x, y, z)."""
+    return (M[0] * x + M[1] * y + M[2] * z, M[3] * x + M[4] * y + M[5] * z, M[6] * x + M[7] * y + M[8] * z)
+
+
+def mm9(A, B):
+    """A B of two 9-tuples."""
+    return (A[0] * B[0] + A[1] * B[3] + A[2] * B[6], A[0] * B[1] + A[1] * B[4] + A[2] * B[7], A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
+            A[3] * B[0] + A[4] * B[3] + A[5] * B[6], A[3] * B[1] + A[4] * B[4] + A[5] * B[7], A[3] * B[2] + A[4] * B[5] + A[5] * B[8],
+            A[6] * B[0] + A[7] * B[3] + A[8] * B[6], A[6] * B[1] + A[7] * B[4] + A[8] * B[7], A[6] * B[2] + A[7] * B[5] + A[8] * B[8])
 
 
 def rotation_angle(R_a, R_b) -> np.ndarray:

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 
 from frontends.config import FlowConfig
+from frontends.core.geometry import adjoint
 from frontends.core.measurements import Twist
 from frontends.flow import kernels
 from frontends.flow.twist import (
-    adjoint_body_cam,
     inverse_depth,
     motion_field_matrix,
     twist_from_tracks,
@@ -73,7 +73,7 @@ class FlowTracker:
         self._fast = cv2.FastFeatureDetector_create(cfg.fast_threshold, True)
         K = calib.camera.K
         self._focal = 0.5 * (K[0, 0] + K[1, 1])
-        self._Ad = adjoint_body_cam(calib.T_body_cam)
+        self._Ad = adjoint(calib.T_body_cam)
         self._win = (int(cfg.klt_win_px), int(cfg.klt_win_px))
         self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg.klt_iters), float(cfg.klt_eps))
         self.reset()

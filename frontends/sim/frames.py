@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from frontends.config import ImuNoise
-from frontends.core.geometry import inv_T, make_T
+from frontends.core.geometry import inv_T, make_T, se3_exp, se3_log, so3_left_jacobian
 from frontends.core.measurements import Frame, ImuSamples, Skip, TagPose, Twist
 from frontends.sim.trajectory import Trajectory, TrajectorySample
 
@@ -80,38 +80,8 @@ class SimFrames:
                       meta={"format": "simmeas"}, **kw)
 
 
-# --- SE(3) exponential and logarithm, batched (gtsam Pose3 Expmap/Logmap, [rotation, translation]) ---
-
-def _left_jacobian(phi: np.ndarray) -> np.ndarray:
-    """SO(3) left Jacobian J_l(phi) (N, 3, 3); SE(3) Exp translation is J_l(phi) rho."""
-    th = np.linalg.norm(phi, axis=-1)[:, None, None]
-    K = np.einsum("ijk,nk->nij", _EPS, -phi)  # skew(phi), batched
-    small = th < 1e-6
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 0.5 - th**2 / 24, (1 - np.cos(ths)) / ths**2)
-    b = np.where(small, 1 / 6 - th**2 / 120, (ths - np.sin(ths)) / ths**3)
-    return np.eye(3) + a * K + b * (K @ K)
 
 
-_EPS = np.zeros((3, 3, 3))
-_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
-_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
-
-
-def se3_exp(xi) -> np.ndarray:
-    """xi (N, 6) [rotation, translation] -> T (N, 4, 4)."""
-    xi = np.atleast_2d(np.asarray(xi, float))
-    R = Rotation.from_rotvec(xi[:, :3]).as_matrix()
-    t = np.einsum("nij,nj->ni", _left_jacobian(xi[:, :3]), xi[:, 3:])
-    return make_T(R, t)
-
-
-def se3_log(T) -> np.ndarray:
-    """T (N, 4, 4) -> xi (N, 6) [rotation, translation]."""
-    T = np.asarray(T, float).reshape(-1, 4, 4)
-    phi = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
-    rho = np.linalg.solve(_left_jacobian(phi), T[:, :3, 3][..., None])[..., 0]
-    return np.concatenate([phi, rho], axis=1)
 
 
 def _frame_times(duration: float, rate_hz: float, jitter: bool, rng) -> np.ndarray:
@@ -215,7 +185,7 @@ def simulate_frames(
             true_gyro = phi / dts[:, None]
             g_world = np.array([0.0, 0.0, -traj.gravity])
             dv_body = np.einsum("nji,nj->ni", s.R_world_body[:-1], s.v_world[1:] - s.v_world[:-1] - g_world * dts[:, None])
-            true_accel = np.linalg.solve(_left_jacobian(phi), dv_body[..., None])[..., 0] / dts[:, None]
+            true_accel = np.linalg.solve(so3_left_jacobian(phi), dv_body[..., None])[..., 0] / dts[:, None]
         elif imu_model == "midpoint":
             mid = traj.sample(0.5 * (t_all[1:] + t_all[:-1]))
             true_gyro, true_accel = mid.omega_body, mid.accel_body

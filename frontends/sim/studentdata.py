@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import logging
-
 from pathlib import Path
 
 import numpy as np
 import scipy.io
 
 from frontends.core.errors import FlightError
+from frontends.core.files import atomic_write
 from frontends.core.flight import Flight, Tags
 from frontends.core.geometry import R_to_euler
-from frontends.core.files import atomic_write
 
 log = logging.getLogger(__name__)
 

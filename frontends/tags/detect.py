@@ -20,43 +20,7 @@ _P1_TO_P4 = np.array([3, 2, 1, 0])
 
 _DETECTORS: dict = {}
 
-# Speed (issue 6). detectMarkers costs one adaptive threshold + findContours per threshold window
-# (~0.35 ms each here), then polygon fitting, bit sampling and the dictionary look-up per candidate
-# quad, then cornerSubPix (~0.1 ms). Measured with tests/bench_detect.py (old and new alternately
-# on each image, one core) on rendered 376x240 flights: the 60 s figure-eight at 1.0-1.1 m,
-# figure-eights at 0.5, 1.2-1.4 and 1.5-1.9 m, a faster one with larger tilts, a fast yaw; and on
-# images degraded on purpose (vignetting, a lighting ramp, 1.5 px blur, 7 px motion blur, 3x
-# darker, low contrast, noise sigma 8, a shadow edge). Median per image on the 60 s flight
-# 2.7 -> 0.9 ms on the shared machine (0.6 ms when quiet), ~3x; 2.3-3.5x on the others.
-# - One threshold window of 13 px instead of OpenCV's 3, 13 and 23 px: on every frame of the clean
-#   flights it finds the tags the three found (plus a few at the image border; one frame of 396 at
-#   1.5-1.9 m lost one), the same corners, at ~1/3 of the cost. 13 px spans ~1 (0.5 m up) to ~4
-#   (1.8 m up) tag modules, where a local mean separates a black border from the paper. No single
-#   window is best on every degraded image: 3 px alone found nothing on blurred images; 7 px lost
-#   most tags on blurred + low-contrast + noisy ones; 23 px lost ~20 % under 7 px motion blur at
-#   1.2-1.9 m, where 13 px lost 0-3 %; 13 px lost 5-14 % on a mix of low contrast, a lighting ramp,
-#   vignetting, motion blur and noise, where 23 px lost 0-10 % -- and at 0.5 m, where a frame holds
-#   one tag, that lost whole frames. Hence the second pass: when the 13 px window finds no tag of the
-#   mat, detect_tags tries a 23 px one (only frames without a tag pay it: ~1/3 of a 0.5 m flight,
-#   off-mat frames); with it every degraded frame keeps a tag where the three windows found one, but
-#   across a hard shadow edge: there ~10 % of the tags are lost (the 3 px window caught those), and
-#   3-7 % of the 0.5 m frames (a 5 or 7 px window caught even more than the three there, but fails on
-#   blur). The threshold constant stays OpenCV's 7 grey levels: a larger one cut the contours of
-#   noise (the cost on noisy images) but lost dark and low-contrast images.
-# - minMarkerPerimeterRate 0.15 of the larger image side instead of 0.03: drops the contours of
-#   noise and of the data bits (large at low altitude) before they are fitted and sampled: at
-#   0.5 m the median time falls ~40 % (0.1: ~10 %, 0.2: 45 %), at 1.0-1.4 m ~10 %. aruco compares
-#   the contour's pixel count (56 here), which for a tag at 45 deg in the image is 0.71 of its
-#   perimeter: a 152 mm tag seen straight down (perimeter ~190 px / altitude[m]) is kept up to
-#   ~2.4 m at any yaw (0.2: ~1.8 m, the top of the real course flight 1).
-# - perspectiveRemoveIgnoredMarginPerCell 0.3 instead of 0.13: each module is sampled at 4 px,
-#   and int(4 * 0.13) = 0 px of its edge was ignored; 0.3 ignores 1 px, where blur mixes the
-#   neighbouring modules. Free; on 1.5 px extra blur at 1.2-1.4 m it reads 423 of the 424 tags in
-#   view instead of 401 (tests/test_detect.py); no change on the clean flights.
-# - Kept at OpenCV's values: perspectiveRemovePixelPerCell 4 (2 px a module lost ~1 % of the
-#   tags, 3 px saved < 0.05 ms); the cornerSubPix settings below (without refinement the median
-#   corner error is ~0.65 px); useAruco3Detection off (its downscaled pass lost ~2 % of the tags
-#   and left the corners unrefined, ~0.6 px).
+# The detector's parameters and why (measured): docs/tuning.md.
 _THRESH_WIN_PX = 13
 _FALLBACK_WIN_PX = 23
 _MIN_PERIMETER_RATE = 0.15

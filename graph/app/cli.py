@@ -10,10 +10,10 @@ import os
 import signal
 import sys
 import threading
-from importlib import metadata
 from pathlib import Path
 
 from frontends.core.errors import FlightError, InputError, UsageError
+from frontends.core.version import tagsmooth_version
 from graph.app.progress import Progress
 
 log = logging.getLogger("tagsmooth")
@@ -25,16 +25,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _version() -> str:
-    try:
-        return metadata.version("tagsmooth")
-    except metadata.PackageNotFoundError:
-        return "0+unknown"
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="tagsmooth", description="State estimation over an AprilTag mat: GTSAM smoother vs classic EKF.")
-    p.add_argument("--version", action="version", version=f"tagsmooth {_version()}")
+    p.add_argument("--version", action="version", version=f"tagsmooth {tagsmooth_version()}")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or log lines")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -109,8 +102,8 @@ def _load_flight(args, config):
 
 def cmd_run(args) -> int:
     from graph.config import Config
-    from graph.outputs.rundir import RunDir
     from graph.estimators.registry import select
+    from graph.outputs.rundir import RunDir
 
     config = Config.load(args.config) if args.config else Config()
     try:

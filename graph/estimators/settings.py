@@ -8,6 +8,12 @@ from dataclasses import dataclass
 
 from frontends.core.settings import setting
 
+# Constants of the models both estimators share (fixed: not settings).
+MIN_DT = 1e-4                  # s: a frame interval shorter than this (duplicate stamps) counts as this
+FROZEN_ACCEL_BIAS_SIGMA = 1e-3  # m/s²: without IMU the accelerometer-bias slot is held at zero ...
+FROZEN_ACCEL_BIAS_WALK = 1e-3   # m/s³/sqrt(Hz): ... by a tight prior and a negligible walk
+POSITION_FLOOR_SIGMA = 1e-4     # m: least position noise of a frame interval (smoother.models.set_integration_cov)
+
 
 @dataclass
 class PriorSettings:

@@ -5,19 +5,18 @@
 """
 from __future__ import annotations
 
-import base64
 import html
-import platform
 from collections import Counter
-from importlib import metadata
 
 import numpy as np
 
+from frontends.core.version import versions
 from graph.evaluation.errors import errors
 from graph.evaluation.metrics import metrics
 from graph.evaluation.stats import chi2_interval
 from graph.outputs import plots
 from graph.outputs.contract import to_json, trajectory_csv
+from graph.outputs.html import figures_html, page
 from graph.outputs.rundir import RunDir
 
 
@@ -43,7 +42,7 @@ def compute_metrics(result) -> tuple[dict, dict, object]:
     summary["measurements_skipped"] = measurement_skips(result.frames)
     m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
          "timing": result.timing, "summary": summary,
-         "versions": _versions()}
+         "versions": versions()}
     return m, errs, truth
 
 
@@ -51,16 +50,6 @@ def measurement_skips(frames) -> dict:
     """Why frames lack (or flag) a measurement, counted by kind (``Skip.kind``: "stage: reason")."""
     c = Counter(s.kind for f in frames for s in f.skipped)
     return dict(sorted(c.items()))
-
-
-def _versions() -> dict:
-    out = {"python": platform.python_version()}
-    for pkg in ("tagsmooth", "gtsam", "numpy", "opencv-python-headless", "scipy"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
 
 
 def figures(result, errs: dict, truth) -> dict:
@@ -129,29 +118,11 @@ def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
             summary_rows += f"<tr><th>{title}</th><td>" + "<br>".join(
                 f"{html.escape(str(k))}: {v}" for k, v in sorted(reasons.items())) + "</td></tr>"
     timing_rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{_fmt(v)}</td></tr>" for k, v in m["timing"].items())
-    imgs = "".join(
-        f"<figure><img alt='{html.escape(name)}' src='data:image/png;base64,{base64.b64encode(data).decode()}'>"
-        f"<figcaption>{html.escape(name)}</figcaption></figure>" for name, data in figs.items())
+    imgs = figures_html(figs)
     truth_note = "" if m["has_truth"] else "<p class='warn'>This flight has no ground truth: no errors can be computed.</p>"
     import json
     cfg = html.escape(json.dumps(config_resolved, indent=1, default=str))
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>tagsmooth: {html.escape(m['flight'])}</title>
-<meta name="viewport" content="width=device-width, initial-scale=1">
-<style>
-body {{ font-family: system-ui, -apple-system, Segoe UI, sans-serif; margin: 1.5rem auto; max-width: 1200px; padding: 0 1rem; color: #222; }}
-h1 {{ font-size: 1.5rem; }} h2 {{ font-size: 1.15rem; margin-top: 2rem; border-bottom: 1px solid #ddd; }}
-table {{ border-collapse: collapse; margin: .5rem 0; font-size: .92rem; }}
-td, th {{ border: 1px solid #ddd; padding: .25rem .6rem; text-align: right; }}
-th {{ background: #f6f6f6; text-align: left; }}
-td.best {{ background: #e6f4ea; font-weight: 600; }}
-figure {{ margin: 1rem 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
-figcaption {{ color: #666; font-size: .85rem; }}
-.warn {{ color: #a00; }} .grid {{ display: flex; gap: 2rem; flex-wrap: wrap; align-items: flex-start; }}
-details pre {{ font-size: .8rem; background: #f8f8f8; padding: .5rem; overflow: auto; max-height: 20rem; }}
-</style></head><body>
-<h1>tagsmooth — {html.escape(m['flight'])}</h1>
-<p>Every estimate against ground truth, no alignment (the mat fixes the world frame). RMSE over the frames
+    body = f"""<p>Every estimate against ground truth, no alignment (the mat fixes the world frame). RMSE over the frames
 where both estimate and truth exist; best value per column in green. NEES: mean pose NEES (6 dof; a consistent
 estimator gives about 6).</p>
 {truth_note}
@@ -166,9 +137,8 @@ estimator gives about 6).</p>
 <h2>Figures</h2>
 {imgs}
 <details><summary>Resolved configuration</summary><pre>{cfg}</pre></details>
-<p style="color:#888;font-size:.8rem">{html.escape(', '.join(f'{k} {v}' for k, v in m['versions'].items()))}</p>
-</body></html>
-"""
+<p class="foot">{html.escape(', '.join(f'{k} {v}' for k, v in m['versions'].items()))}</p>"""
+    return page(f"tagsmooth — {m['flight']}", body)
 
 
 def write_run(result, out, config) -> dict:

@@ -2,13 +2,13 @@
 """
 from __future__ import annotations
 
-import base64
 import html
 import math
 
 import numpy as np
 
 from graph.evaluation.stats import anees_over_time
+from graph.outputs.html import figures_html, page
 
 
 def _auto_log(ax) -> None:
@@ -151,23 +151,12 @@ def render_summary_html(summary: dict, figs: dict, meta: dict) -> str:
     best = "".join(f"<tr><td>{html.escape(b['scenario'])}</td><td>{html.escape(b['estimator'])}</td>"
                    f"<td>{html.escape(b['setting'])}</td><td>{_fmt(b['position_rmse_m'], 100)}</td>"
                    f"<td>{_fmt(b['anees_pose'])}</td></tr>" for b in summary["best"])
-    imgs = "".join(f"<figure><img alt='{html.escape(n)}' src='data:image/png;base64,{base64.b64encode(d).decode()}'>"
-                   f"<figcaption>{html.escape(n)}</figcaption></figure>" for n, d in figs.items())
+    imgs = figures_html(figs)
     failed = ""
     if meta.get("failed"):
         failed = "<h2>Failed runs</h2><ul>" + "".join(
             f"<li>{html.escape(k)}: {html.escape(f)}, {html.escape(s)}: {html.escape(e)}</li>" for k, f, s, e in meta["failed"]) + "</ul>"
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>tagsmooth sweep: {html.escape(meta['name'])}</title>
-<style>
-body {{ font-family: system-ui, sans-serif; margin: 1.5rem auto; max-width: 1300px; padding: 0 1rem; color: #222; }}
-table {{ border-collapse: collapse; font-size: .85rem; margin: .5rem 0; }}
-td, th {{ border: 1px solid #ddd; padding: .2rem .5rem; text-align: right; }} th {{ background: #f6f6f6; }}
-td:nth-child(-n+3) {{ text-align: left; }} .ok {{ background: #e6f4ea; }} .bad {{ background: #fde8e8; }}
-.cons {{ background: #fff4d6; }} img {{ max-width: 100%; }} figcaption {{ color: #666; font-size: .8rem; }}
-</style></head><body>
-<h1>tagsmooth sweep — {html.escape(meta['name'])}</h1>
-<p>{meta['runs']} runs ({meta['computed']} computed now, {meta['skipped']} found finished) on {html.escape(meta['where'] or '–')};
+    body = f"""<p>{meta['runs']} runs ({meta['computed']} computed now, {meta['skipped']} found finished) on {html.escape(meta['where'] or '–')};
 wall time {meta['wall_s']:.1f} s. RMSE against truth, no alignment. ANEES: NEES averaged over every frame of every
 run; χ² 95 % interval for that many independent values (green inside, red above = overconfident, yellow below = conservative).</p>
 <h2>Per scenario, setting and estimator</h2>
@@ -180,6 +169,6 @@ run; χ² 95 % interval for that many independent values (green inside, red abov
 {failed}
 <h2>Figures</h2>
 {imgs}
-<p style="color:#888;font-size:.8rem">tagsmooth {html.escape(meta['version'])}</p>
-</body></html>
-"""
+<p class="foot">tagsmooth {html.escape(meta['version'])}</p>"""
+    return page(f"tagsmooth sweep — {meta['name']}", body, "td:nth-child(-n+3) { text-align: left; }")
+

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from frontends.core.version import tagsmooth_version
 from graph.evaluation.stats import anees_over_time, consistency
 from graph.outputs.sweep_report import _figures, render_summary_html
 from graph.sweep.spec import (
@@ -18,7 +19,6 @@ from graph.sweep.spec import (
     METRIC_COLUMNS,
     RMSE_KEYS,
     SweepSpec,
-    tagsmooth_version,
 )
 from graph.sweep.task import _record_path, read_record
 

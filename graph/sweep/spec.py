@@ -9,12 +9,12 @@ import itertools
 import json
 import logging
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
 from frontends.core.errors import ConfigError, FlightError
+from frontends.core.version import tagsmooth_version
 
 log = logging.getLogger(__name__)
 
@@ -48,13 +48,6 @@ FRONTEND_SECTIONS = ("tagpose", "flow", "noise")
 
 
 RMSE_KEYS = ("position_rmse_m", "rotation_rmse_deg", "velocity_rmse_mps")
-
-
-def tagsmooth_version() -> str:
-    try:
-        return metadata.version("tagsmooth")
-    except metadata.PackageNotFoundError:
-        return "0+unknown"
 
 
 def _canonical(obj) -> str:

@@ -50,8 +50,11 @@ import time
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv  # noqa: E402  (Cholesky solve with little call overhead)
 
-from graph.config import Config
+from frontends.core.geometry import mm9 as _mm
+from frontends.core.geometry import mv9 as _mv
+from frontends.core.geometry import rodrigues9 as _rodrigues
 from frontends.core.measurements import Frame
+from graph.config import Config
 from graph.estimators.base import State, TrajectoryEstimate
 from graph.estimators.ekf.model import (
     _F_IDX,
@@ -61,25 +64,24 @@ from graph.estimators.ekf.model import (
     _R9,
     BA,
     BG,
-    FROZEN_ACCEL_BIAS_SIGMA,
-    FROZEN_ACCEL_BIAS_WALK,
     I3,
-    MIN_DT,
     P_,
-    POSITION_FLOOR_SIGMA,
     Q_,
     V_,
     R_euler,
     _euler9,
     _Gi9,
-    _mm,
-    _mv,
-    _rodrigues,
     _trig,
     _wrap1,
     euler_R,
     pose_meas_cov,
+    process_noise_basis,
     state_cov9,
+)
+from graph.estimators.settings import (
+    FROZEN_ACCEL_BIAS_SIGMA,
+    FROZEN_ACCEL_BIAS_WALK,
+    MIN_DT,
 )
 
 
@@ -147,30 +149,7 @@ class Ekf:
         self._Htw6[0, 9] = self._Htw6[1, 10] = self._Htw6[2, 11] = -1.0
         self._zero3 = np.zeros(3)
         sg, sa, sbg, sba = self.sig
-        # Process noise of a hold of dt: Q1 dt + Q2 dt² + Q3 dt³ plus the attitude block
-        # G^-1 G^-T sg² dt: v gets sa² dt, p sa² dt³/4, p-v sa² dt²/2, the biases sb² dt.
-        Q1 = np.zeros((15, 15))
-        Q1[V_, V_] = sa**2 * I3
-        Q1[BG, BG] = sbg**2 * I3
-        Q1[BA, BA] = sba**2 * I3
-        Q2 = np.zeros((15, 15))
-        Q2[P_, V_] = Q2[V_, P_] = 0.5 * sa**2 * I3
-        Q3 = np.zeros((15, 15))
-        # with IMU the held sample's dt³/4; without, the continuous white-acceleration model's
-        # dt³/3 (as the smoother: see graph.estimators.smoother.models.integrate_zero)
-        Q3[P_, P_] = (0.25 if has_imu else 1.0 / 3.0) * sa**2 * I3
-        # Q scattered into P: its nonzeros as a basis over (dt, dt², dt³, the four attitude
-        # terms, the floor), so one small product gives every entry
-        att = np.zeros((4, 15, 15))
-        att[0, 3, 3] = 1.0
-        att[1, 3, 5] = att[1, 5, 3] = 1.0
-        att[2, 4, 4] = 1.0
-        att[3, 5, 5] = 1.0
-        floor = np.zeros((15, 15))
-        floor[P_, P_] = POSITION_FLOOR_SIGMA**2 * I3
-        basis = np.stack([Q1, Q2, Q3, *att, floor]).reshape(8, 225)
-        self._q_idx = np.flatnonzero(np.any(basis != 0, axis=0))
-        self._q_basis = basis[:, self._q_idx].T.copy()  # (nnz, 8)
+        self._q_idx, self._q_basis = process_noise_basis(self.sig, has_imu)
         self._g3 = tuple(self.g.tolist())
         self._gyro_R = np.zeros((6, 6))
         self._gyro_R[:3, :3] = sg**2 * I3

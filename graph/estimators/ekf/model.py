@@ -14,18 +14,6 @@ I3 = np.eye(3)
 P_, Q_, V_, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 
 
-FROZEN_ACCEL_BIAS_SIGMA = 1e-3   # m/s²  (no IMU: the accel-bias slot is frozen at zero)
-
-
-FROZEN_ACCEL_BIAS_WALK = 1e-3    # m/s³/sqrt(Hz)
-
-
-MIN_DT = 1e-4                    # s
-
-
-POSITION_FLOOR_SIGMA = 1e-4      # m: least position noise per frame interval, as the smoother's
-
-
 def euler_R(q) -> np.ndarray:
     """R_world_body = Rz(yaw) Ry(pitch) Rx(roll)."""
     cr, sr = math.cos(q[0]), math.sin(q[0])
@@ -103,38 +91,6 @@ def _R9(cr, sr, cp, sp, cy, sy):
 def _Gi9(cr, sr, cp, sp):
     tp = sp / cp
     return (1.0, sr * tp, cr * tp, 0.0, cr, -sr, 0.0, sr / cp, cr / cp)
-
-
-def _rodrigues(a: float, b: float, c: float, with_jl: bool):
-    """Exp and (optionally) the left Jacobian J_l of the rotation vector (a, b, c), 9 floats each."""
-    th2 = a * a + b * b + c * c
-    if th2 < 1e-12:
-        s1, c1, s2 = 1.0, 0.5, 1.0 / 6.0  # sin(t)/t, (1-cos t)/t², (t-sin t)/t³
-    else:
-        th = math.sqrt(th2)
-        sn = math.sin(th)
-        s1, c1, s2 = sn / th, (1 - math.cos(th)) / th2, (th - sn) / (th2 * th)
-    # K = skew(a, b, c); K² = phi phi^T - th² I
-    aa, bb, cc, ab, ac, bc = a * a - th2, b * b - th2, c * c - th2, a * b, a * c, b * c
-    E = (1 + c1 * aa, -s1 * c + c1 * ab, s1 * b + c1 * ac,
-         s1 * c + c1 * ab, 1 + c1 * bb, -s1 * a + c1 * bc,
-         -s1 * b + c1 * ac, s1 * a + c1 * bc, 1 + c1 * cc)
-    if not with_jl:
-        return E, None
-    J = (1 + s2 * aa, -c1 * c + s2 * ab, c1 * b + s2 * ac,
-         c1 * c + s2 * ab, 1 + s2 * bb, -c1 * a + s2 * bc,
-         -c1 * b + s2 * ac, c1 * a + s2 * bc, 1 + s2 * cc)
-    return E, J
-
-
-def _mv(M, x, y, z):
-    return (M[0] * x + M[1] * y + M[2] * z, M[3] * x + M[4] * y + M[5] * z, M[6] * x + M[7] * y + M[8] * z)
-
-
-def _mm(A, B):
-    return (A[0] * B[0] + A[1] * B[3] + A[2] * B[6], A[0] * B[1] + A[1] * B[4] + A[2] * B[7], A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
-            A[3] * B[0] + A[4] * B[3] + A[5] * B[6], A[3] * B[1] + A[4] * B[4] + A[5] * B[7], A[3] * B[2] + A[4] * B[5] + A[5] * B[8],
-            A[6] * B[0] + A[7] * B[3] + A[8] * B[6], A[6] * B[1] + A[7] * B[4] + A[8] * B[7], A[6] * B[2] + A[7] * B[5] + A[8] * B[8])
 
 
 def _euler9(R):
@@ -226,3 +182,34 @@ def state_cov9(x, P) -> np.ndarray:
     M[6:9, 6:9] = I3
     Psub = P[:9, :9]
     return M @ Psub @ M.T
+
+
+def process_noise_basis(sig, has_imu: bool):
+    """The process noise of a hold of dt as a basis scattered into P: ``P.flat[idx] += basis @
+    (dt, dt², dt³, four attitude terms, the floor weight)``, one small product per hold.
+
+    sig = (white gyro, white accel, gyro walk, accel walk) densities. Q1 dt + Q2 dt² + Q3 dt³:
+    v gets sa² dt, p sa² dt³/4, p-v sa² dt²/2, the biases sb² dt; with IMU the held sample's
+    dt³/4, without, the continuous white-acceleration model's dt³/3 (as the smoother:
+    graph.estimators.smoother.models.integrate_zero); the attitude block sg² dt G^-1 G^-T (its
+    four pitch-dependent entries) and the position floor of POSITION_FLOOR_SIGMA."""
+    from graph.estimators.settings import POSITION_FLOOR_SIGMA
+    sg, sa, sbg, sba = sig
+    Q1 = np.zeros((15, 15))
+    Q1[V_, V_] = sa**2 * I3
+    Q1[BG, BG] = sbg**2 * I3
+    Q1[BA, BA] = sba**2 * I3
+    Q2 = np.zeros((15, 15))
+    Q2[P_, V_] = Q2[V_, P_] = 0.5 * sa**2 * I3
+    Q3 = np.zeros((15, 15))
+    Q3[P_, P_] = (0.25 if has_imu else 1.0 / 3.0) * sa**2 * I3
+    att = np.zeros((4, 15, 15))
+    att[0, 3, 3] = 1.0
+    att[1, 3, 5] = att[1, 5, 3] = 1.0
+    att[2, 4, 4] = 1.0
+    att[3, 5, 5] = 1.0
+    floor = np.zeros((15, 15))
+    floor[P_, P_] = POSITION_FLOOR_SIGMA**2 * I3
+    basis = np.stack([Q1, Q2, Q3, *att, floor]).reshape(8, 225)
+    idx = np.flatnonzero(np.any(basis != 0, axis=0))
+    return idx, basis[:, idx].T.copy()          # (nnz,), (nnz, 8)

@@ -9,12 +9,11 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from graph.config import Config
 from frontends.core.measurements import Frame
+from graph.config import Config
 from graph.estimators.base import State
+from graph.estimators.settings import MIN_DT
 from graph.estimators.smoother import models as noise
-
-MIN_DT = 1e-4  # s: a frame interval shorter than this (duplicate time stamps) is treated as this
 
 
 @dataclass

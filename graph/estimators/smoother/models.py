@@ -9,50 +9,25 @@ IMU densities are continuous-time (datasheet style); gtsam's preintegration take
 as covariances and discretises them itself (checked: one sample of dt adds sigma_g² dt to the
 rotation block and sigma_bg² dt to the bias block).
 
-How to tune (both estimators read the same numbers; both read ``[prior]`` and ``[motion]``):
-
-1. Measurements first. A frontend covariance should match its errors: on a flight with truth the
-   raw estimate's mean NEES (the ``vision`` row of ``metrics.json``; 6 for a pose) should be
-   near its dof. Too high: raise ``[noise] cov_scale_tagpose`` / ``cov_scale_twist`` (image
-   frontends) or the ``vision_*_sigma`` (vision files). Errors that are correlated in time or
-   late carry less information than their per-frame sigma says: inflate that sigma until the
-   smoother stops following them. dataset1 (offline smoother, RMSE position / rotation /
-   velocity; raw 17.6 mm / 1.116 deg / 81.6 mm/s): its vision twist lags Vicon by ~50 ms and is
-   time-correlated, its angular rate is noisier (0.2 rad/s) than the pose suggests;
-   ``vision_vel_sigma`` 0.05 -> 29 mm/s, 0.1 -> 25.5, 0.2 -> 28; ``vision_omega_sigma`` 0.1 ->
-   1.159 deg (worse than raw), 0.2 -> 1.124, 0.3 -> 1.114, 0.4 -> 1.110, 1.0 -> 1.106.
-2. Then the motion model. With IMU: the datasheet densities in ``[imu]``, and bias priors
-   (``[prior] *_bias_sigma``) that cover the turn-on bias; check the Monte Carlo NEES
-   (tests/test_consistency.py): 9 for pose + velocity. Without IMU the motion model is a
-   modelling choice, tuned on a flight with truth: ``[motion] accel_sigma`` (white
-   acceleration, m/s²/sqrt(Hz)) sets how fast the velocity may change -- dataset1 velocity RMSE
-   34 mm/s at 0.05 (too stiff), 25 at 0.1, 25.5 at 0.25, 29 at 0.5, 32 at 1.0, 36 at 2.0, with
-   position and rotation nearly unchanged; 0.25 leaves margin for livelier flights.
-   ``[motion] alpha_sigma`` (body-rate random walk) and ``[motion] omega_sigma`` (rotation
-   jitter) hardly matter there.
-3. ``huber_k`` (Mahalanobis threshold on a 6-D pose residual; 4.0 leaves 99 % of consistent
-   residuals untouched) only needs changing if outliers are frequent; with frontend covariances
-   far off, fix those first (a kernel on an overconfident prior rejects good data).
-4. ``relinearize_threshold`` trades online latency for nothing measurable in accuracy here
-   (0.01: p99 16-23 ms, re-eliminating ~1000 old states at times; 0.05: p99 ~3 ms; offline
-   smoothing converges fully either way).
+How to tune them, with the figures measured on the real flight: docs/tuning.md.
 """
 from __future__ import annotations
-
-import math
 
 import gtsam
 import numpy as np
 
+from frontends.core.geometry import mv9, rodrigues9
 from graph.config import Config
+from graph.estimators.settings import (
+    FROZEN_ACCEL_BIAS_SIGMA,
+    FROZEN_ACCEL_BIAS_WALK,
+    POSITION_FLOOR_SIGMA,
+)
 
 I3 = np.eye(3)
 
 # Without IMU the motion model keeps the accelerometer "bias" frozen at zero (so the factor is
 # a constant-velocity model): a tight prior and a negligible walk.
-FROZEN_ACCEL_BIAS_SIGMA = 1e-3        # m/s²
-FROZEN_ACCEL_BIAS_WALK = 1e-3         # m/s³/sqrt(Hz)
-POSITION_FLOOR_SIGMA = 1e-4           # m: least position noise of a frame interval (see set_integration_cov)
 
 
 def pim_params(config: Config, has_imu: bool) -> gtsam.PreintegrationCombinedParams:
@@ -122,17 +97,6 @@ def huber(k: float):
     return gtsam.noiseModel.mEstimator.Huber.Create(float(k))
 
 
-def left_jacobian(phi) -> np.ndarray:
-    """SO(3) left Jacobian J_l(phi) = integral_0^1 Exp(u phi) du."""
-    phi = np.asarray(phi, float)
-    th2 = float(phi @ phi)
-    K = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
-    if th2 < 1e-12:
-        return I3 + 0.5 * K + K @ K / 6.0
-    th = np.sqrt(th2)
-    return I3 + (1 - np.cos(th)) / th2 * K + (th - np.sin(th)) / (th2 * th) * (K @ K)
-
-
 def integrate(pim, imu, bias_hat: np.ndarray | None = None) -> None:
     """Add the zero-order-held samples of ``ImuSamples`` to ``pim``.
 
@@ -151,20 +115,9 @@ def integrate(pim, imu, bias_hat: np.ndarray | None = None) -> None:
 
 
 def _left_jacobian_times(phi, f) -> np.ndarray:
-    """``left_jacobian(phi) @ f`` without the matrices, with K^2 = phi phi^T - |phi|^2 I:
-    f + c1 (phi x f) + c2 (phi (phi . f) - |phi|^2 f) (one sample per frame: this runs every frame)."""
-    p0, p1, p2 = float(phi[0]), float(phi[1]), float(phi[2])
-    f0, f1, f2 = float(f[0]), float(f[1]), float(f[2])
-    th2 = p0 * p0 + p1 * p1 + p2 * p2
-    if th2 < 1e-12:
-        c1, c2 = 0.5, 1.0 / 6.0
-    else:
-        th = math.sqrt(th2)
-        c1, c2 = (1.0 - math.cos(th)) / th2, (th - math.sin(th)) / (th2 * th)
-    pf = p0 * f0 + p1 * f1 + p2 * f2
-    return np.array([f0 + c1 * (p1 * f2 - p2 * f1) + c2 * (p0 * pf - th2 * f0),
-                     f1 + c1 * (p2 * f0 - p0 * f2) + c2 * (p1 * pf - th2 * f1),
-                     f2 + c1 * (p0 * f1 - p1 * f0) + c2 * (p2 * pf - th2 * f2)])
+    """``so3_left_jacobian(phi) @ f`` in scalar form (one sample per frame: this runs every frame)."""
+    J = rodrigues9(float(phi[0]), float(phi[1]), float(phi[2]), True)[1]
+    return np.array(mv9(J, float(f[0]), float(f[1]), float(f[2])))
 
 
 def set_integration_cov(params, dt: float, accel_sigma: float | None = None) -> None:

@@ -39,8 +39,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from graph.config import Config
 from frontends.core.measurements import Frame
+from graph.config import Config
 from graph.estimators.base import State, TrajectoryEstimate
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.factors import (
