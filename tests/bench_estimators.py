@@ -78,8 +78,7 @@ def main(argv=None) -> int:
     N = args.long_frames
     long = simulate_frames(tr.figure_eight(duration=N / 50.0 + 1.0), seed=args.seed + 1, drop_tagpose=0.05)
     frames = long.frames[:N]
-    fl = Smoother(cfg, mode="fixed_lag")
-    fl.online_cov = False
+    fl = Smoother(cfg, mode="fixed_lag", online_cov=False)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t0 = time.perf_counter()
     for f in frames:

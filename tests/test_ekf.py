@@ -227,8 +227,7 @@ def test_filter2_dead_reckons_from_the_first_pose():
 
 def test_nis_of_consistent_measurements_is_near_its_dof():
     sim = simulate_frames(tr.lawnmower(duration=12.0), seed=3)
-    ekf = ekf_filter.Ekf(Config())
-    ekf.track_nis = True
+    ekf = ekf_filter.Ekf(Config(), track_nis=True)
     for f in sim.frames:
         ekf.add(f)
     pose_nis = np.array(ekf.nis["pose"][50:])

@@ -1,7 +1,8 @@
 """The figures users expect (course reports' plots, plus what a smoother/filter comparison needs).
 
-Every function takes plain arrays/containers, draws one figure and returns it; ``save_all``
-writes them as PNG. No plotting happens inside estimation loops.
+Every function takes plain arrays/containers, draws one figure and returns it; ``png_bytes``
+renders one as PNG (``graph.outputs.report`` stages them with the run). No plotting happens inside
+estimation loops.
 """
 from __future__ import annotations
 

@@ -101,7 +101,8 @@ class Ekf:
     ``reinit``, ``imu_gaps``, ``frames``, ``waiting`` (frames before the first tag pose).
     """
 
-    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, name: str | None = None):
+    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, name: str | None = None,
+                 track_nis: bool = False):
         self.config = config or Config()
         self.calib = calib  # twists arrive in the body frame (the frontends apply the extrinsics)
         self.has_imu = has_imu
@@ -110,7 +111,7 @@ class Ekf:
         self.name = name or ("ekf" if e.variant == "filter1" else "ekf_twist")
         self.use_twist = e.use_twist or e.variant == "filter2"
         self.use_twist_omega = e.use_twist_omega
-        self.track_nis = False  # True: keep each part's NIS per kind in ``nis`` (a few us a step)
+        self.track_nis = track_nis  # True: keep each part's NIS per kind in ``nis`` (a few us a step)
         imu = self.config.imu
         if has_imu:
             self.g = np.array([0.0, 0.0, -imu.gravity])

@@ -115,8 +115,7 @@ def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bo
     config = config or Config()
     frames = list(frames)
     if method == "isam2":
-        sm = Smoother(config, calib, has_imu, mode="online")
-        sm.online_cov = False
+        sm = Smoother(config, calib, has_imu, mode="online", online_cov=False)
         for f in frames:
             sm.add(f)
         sm.finish()

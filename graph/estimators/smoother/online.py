@@ -25,8 +25,9 @@ estimate (batch: each frame's own tag pose). Online: one ``ISAM2.update`` per fr
 right after it is the causal answer (``estimate()``, ``online_trajectory()``), with its latency
 in ``stats['latency_s']``. An update that fails (ill-conditioned system: gtsam raises
 RuntimeError) never escapes: the backend is rebuilt from the last good estimate and the frame
-re-added (``stats['recovered']``). Offline: ``smooth_offline`` (batch LM with ``gtsam.Marginals``,
-or iSAM2 run to the end and converged). Fixed-lag: gtsam's ``IncrementalFixedLagSmoother``
+re-added (``stats['recovered']``). Offline: ``smooth_offline`` (``smoother.offline``: batch LM,
+marginals by the O(n) recursion of the chain's block-tridiagonal information matrix, falling back
+on ``gtsam.Marginals``; or iSAM2 run to the end and converged). Fixed-lag: gtsam's ``IncrementalFixedLagSmoother``
 (or ``BatchFixedLagSmoother``) over ``lag_s``; ``trajectory()`` keeps each frame as it was last
 smoothed before it left the window (20,000 frames run without a failure: tests/bench_estimators.py).
 """
@@ -83,14 +84,16 @@ class Smoother:
     poses (Huber), ``imu_gaps``, ``frames``, ``waiting`` (frames before the first tag pose).
     """
 
-    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, mode: str = "online"):
+    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, mode: str = "online",
+                 online_cov: bool | None = None):
         if mode not in ("online", "fixed_lag"):
             raise ValueError(f"Smoother: mode must be 'online' or 'fixed_lag', got {mode!r}")
         self.config = config or Config()
         self.calib = calib  # twists arrive in the body frame; kept for interface symmetry
         self.has_imu, self.mode = has_imu, mode
         self.name = "smoother_online" if mode == "online" else "smoother_fixed_lag"
-        self.online_cov = self.config.smoother.online_cov
+        # the newest state's marginal after each update (default: [smoother] online_cov)
+        self.online_cov = self.config.smoother.online_cov if online_cov is None else bool(online_cov)
         self._b = _Builder(self.config, has_imu)
         self._backend = self._new_backend()
         self._t: list[float] = []          # frame time per row
