@@ -102,18 +102,14 @@ def test_demo_flight_is_the_default(tmp_path):
 
 
 def test_usage_errors_exit_2_and_version(capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main(["run", "--mode", "sideways"])
-    assert e.value.code == 2
+    """main returns the exit code (argparse's too: usage 2, --help and --version 0)."""
+    assert cli.main(["run", "--mode", "sideways"]) == 2
+    assert "invalid choice: 'sideways'" in capsys.readouterr().err
     assert cli.main(["-q", "run", "--estimators", "kalman"]) == 2
     assert "unknown estimator 'kalman'" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:
-        cli.main(["--version"])
-    assert e.value.code == 0 and "tagsmooth" in capsys.readouterr().out
+    assert cli.main(["--version"]) == 0 and "tagsmooth" in capsys.readouterr().out
     for sub in ("run", "simulate", "bench", "sweep"):
-        with pytest.raises(SystemExit) as e:
-            cli.main([sub, "--help"])
-        assert e.value.code == 0
+        assert cli.main([sub, "--help"]) == 0
         assert "usage: tagsmooth " + sub in capsys.readouterr().out
 
 

@@ -137,7 +137,7 @@ def c_hdf5(tmp, base):
 
 
 def c_directory(tmp, base):
-    return [tmp], tmp, r"is a directory"
+    return [tmp], tmp, r"is a folder"
 
 
 def c_no_such_file(tmp, base):
@@ -254,13 +254,6 @@ def c_t_nan(tmp, base):
     _set(d, 4, "t", np.nan)
     p = _mat(tmp, d)
     return [p], p, r"packet 4 \(data\(5\)\): t is not finite"
-
-
-def c_t_broken_clock(tmp, base):
-    d = _sd(base)
-    _set(d, 3, "t", -1e9)                 # a reset clock: sorted first, 1e9 s before the others
-    p = _mat(tmp, d)
-    return [p], p, r"packet 3 \(data\(4\)\): t = -1e\+09 s is 1e\+09 s away from the other packets.*broken time stamp"
 
 
 def c_all_equal_t(tmp, base):
@@ -573,6 +566,26 @@ def test_unsorted_and_duplicated_packets_give_the_clean_answer(tmp_path, base, c
     assert "duplicate time stamp: 1" in html
     for name in ("vision", "ekf"):
         _same_rows(_csv(tmp_path / "out", name), _csv(clean[1], name))
+
+
+@pytest.mark.parametrize("shift_s", [-1e9, -5.0, 5.0], ids=["reset-clock", "5s-early", "5s-late"])
+def test_a_clock_glitch_is_dropped_and_counted_not_sorted_in(shift_s, tmp_path, base, capsys):
+    """One packet's stamp far off (a clock glitch): the packet is dropped and counted ('time stamp
+    out of place'); the estimates are those of the log without that packet, row for row (sorted
+    into place it would open a gap of seconds for the estimators to dead-reckon across)."""
+    d = _sd(base)
+    _set(d, 30, "t", float(base.t[30]) + shift_s)
+    m, html = _run_ok(capsys, _mat(tmp_path, d), tmp_path / "out", "--estimators", "vision", "ekf", "smoother_online")
+    s = m["summary"]
+    assert s["skipped_reasons"] == {"time stamp out of place": 1} and "time stamp out of place: 1" in html
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    without = base.subset([k for k in range(len(base)) if k != 30])
+    write_studentdata(without, ref / "ref.mat")
+    m_ref, _ = _run_ok(capsys, ref / "ref.mat", tmp_path / "out_ref", "--estimators", "vision", "ekf", "smoother_online")
+    for name in ("vision", "ekf", "smoother_online"):
+        _same_rows(_csv(tmp_path / "out", name), _csv(tmp_path / "out_ref", name))
+        assert m["estimates"][name]["position_rmse_m"] < 0.05
 
 
 def test_not_ready_packets_are_skipped_and_counted(tmp_path, base, clean, capsys):

@@ -275,7 +275,7 @@ def test_broken_not_a_mat_file(tmp_path):
     h.write_bytes(b"MATLAB 7.3 MAT-file".ljust(512, b" ") + b"\x89HDF\r\n\x1a\n" + bytes(100))
     assert "v7.3" in _one_line_error(h)
     assert "no such file" in _one_line_error(tmp_path / "missing.mat")
-    assert "directory" in _one_line_error(tmp_path)
+    assert "is a folder" in _one_line_error(tmp_path)
 
 
 def test_broken_truncated_file(tmp_path, base):

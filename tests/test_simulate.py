@@ -7,7 +7,7 @@ import scipy.io
 
 from frontends.config import ImuNoise
 from frontends.core.calib import Calibration, Camera
-from frontends.core.errors import FlightError
+from frontends.core.errors import ConfigError, FlightError
 from frontends.core.geometry import (
     R_to_euler,
     euler_to_R,
@@ -408,11 +408,11 @@ def test_simulate_distorted_camera_projects_with_distortion():
 
 
 def test_sim_options_validation():
-    with pytest.raises(FlightError, match="drop_rate"):
+    with pytest.raises(ConfigError, match="drop_rate"):
         SimOptions(drop_rate=1.5)
-    with pytest.raises(FlightError, match="gyro_field"):
+    with pytest.raises(ConfigError, match="gyro_field"):
         SimOptions(gyro_field="gyr")
-    with pytest.raises(FlightError, match="off_mat"):
+    with pytest.raises(ConfigError, match="off_mat"):
         SimOptions(off_mat=(2.0, 1.0))
     with pytest.raises(FlightError, match="too short"):
         simulate(hover(duration=0.01))

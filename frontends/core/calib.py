@@ -240,7 +240,11 @@ class Calibration:
         if "parameters_txt" in d:
             if not isinstance(d["parameters_txt"], str):
                 raise ConfigError(f"{source}.parameters_txt: must be a path (a string), got {d['parameters_txt']!r}")
-            base = base.patched(parameters_txt_dict(d["parameters_txt"]), d["parameters_txt"])
+            try:
+                table = parameters_txt_dict(d["parameters_txt"])
+            except ConfigError as e:
+                raise ConfigError(f"{source}.parameters_txt: {e}") from None
+            base = base.patched(table, d["parameters_txt"])
         parts = dict(camera=base.camera, T_body_cam=base.T_body_cam, tagmap=base.tagmap,
                      time_offset_imu_s=base.time_offset_imu_s, time_offset_twist_s=base.time_offset_twist_s)
         given = set()

@@ -23,7 +23,8 @@ from frontends.config import FrontendConfig
 from frontends.core.calib import Calibration
 from frontends.core.errors import FlightError
 from frontends.core.flight import Flight
-from frontends.logs.matfile import _head, _loadmat
+from frontends.logs.checks import check_flight
+from frontends.logs.matfile import _head, _loadmat, mat_variables
 from frontends.logs.npz import load_flight
 from frontends.logs.studentdata import read_studentdata
 from frontends.logs.vision import VISION_KEYS, read_vision
@@ -37,12 +38,16 @@ class LogFormat:
 
 
 def _read_mat(path, truth=None, config=None, calib_patches=()) -> Flight:
-    mat = _loadmat(path)
-    if "data" in mat:
+    """The course MAT family: which one from the variables' headers, then only the variables that
+    reader uses are checked and loaded."""
+    names = mat_variables(path)
+    if "data" in names:
+        mat = _loadmat(path, variables=["data", "vicon", "time"])
         return read_studentdata(path, truth=truth, config=config, calib_patches=calib_patches, _mat=mat)
-    if all(k in mat for k in VISION_KEYS):
+    if all(k in names for k in VISION_KEYS):
+        mat = _loadmat(path, variables=list(VISION_KEYS))
         return read_vision(path, truth, config=config, calib_patches=calib_patches, _mat=mat)
-    found = ", ".join(sorted(k for k in mat if not k.startswith("__"))) or "none"
+    found = ", ".join(sorted(names)) or "none"
     raise FlightError(f"{path}: data: no 'data' variable and not a vision-estimate file (variables found: {found})")
 
 
@@ -73,9 +78,10 @@ def read_flight(path, truth=None, config: FrontendConfig | None = None, calib_pa
     patches = calibration_patches(config) if calib_patches is None else list(calib_patches)
     if calib is not None:
         patches.append(("given", calib.to_dict()))
-    head = b"" if path.is_dir() else _head(path)
+    head = b"" if path.is_dir() else _head(path)      # only regular files (a FIFO would hang)
     for fmt in FORMATS:
         if fmt.sniff(path, head):
-            return fmt.read(path, truth=truth, config=config, calib_patches=patches)
+            flight = fmt.read(path, truth=truth, config=config, calib_patches=patches)
+            return check_flight(flight, str(path))
     raise FlightError(f"{path}: file: not a flight log this version reads "
                       f"(formats: {'; '.join(f.name for f in FORMATS)})")

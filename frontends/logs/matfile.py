@@ -8,6 +8,7 @@ from pathlib import Path
 import scipy.io
 
 from frontends.core.errors import FlightError
+from frontends.core.files import check_regular
 
 MAX_LOAD_BYTES = 16 * 2**30   # refuse own-format files whose arrays claim more than this
 
@@ -16,6 +17,7 @@ MAX_LOAD_BYTES = 16 * 2**30   # refuse own-format files whose arrays claim more 
 # MAT loading
 # ---------------------------------------------------------------------------------------------
 def _head(path: Path, n: int = 1024) -> bytes:
+    check_regular(path, "file", FlightError)       # a FIFO would hang, /dev/zero fill the memory
     try:
         with open(path, "rb") as f:
             return f.read(n)
@@ -32,16 +34,31 @@ def _one_line(e: BaseException) -> str:
     return (s[0] if s else type(e).__name__)[:200]
 
 
-def _loadmat(path: Path, head: bytes | None = None) -> dict:
-    """scipy.io.loadmat with the course options, or a one-line FlightError."""
+def mat_variables(path: Path, head: bytes | None = None) -> list:
+    """The names of a MAT file's top-level variables, from their headers (nothing decompressed
+    beyond them); FlightError for files that are not MAT v5."""
+    head = _magic(path, head)
+    return _check_mat_sizes(path, "<" if head[126:128] == b"IM" else ">", wanted=())
+
+
+def _magic(path: Path, head: bytes | None) -> bytes:
     head = _head(path) if head is None else head
     if len(head) >= 520 and head[512:520] == b"\x89HDF\r\n\x1a\n":
         raise FlightError(f"{path}: file: MATLAB v7.3 (HDF5) files are not supported; save it with -v7")
     if len(head) < 128 or head[126:128] not in (b"IM", b"MI"):
         raise FlightError(f"{path}: file: not a MATLAB v5 MAT file (no MAT header)")
-    _check_mat_sizes(path, "<" if head[126:128] == b"IM" else ">")
+    return head
+
+
+def _loadmat(path: Path, head: bytes | None = None, variables=None) -> dict:
+    """scipy.io.loadmat with the course options, or a one-line FlightError. ``variables``: the
+    ones to load (None: all); only they are checked and decompressed."""
+    head = _magic(path, head)
+    names = _check_mat_sizes(path, "<" if head[126:128] == b"IM" else ">", wanted=variables)
+    if variables is not None:
+        variables = [v for v in variables if v in names]
     try:
-        return scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)
+        return scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False, variable_names=variables)
     except Exception as e:  # scipy raises many types on corrupt input; all mean the same here
         key = _broken_variable(path)
         where = f"variable {key!r}" if key else "file"
@@ -99,7 +116,14 @@ class _MatStream:
             n -= k
 
 
-def _check_mat_sizes(path: Path, bo: str) -> None:
+MAX_NESTING = 32            # cells / structs nested deeper than this: refused before scipy recurses into them
+
+
+class _Skip(Exception):
+    """A top-level variable the reader does not use: not walked (nor decompressed) further."""
+
+
+def _check_mat_sizes(path: Path, bo: str, wanted=None) -> list:
     """Walk the array headers of a MAT v5 file (nested structs and cells included) before scipy
     reads it, and refuse what scipy cannot read safely:
 
@@ -111,7 +135,13 @@ def _check_mat_sizes(path: Path, bo: str) -> None:
       imaginary part, unknown array classes: scipy 1.17 reads past the element and crashes the
       process (a segmentation fault, found by the byte-flip property test).
 
-    Short or truncated files are left to scipy, which reports them."""
+    - cells and structs nested deeper than MAX_NESTING: scipy's reader recurses once per level
+      and crashes the process at ~30,000 (a 1.4 MB file).
+
+    Only the top-level variables named in ``wanted`` are walked (None: all); the others are
+    skipped without decompressing them (an unused 3 GiB compressed variable costs nothing).
+    Returns the names of all top-level variables seen. Short or truncated files are left to
+    scipy, which reports them."""
     import struct as st
 
     def bad(name, what):
@@ -138,9 +168,12 @@ def _check_mat_sizes(path: Path, bo: str) -> None:
         s.skip(-nb % 8)
         return data
 
-    def matrix(s, nbytes, name):
+    def matrix(s, nbytes, name, depth=0):
         if nbytes == 0:
             return                                 # an empty cell / struct-field element
+        if depth > MAX_NESTING:
+            raise FlightError(f"{path}: {name}: cells or structs nested more than {MAX_NESTING} levels deep: "
+                              "corrupt file, refused before reading it")
         end = s.pos + nbytes
         typ, nb, inl = head(s, end, name)
         flags = payload(s, nb, inl)
@@ -157,6 +190,16 @@ def _check_mat_sizes(path: Path, bo: str) -> None:
         vname = payload(s, nb, inl)
         if typ != _MI_INT8:
             bad(name, "array name missing")
+        if depth == 0:
+            names.append(vname.decode("latin-1", "replace"))
+            if wanted is not None and names[-1] not in wanted:
+                raise _Skip
+            if nbytes > MAX_LOAD_BYTES:
+                raise FlightError(f"{path}: {names[-1]}: claims {nbytes} bytes (more than "
+                                  f"{MAX_LOAD_BYTES / 2**30:.0f} GiB): refused before reading it")
+            if top["claimed"] > top["held"]:
+                raise FlightError(f"{path}: variable {names[-1]!r}: cannot read (truncated or corrupt file?): it "
+                                  f"claims {top['claimed']} bytes, the file holds {top['held']} after its header")
         name = name or vname.decode("latin-1", "replace") or "?"
         n = 1
         for d in dims:
@@ -183,13 +226,13 @@ def _check_mat_sizes(path: Path, bo: str) -> None:
                 typ, nb, inl = head(s, end, name)
                 fl = payload(s, nb, inl)
                 typ2, nb2, inl2 = head(s, end, name)
-                names = payload(s, nb2, inl2)
+                fnames = payload(s, nb2, inl2)
                 if typ != _MI_INT32 or len(fl) != 4 or typ2 != _MI_INT8:
                     bad(name, "struct field names missing")
                 flen = st.unpack(bo + "i", fl)[0]
-                if flen <= 0 or len(names) % flen:
-                    bad(name, f"struct field names of length {flen} in {len(names)} bytes")
-                nfields = len(names) // flen
+                if flen <= 0 or len(fnames) % flen:
+                    bad(name, f"struct field names of length {flen} in {len(fnames)} bytes")
+                nfields = len(fnames) // flen
             if n * nfields * 8 > end - s.pos:
                 raise FlightError(f"{path}: {name}: header claims {n} x {nfields} cell/struct elements in "
                                   f"{end - s.pos} bytes: corrupt file, refused before allocating it")
@@ -197,12 +240,14 @@ def _check_mat_sizes(path: Path, bo: str) -> None:
                 typ, nb, inl = head(s, end, name)
                 if typ != _MI_MATRIX or inl is not None:
                     bad(name, f"cell or struct element of type {typ}")
-                matrix(s, nb, name)
+                matrix(s, nb, name, depth + 1)
         elif cls != _MX_SPARSE:
             bad(name, f"array class {cls} is not supported")
         if s.pos < end:
             s.skip(end - s.pos)
 
+    names: list = []        # top-level variable names, as the walk meets them
+    top = {"claimed": 0, "held": 0}   # bytes the current top-level element claims, and the file holds
     try:
         size = path.stat().st_size
         with open(path, "rb") as f:
@@ -211,22 +256,25 @@ def _check_mat_sizes(path: Path, bo: str) -> None:
                 typ, nb = st.unpack(bo + "II", f.read(8))
                 nxt = f.tell() + nb
                 if typ in (_MI_MATRIX, _MI_COMPRESSED):
+                    top["claimed"], top["held"] = nb, size - f.tell()
                     s = _MatStream(f, min(nb, size - f.tell()), typ == _MI_COMPRESSED)
-                    if typ == _MI_COMPRESSED:
-                        ityp, inb = st.unpack(bo + "II", s.read(8))
-                        if ityp != _MI_MATRIX:
-                            return
-                        if inb > MAX_LOAD_BYTES:
-                            raise FlightError(f"{path}: file: a variable claims {inb} bytes uncompressed "
-                                              f"(more than {MAX_LOAD_BYTES / 2**30:.0f} GiB)")
-                        matrix(s, inb, None)
-                    else:
-                        matrix(s, nb, None)
+                    try:
+                        if typ == _MI_COMPRESSED:
+                            ityp, inb = st.unpack(bo + "II", s.read(8))
+                            if ityp != _MI_MATRIX:
+                                return names
+                            top["claimed"] = top["held"] = 0       # inflated sizes: checked by the walk
+                            matrix(s, inb, None)
+                        else:
+                            matrix(s, nb, None)
+                    except _Skip:
+                        pass
                 f.seek(nxt)
     except FlightError:
         raise
     except Exception:        # short, truncated or odd files: scipy gives the reading error
-        return
+        return names
+    return names
 
 
 def _broken_variable(path: Path):

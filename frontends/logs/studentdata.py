@@ -13,6 +13,7 @@ from frontends.config import FrontendConfig
 from frontends.core.calib import Camera, resolve
 from frontends.core.errors import FlightError
 from frontends.core.flight import Flight, ImuData, Tags
+from frontends.logs.checks import MAX_ACC, MAX_GYRO, check_gaps, packet_order
 from frontends.logs.matfile import _loadmat
 from frontends.logs.vicon import _resolve_truth, truth_from_vicon
 
@@ -20,15 +21,6 @@ log = logging.getLogger(__name__)
 
 
 TAG_FIELDS = ("p0", "p1", "p2", "p3", "p4")
-
-
-MAX_PACKET_GAP_S = 60.0       # packets further apart than this: a broken time stamp (or two logs)
-
-
-MAX_GYRO = 100.0              # rad/s: beyond any MEMS gyroscope's range (~35 rad/s at +-2000 deg/s)
-
-
-MAX_ACC = 2000.0              # m/s² (or g): beyond any accelerometer's range
 
 
 IMAGE_MARGIN_PX = 2.0         # a tag point further outside the image than this was not seen in it
@@ -188,15 +180,13 @@ def read_studentdata(path, truth=None, config: FrontendConfig | None = None, cal
 
     t = np.asarray(ts)
     file_idx = np.asarray(file_idx)
-    order = np.argsort(t, kind="stable")
-    was_sorted = bool(np.all(order == np.arange(t.size)))
-    _check_gaps(t[order], file_idx[order], lambda i: f"{path}: packet {i} (data({i + 1}))")
+    sel, dropped = packet_order(t)        # time glitches dropped, mild disorder sorted, duplicates out
+    skipped.extend((int(file_idx[i]), why) for i, why in dropped)
+    was_sorted = bool(np.all(np.diff(t) > 0))
+    check_gaps(t[sel], lambda i: f"{path}: packet {file_idx[sel[i]]} (data({file_idx[sel[i]] + 1}))")
     if not was_sorted:
-        log.info("%s: packet time stamps out of order: sorted", path)
-    t_sorted = t[order]
-    dup = np.concatenate([[False], np.diff(t_sorted) == 0])
-    skipped.extend((int(file_idx[i]), "duplicate time stamp") for i in order[dup])
-    sel = order[~dup]
+        log.info("%s: packet time stamps out of order: %s", path,
+                 "sorted" if not dropped else f"sorted, {len(dropped)} packets dropped ({', '.join(sorted({w for _, w in dropped}))})")
     if dropped_tags:
         log.info("%s: %d tag detections with ids outside the mat dropped", path, len(dropped_tags))
     if outside_tags:
@@ -236,17 +226,6 @@ def read_studentdata(path, truth=None, config: FrontendConfig | None = None, cal
         truth=truth_obj, skipped=sorted(skipped), meta=meta,
     )
     return flight
-
-
-def _check_gaps(t_sorted: np.ndarray, file_idx: np.ndarray, where) -> None:
-    """Refuse packets more than MAX_PACKET_GAP_S away from the others (a broken time stamp:
-    estimators would integrate over it); the packet named is the first of the smaller side."""
-    gaps = np.diff(t_sorted)
-    if gaps.size and gaps.max() > MAX_PACKET_GAP_S:
-        j = int(np.argmax(gaps))
-        i = 0 if j + 1 <= t_sorted.size - j - 1 else j + 1
-        raise FlightError(f"{where(int(file_idx[i]))}: t = {t_sorted[i]:.6g} s is {gaps[j]:.3g} s away from the "
-                          f"other packets (more than {MAX_PACKET_GAP_S:g} s): a broken time stamp?")
 
 
 def _accel_to_mps2(acc: np.ndarray, cfg: FrontendConfig, source: str):

@@ -10,6 +10,7 @@ import numpy as np
 from frontends.core.errors import FlightError
 from frontends.core.flight import Truth
 from frontends.core.geometry import euler_to_R
+from frontends.logs.checks import MAX_POSITION_M, numeric
 from frontends.logs.matfile import _loadmat
 
 log = logging.getLogger(__name__)
@@ -22,8 +23,8 @@ def truth_from_vicon(time, vicon, euler: str = "ZYX", source: str = "vicon", cou
     """Vicon ``time`` (M,) and ``vicon`` (9 or 12, M) = x y z roll pitch yaw vx vy vz [wx wy wz]
     -> Truth (sorted, duplicate time stamps and non-finite samples dropped; their number goes
     to ``counts['truth_samples_dropped']`` when a dict is given)."""
-    t = np.asarray(time, dtype=float).ravel()
-    V = np.asarray(vicon, dtype=float)
+    t = numeric(time, "time", source).ravel()
+    V = numeric(vicon, "vicon", source)
     if V.ndim == 1:
         V = V.reshape(-1, 1)
     if V.ndim != 2:
@@ -36,6 +37,13 @@ def truth_from_vicon(time, vicon, euler: str = "ZYX", source: str = "vicon", cou
         raise FlightError(f"{source}: time: {t.size} Vicon time stamps for {V.shape[1]} Vicon samples")
     # a sample needs a finite time, position and attitude; velocity / rate rows that are NaN
     # throughout mean "not recorded" (None), NaN in some samples stays NaN there
+    with np.errstate(invalid="ignore"):
+        wild = np.isfinite(V[:6]).all(axis=0) & ((np.abs(V[:3]).max(axis=0) > MAX_POSITION_M)
+                                                 | (np.abs(V[3:6]).max(axis=0) > 1e3))
+    if wild.any():
+        i = int(np.flatnonzero(wild)[0])
+        raise FlightError(f"{source}: vicon: sample {i} = {np.round(V[:6, i], 3).tolist()}: position beyond "
+                          f"{MAX_POSITION_M:g} m or angles beyond 1000 rad (a broken file)")
     good = np.isfinite(t) & np.all(np.isfinite(V[:6]), axis=0)
     if not np.any(good):
         raise FlightError(f"{source}: vicon: no finite Vicon sample")
@@ -58,7 +66,7 @@ def truth_from_vicon(time, vicon, euler: str = "ZYX", source: str = "vicon", cou
 
 
 def _vicon_arrays(path: Path):
-    mat = _loadmat(path)
+    mat = _loadmat(path, variables=["vicon", "time"])
     for k in ("vicon", "time"):
         if k not in mat:
             raise FlightError(f"{path}: {k}: missing (a Vicon file has 'time' and 'vicon')")

@@ -12,8 +12,8 @@ from frontends.core.calib import resolve
 from frontends.core.errors import FlightError
 from frontends.core.flight import Flight, Tags, Truth, VisionEstimates
 from frontends.core.geometry import euler_to_R, make_T
+from frontends.logs.checks import check_gaps, numeric, packet_order
 from frontends.logs.matfile import _loadmat
-from frontends.logs.studentdata import _check_gaps
 from frontends.logs.vicon import _vicon_arrays, truth_from_vicon
 
 log = logging.getLogger(__name__)
@@ -26,7 +26,7 @@ VISION_KEYS = ("time", "position", "angle", "linearVel", "angVel")
 # course vision-estimate files
 # ---------------------------------------------------------------------------------------------
 def _rows3(a, name: str, n: int, source: str) -> np.ndarray:
-    a = np.asarray(a, dtype=float)
+    a = numeric(a, name, source)
     if a.ndim == 2 and a.shape == (3, n) and n != 3:
         a = a.T
     if a.shape != (n, 3):
@@ -54,20 +54,17 @@ def read_vision(path, vicon_path=None, config: FrontendConfig | None = None, cal
     missing = [k for k in VISION_KEYS if k not in mat]
     if missing:
         raise FlightError(f"{path}: {missing[0]}: missing (a vision-estimate file has {', '.join(VISION_KEYS)})")
-    t = np.asarray(mat["time"], dtype=float).ravel()
+    t = numeric(mat["time"], "time", str(path)).ravel()
     n = t.size
     if n == 0:
         raise FlightError(f"{path}: time: empty")
     if not np.all(np.isfinite(t)):
         raise FlightError(f"{path}: packet {int(np.flatnonzero(~np.isfinite(t))[0])}: time is not finite")
     pos, ang, vel, omg = (_rows3(mat[k], k, n, str(path)) for k in VISION_KEYS[1:])
-    order = np.argsort(t, kind="stable")
-    dup = np.concatenate([[False], np.diff(t[order]) == 0])
-    skipped = sorted((int(i), "duplicate time stamp") for i in order[dup])
-    sel = order[~dup]
-    _check_gaps(t[order], order, lambda i: f"{path}: packet {i}")
-    if not np.array_equal(order, np.arange(n)):
-        log.info("%s: time stamps out of order: sorted", path)
+    sel, skipped = packet_order(t)        # time glitches dropped, mild disorder sorted, duplicates out
+    check_gaps(t[sel], lambda i: f"{path}: packet {sel[i]}")
+    if not np.all(np.diff(t) > 0):
+        log.info("%s: time stamps out of order: sorted%s", path, f", {len(skipped)} packets dropped" if skipped else "")
 
     truth, counts = None, {}
     if isinstance(vicon_path, Truth):

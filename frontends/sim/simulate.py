@@ -37,15 +37,17 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from frontends.config import ImuNoise
 from frontends.core.calib import Calibration
-from frontends.core.errors import FlightError
+from frontends.core.errors import ConfigError, FlightError
 from frontends.core.flight import Flight, ImuData, Tags
 from frontends.core.geometry import R_to_euler, inv_T, make_T
+from frontends.core.settings import check_section, section_from_dict, setting
 from frontends.logs.vicon import truth_from_vicon
 from frontends.sim.trajectory import Trajectory
 
@@ -53,54 +55,50 @@ log = logging.getLogger(__name__)
 
 
 SIM_VERSION = 1
+MAX_SIM_PACKETS = 2_000_000          # a day at 25 Hz: more is not a flight to simulate
+MAX_IMAGE_BYTES = 2 * 2**30          # rendered images of a flight are held in memory
 
 
 @dataclass
 class SimOptions:
-    rate_hz: float = 50.0                # packet rate
-    jitter: bool = True                  # real-log packet-time jitter (else a regular grid)
-    pixel_noise_px: float = 0.5          # white noise on every written corner coordinate (px)
-    images: bool = True                  # render images (else the log has none)
-    blur_sigma_px: float = 0.7           # Gaussian optical blur of rendered images (px)
-    image_noise: float = 2.0             # white sensor noise of rendered images (grey levels)
-    imu: bool = True                     # IMU samples in the packets
-    imu_noise: ImuNoise = field(default_factory=ImuNoise)   # continuous-time densities
-    gyro_bias0: tuple = (0.004, -0.003, 0.002)   # initial gyro bias (rad/s)
-    accel_bias0: tuple = (0.05, -0.03, 0.04)     # initial accelerometer bias (m/s²)
-    rpy_noise_rad: float = 0.005         # on-board attitude estimate noise (rad)
-    vicon_rate_hz: float = 100.0
-    wrong_id_rate: float = 0.0           # probability that a detected tag carries a wrong id
-    drop_rate: float = 0.0               # probability that a packet is a dropped frame
-    drop_mode: str = "not_ready"         # dropped frame: 'not_ready' (is_ready false) or 'empty' (no tags, no image)
-    off_mat: tuple | None = None         # (t0, t1): no tags seen in that interval (floor images)
-    acc_in_g: bool = False               # file quirk: acc written in g
-    gyro_field: str = "omg"              # file quirk: 'omg' or 'drpy'
-    rgb: bool = False                    # file quirk: 240x376x3 images
-    euler: str = "ZYX"                   # convention of the written rpy (Vicon and on-board)
-    vicon_start_delay_s: float = 0.0     # Vicon starts this long after the first packet
-    margin_px: float = 2.0               # a tag is detected when all its points are this far inside
-    min_depth_m: float = 0.05
-    t_first: float = 0.02                # time of the first packet (s)
-    seed: int = 0
+    """What ``simulate`` makes; every field's range declared (ConfigError names the option)."""
+    rate_hz: float = setting(50.0, 0, 1000, lo_open=True)             # packet rate (Hz)
+    jitter: bool = setting(True)                                      # real-log packet-time jitter (else a grid)
+    pixel_noise_px: float = setting(0.5, 0, 100)                      # white noise on every written corner (px)
+    images: bool = setting(True)                                      # render images (else the log has none)
+    blur_sigma_px: float = setting(0.7, 0, 20)                        # Gaussian optical blur of the images (px)
+    image_noise: float = setting(2.0, 0, 128)                         # white sensor noise of the images (grey levels)
+    imu: bool = setting(True)                                         # IMU samples in the packets
+    imu_noise: ImuNoise = field(default_factory=ImuNoise)             # continuous-time densities
+    gyro_bias0: tuple = setting((0.004, -0.003, 0.002), item_range=(-10, 10))   # initial gyro bias (rad/s)
+    accel_bias0: tuple = setting((0.05, -0.03, 0.04), item_range=(-100, 100))   # initial accelerometer bias (m/s²)
+    rpy_noise_rad: float = setting(0.005, 0, 10)                      # on-board attitude estimate noise (rad)
+    vicon_rate_hz: float = setting(100.0, 0, 10000, lo_open=True)
+    wrong_id_rate: float = setting(0.0, 0, 1)                         # probability that a tag carries a wrong id
+    drop_rate: float = setting(0.0, 0, 0.99)                          # probability that a packet is a dropped frame
+    drop_mode: str = setting("not_ready", choices=("not_ready", "empty"))  # is_ready false, or no tags and no image
+    off_mat: tuple | None = None                                      # (t0, t1): no tags seen (floor images)
+    acc_in_g: bool = setting(False)                                   # file quirk: acc written in g
+    gyro_field: str = setting("omg", choices=("omg", "drpy"))         # file quirk
+    rgb: bool = setting(False)                                        # file quirk: 240x376x3 images
+    euler: str = setting("ZYX", choices=("ZYX", "ZXY"))               # convention of the written rpy
+    vicon_start_delay_s: float = setting(0.0, 0, 3600)                # Vicon starts this long after the first packet
+    margin_px: float = setting(2.0, -100, 100)                        # a tag is detected this far inside the image
+    min_depth_m: float = setting(0.05, 0, 100, lo_open=True)
+    t_first: float = setting(0.02, -1e6, 1e6)                         # time of the first packet (s)
+    seed: int = setting(0, 0, 2**32 - 1)
 
     def __post_init__(self):
-        if not self.rate_hz > 0 or not self.vicon_rate_hz > 0:
-            raise FlightError(f"simulate: rate_hz and vicon_rate_hz must be > 0, got {self.rate_hz}, {self.vicon_rate_hz}")
-        for k in ("wrong_id_rate", "drop_rate"):
-            if not 0.0 <= getattr(self, k) <= 1.0:
-                raise FlightError(f"simulate: {k} must lie in [0, 1], got {getattr(self, k)}")
-        if self.drop_mode not in ("not_ready", "empty"):
-            raise FlightError(f"simulate: drop_mode must be 'not_ready' or 'empty', got {self.drop_mode!r}")
-        if self.gyro_field not in ("omg", "drpy"):
-            raise FlightError(f"simulate: gyro_field must be 'omg' or 'drpy', got {self.gyro_field!r}")
-        if self.euler not in ("ZYX", "ZXY"):
-            raise FlightError(f"simulate: euler must be 'ZYX' or 'ZXY', got {self.euler!r}")
+        check_section(self, "simulate")
         if isinstance(self.imu_noise, dict):
-            self.imu_noise = ImuNoise(**self.imu_noise)
+            self.imu_noise = section_from_dict(ImuNoise, self.imu_noise, "simulate: imu_noise")
         if self.off_mat is not None:
-            self.off_mat = tuple(float(x) for x in self.off_mat)
-            if len(self.off_mat) != 2 or not self.off_mat[0] <= self.off_mat[1]:
-                raise FlightError(f"simulate: off_mat must be (t0, t1) with t0 <= t1, got {self.off_mat}")
+            try:
+                self.off_mat = tuple(float(x) for x in self.off_mat)
+            except (TypeError, ValueError):
+                raise ConfigError(f"simulate: off_mat must be (t0, t1) seconds, got {self.off_mat!r}") from None
+            if len(self.off_mat) != 2 or not self.off_mat[0] <= self.off_mat[1] or not all(map(math.isfinite, self.off_mat)):
+                raise ConfigError(f"simulate: off_mat must be (t0, t1) with t0 <= t1, got {self.off_mat}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -156,6 +154,15 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
     """A synthetic flight along ``traj`` (see the module docstring)."""
     calib = calib if calib is not None else Calibration.default()
     opts = opts if opts is not None else SimOptions()
+    n_est = (traj.duration - opts.t_first) * opts.rate_hz
+    if n_est > MAX_SIM_PACKETS:
+        raise ConfigError(f"simulate: {traj.duration:g} s at {opts.rate_hz:g} Hz is {n_est:.3g} packets "
+                          f"(at most {MAX_SIM_PACKETS:,}): a shorter flight or a lower rate")
+    cam = calib.camera
+    if opts.images and n_est * cam.width_px * cam.height_px > MAX_IMAGE_BYTES:
+        raise ConfigError(f"simulate: {n_est:.0f} rendered images of {cam.width_px}x{cam.height_px} need "
+                          f"{n_est * cam.width_px * cam.height_px / 2**30:.1f} GiB (at most "
+                          f"{MAX_IMAGE_BYTES / 2**30:.0f}): --no-images, a shorter flight or a lower rate")
     ss = np.random.SeedSequence(opts.seed)
     r_time, r_imu, r_px, r_img, r_out, r_rpy = (np.random.default_rng(s) for s in ss.spawn(6))
     tm = calib.tagmap

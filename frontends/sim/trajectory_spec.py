@@ -2,10 +2,13 @@
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
-from frontends.core.errors import FlightError
+from frontends.core.errors import ConfigError, FlightError
 from frontends.sim.trajectory import PRESETS, Trajectory, make, replay
+
+MAX_DURATION_S = 86400.0            # a day
 
 
 # ---------------------------------------------------------------------------------------------
@@ -34,8 +37,11 @@ def parse_trajectory(spec: str, duration: float | None = None, height: float | N
             kw["duration"] = float(duration)
         if height is not None:
             kw["height"] = float(height)
-        if not kw.get("duration", 1.0) > 0:
-            raise FlightError(f"trajectory: {spec!r}: duration must be > 0, got {kw['duration']}")
+        if not 0 < kw.get("duration", 1.0) <= MAX_DURATION_S:
+            raise ConfigError(f"trajectory: {spec!r}: duration must be in (0, {MAX_DURATION_S:g}] s, got {kw['duration']}")
+        if not 0 < kw.get("height", 1.0) <= 100.0 or not all(math.isfinite(v) for v in kw.values()):
+            raise ConfigError(f"trajectory: {spec!r}: height must be in (0, 100] m and every value finite, "
+                              f"got {kw}")
         try:
             return make(name, **kw)
         except TypeError as e:

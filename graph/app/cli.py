@@ -4,6 +4,7 @@ no traceback), 2 usage error, 3 internal error (one line; TAGSMOOTH_DEBUG=1 show
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -121,18 +122,28 @@ def cmd_run(args) -> int:
 
 
 def _run_into(args, config, out) -> int:
+    from graph.evaluation.errors import truth_misfit
     from graph.outputs.report import write_run
     from graph.runner import run
 
     flight = _load_flight(args, config)
+    name = args.flight or "demo"
+    span = f"the flight spans {flight.t[0]:.3f}-{flight.t[-1]:.3f} s" if len(flight) else "the flight has no packet"
     if args.t0 is not None or args.t1 is not None:
+        if args.t0 is not None and args.t1 is not None and args.t1 < args.t0:
+            raise UsageError(f"--t0 {args.t0:g} is after --t1 {args.t1:g}")
         flight = flight.slice_time(args.t0 if args.t0 is not None else -float("inf"),
                                    args.t1 if args.t1 is not None else float("inf"))
-    name = args.flight or "demo"
+        if len(flight) < 2:
+            raise UsageError(f"--t0/--t1 leave {len(flight)} packet(s) of {name}: {span}")
     s = flight.summary()
     if len(flight) < 2:
         why = "; ".join(f"{k}: {v}" for d in (s["skipped_reasons"], s["tags_dropped"]) for k, v in sorted(d.items()))
         raise FlightError(f"{name}: fewer than 2 usable packets ({len(flight)} left{'; skipped ' + why if why else ''})")
+    if flight.truth is None:
+        hint = " (a course vision-estimate file carries none: give its Vicon file with --truth)" \
+            if s["measurement_level"] else " (give a Vicon file with --truth)"
+        log.warning("%s: no ground truth: the estimates are written, errors cannot be computed%s", name, hint)
     if s["frames_with_tags"] == 0 and not s["measurement_level"] and not s["has_images"]:
         why = "; ".join(f"{k}: {v}" for k, v in sorted(s["tags_dropped"].items()))
         raise FlightError(f"{name}: data: no packet has a usable tag{' (dropped ' + why + ')' if why else ''}: "
@@ -144,6 +155,9 @@ def _run_into(args, config, out) -> int:
         from graph.outputs.report import measurement_skips
         why = "; ".join(f"{k}: {v}" for k, v in measurement_skips(result.frames).items() if k.startswith("tagpose"))
         raise FlightError(f"{name}: no frame gave a tag pose ({why or 'no tags'}): nothing written")
+    misfit = truth_misfit(result)
+    if misfit:
+        log.warning("%s: the truth does not fit this flight: %s", args.truth or name, misfit)
     m = write_run(result, out, config)
     if not args.quiet:
         from graph.outputs.plots import metrics_table
@@ -159,6 +173,9 @@ def cmd_simulate(args) -> int:
     from frontends.sim.studentdata import write_studentdata
     from frontends.sim.trajectory_spec import parse_trajectory
 
+    if Path(args.out).suffix not in (".mat", ".npz"):
+        raise UsageError(f"simulate {args.out}: the file name says which format to write: .mat (course studentdata) "
+                         "or .npz (tagsmooth)")
     traj = parse_trajectory(args.trajectory, duration=args.duration, height=args.height)
     opts = SimOptions(rate_hz=args.rate, seed=args.seed, pixel_noise_px=args.pixel_noise, images=not args.no_images,
                       jitter=not args.no_jitter, wrong_id_rate=args.wrong_id_rate, drop_rate=args.drop_rate,
@@ -192,11 +209,26 @@ def _terminate(signum, frame):
 
 
 def main(argv=None) -> int:
-    if threading.current_thread() is threading.main_thread():
+    if sys.stderr is None:            # started with stderr closed (2>&-): messages go nowhere, not to stdout
+        sys.stderr = open(os.devnull, "w")
+    main_thread = threading.current_thread() is threading.main_thread()
+    if main_thread:
         signal.signal(signal.SIGTERM, _terminate)     # the same clean-up as Ctrl-C, exit code 143
+    try:
+        return _main(argv)
+    finally:
+        if main_thread and argv is None:   # the process is ending: a late Ctrl-C must not print a traceback
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:          # --help, --version, a usage error: argparse has printed it
+        return e.code if isinstance(e.code, int) else 2
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr,
+                        force=True)
     try:
         return {"run": cmd_run, "simulate": cmd_simulate, "bench": cmd_bench, "sweep": cmd_sweep}[args.command](args)
     except InputError as e:
@@ -214,9 +246,15 @@ def main(argv=None) -> int:
         else:
             print(f"tagsmooth: {what}: nothing was written (earlier outputs, if any, are untouched)", file=sys.stderr)
         return 143 if term else 130
+    except BrokenPipeError:
+        # stdout closed early (``run ... | head``): the outputs are complete; say nothing more
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except OSError as e:
         # disk full, permission denied, a path that is a directory: the user's to fix, in one line
-        print(f"tagsmooth: error: {e.filename or ''}: {e.strerror or e}".replace(": : ", ": "), file=sys.stderr)
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"tagsmooth: error: {InputError(where + (e.strerror or str(e)))}", file=sys.stderr)
         return 1
     except Exception as e:  # a bug of ours: one line by default, the traceback on request
         if os.environ.get("TAGSMOOTH_DEBUG"):

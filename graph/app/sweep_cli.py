@@ -39,8 +39,12 @@ def parse_value(text: str):
     return t
 
 
+MAX_SEEDS = 100_000        # flights of one sweep: more would not finish on a cluster either
+MAX_RUNS = 1_000_000       # flights x settings
+
+
 def parse_seeds(text: str) -> list[int]:
-    """'0-39' -> 0..39; '1,3,10-12' -> [1, 3, 10, 11, 12]."""
+    """'0-39' -> 0..39; '1,3,10-12' -> [1, 3, 10, 11, 12] (seeds >= 0, at most MAX_SEEDS)."""
     out = []
     for part in text.split(","):
         part = part.strip()
@@ -48,13 +52,17 @@ def parse_seeds(text: str) -> list[int]:
             if "-" in part[1:]:
                 a, b = part.split("-", 1) if not part.startswith("-") else part[1:].split("-", 1)
                 a, b = int(a), int(b)
-                if b < a:
+                if b < a or a < 0:
                     raise ValueError
+                if b - a + 1 + len(out) > MAX_SEEDS:
+                    raise UsageError(f"--seeds: {part!r} is {b - a + 1:,} seeds (at most {MAX_SEEDS:,} in a sweep)")
                 out.extend(range(a, b + 1))
             elif part:
+                if int(part) < 0:
+                    raise ValueError
                 out.append(int(part))
         except ValueError:
-            raise UsageError(f"--seeds: {part!r} is not a seed or a range like 0-39") from None
+            raise UsageError(f"--seeds: {part!r} is not a seed (>= 0) or a range like 0-39") from None
     if not out:
         raise UsageError("--seeds: no seeds")
     return list(dict.fromkeys(out))
@@ -68,10 +76,15 @@ def _key_value(text: str, flag: str) -> tuple[str, str]:
 
 
 def parse_grid(items) -> dict:
+    """Every --grid KEY=V1,V2 an axis of the grid (a key given twice is an error, not overwritten)."""
     axes = {}
     for it in items or []:
         k, v = _key_value(it, "--grid")
+        if k in axes:
+            raise UsageError(f"--grid {k}: given twice (give all its values in one --grid {k}=V1,V2,...)")
         axes[k] = [parse_value(x) for x in v.split(",") if x.strip()]
+        if not axes[k]:
+            raise UsageError(f"--grid {it!r}: no values")
     return axes
 
 
@@ -157,7 +170,16 @@ def spec_from_args(args) -> SweepSpec:
         raise UsageError("sweep: no flights: give FLIGHT files or --scenario NAME")
     if args.random and args.grid:
         raise UsageError("sweep: give --grid or --random, not both")
-    settings = random_settings(parse_random(args.random), args.samples, args.sample_seed) if args.random else grid(parse_grid(args.grid))
+    if not 1 <= args.samples <= MAX_SEEDS:
+        raise UsageError(f"--samples: must be in [1, {MAX_SEEDS:,}], got {args.samples}")
+    axes = parse_grid(args.grid)
+    size = 1
+    for v in axes.values():
+        size *= len(v)
+    n_settings = args.samples if args.random else size
+    if len(flights) * n_settings > MAX_RUNS:
+        raise UsageError(f"sweep: {len(flights):,} flights x {n_settings:,} settings is more than {MAX_RUNS:,} runs")
+    settings = random_settings(parse_random(args.random), args.samples, args.sample_seed) if args.random else grid(axes)
     if args.workers < 1:
         raise UsageError(f"--workers: must be >= 1, got {args.workers}")
     name = ", ".join(scen_names) or f"{len(flights)} files"

@@ -29,11 +29,18 @@ class PriorSettings:
 
 @dataclass
 class MotionSettings:
-    """The motion model of a log without IMU: constant velocity and body rate, both random walks."""
+    """The motion model of a log without IMU (constant velocity and body rate, both random walks),
+    and what both estimators assume across a gap: a stretch longer than ``max_gap_s`` with no
+    motion measurement (no IMU sample, or no frame in a log without IMU) is not dead-reckoned by
+    holding the last sample -- its motion is taken as unknown, white acceleration and rotation of
+    the ``gap_*`` densities, so the covariance grows as it should and the next tag pose decides."""
     accel_sigma: float = setting(0.25, 0, 1e3, lo_open=True)           # m/s²/sqrt(Hz): white acceleration
     alpha_sigma: float = setting(4.0, 0, 1e3, lo_open=True)            # rad/s²/sqrt(Hz): walk of the body rate
     omega_sigma: float = setting(0.02, 0, 100, lo_open=True)           # rad/s/sqrt(Hz): white rotation jitter
     prior_omega_sigma: float = setting(1.0, 0, 100, lo_open=True)      # rad/s: the body rate at the first frame
+    max_gap_s: float = setting(1.0, 0, 3600, lo_open=True)             # s: the longest hold bridged as measured
+    gap_accel_sigma: float = setting(3.0, 0, 1e3, lo_open=True)        # m/s²/sqrt(Hz): a quadrotor's motion, unmeasured
+    gap_omega_sigma: float = setting(1.0, 0, 100, lo_open=True)        # rad/s/sqrt(Hz)
 
 
 @dataclass

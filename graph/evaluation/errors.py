@@ -69,3 +69,26 @@ def _mahalanobis(e, C) -> float:
         return np.nan
     z = np.linalg.solve(L, e)
     return float(z @ z)
+
+
+def truth_misfit(result, first_s: float = 3.0, max_error_m: float = 0.5) -> str | None:
+    """Why the truth does not seem to belong to the flight, or None: most frames outside the
+    truth's time span, or the raw tag poses metres away from it over the first seconds (a Vicon
+    file of another flight: RMSE of metres, silently, otherwise)."""
+    truth, frames = result.flight.truth, result.frames
+    if truth is None or not frames:
+        return None
+    t = np.array([f.t for f in frames])
+    inside = (t >= truth.t[0]) & (t <= truth.t[-1])
+    if inside.mean() < 0.5:
+        return (f"only {100 * inside.mean():.0f} % of the frames lie in its span {truth.t[0]:.3f}-{truth.t[-1]:.3f} s "
+                f"(the flight: {t[0]:.3f}-{t[-1]:.3f} s)")
+    sel = [k for k, f in enumerate(frames) if f.tag_pose is not None and inside[k] and f.t <= t[0] + first_s]
+    if len(sel) < 5:
+        return None
+    tr = truth.at(t[sel])
+    d = np.array([frames[k].tag_pose.T_world_body[:3, 3] for k in sel]) - tr.p_world_body
+    err = float(np.nanmedian(np.linalg.norm(d, axis=1)))
+    if err > max_error_m:
+        return f"the tag poses of the first {first_s:g} s are {err:.2f} m from it (median)"
+    return None

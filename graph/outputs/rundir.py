@@ -206,10 +206,13 @@ class RunDir:
 
     def write_bytes(self, rel: str, data: bytes) -> Path:
         p = self.path(rel)
-        with open(p, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        try:
+            with open(p, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as e:              # a full disk, a quota: name the run's file, keep the earlier run
+            raise OutputError(f"{self.root}: cannot write {rel}: {e.strerror or e}") from None
         self._files[_clean_rel(rel)] = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
         return p
 

@@ -6,7 +6,7 @@ import logging
 import time
 from pathlib import Path
 
-from frontends.core.errors import FlightError
+from frontends.core.errors import FlightError, OutputError
 from graph.sweep.collect import SweepResult, collect
 from graph.sweep.spec import THREAD_ENV, FlightSpec, Scenario, SweepSpec
 from graph.sweep.task import _record_path, read_record, run_task, write_record
@@ -53,6 +53,10 @@ def run_sweep(spec: SweepSpec, out_dir, scheduler: str | None = None, n_workers:
     Interrupting (KeyboardInterrupt) keeps every finished run; calling again resumes.
     """
     out_dir = Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or (any(out_dir.iterdir()) and not (out_dir / "sweep.json").is_file())):
+        what = "is not a folder" if not out_dir.is_dir() else \
+            f"holds files that are not a sweep's ({', '.join(sorted(p.name for p in out_dir.iterdir())[:3])})"
+        raise OutputError(f"{out_dir}: sweep output folder {what}: choose an empty or new folder, or an earlier sweep's")
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
     from frontends.core.files import atomic_write_bytes
     from graph.outputs.contract import to_json

@@ -135,6 +135,9 @@ class Scenario:
             if k not in allowed:
                 raise ConfigError(f"scenario {self.trajectory}: unknown simulator option {k!r} "
                                   f"(allowed: {', '.join(sorted(allowed))})")
+        if self.level == "images":            # the values too, before any run (SimOptions declares their ranges)
+            from frontends.sim.simulate import SimOptions
+            SimOptions(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in self.options if "." not in k})
 
     @property
     def label(self) -> str:

@@ -137,7 +137,9 @@ class Ekf:
         self._run = {"pose": 0, "twist": 0}
         self._t: list[float] = []
         self._states: list[State | None] = []
-        self.stats = {"latency_s": [], "rejected": {"pose": 0, "twist": 0}, "reinit": 0, "imu_gaps": 0,
+        self._blind = False       # a gap (hold > [motion] max_gap_s) since the last tag pose
+        self.stats = {"latency_s": [], "rejected": {"pose": 0, "twist": 0}, "reinit": 0, "imu_gaps": 0, "gaps": 0,
+                      "restarts": 0,
                       "frames": 0, "waiting": 0}
         # Constants of the hot path.
         self._I15 = np.eye(15)
@@ -151,6 +153,11 @@ class Ekf:
         self._zero3 = np.zeros(3)
         sg, sa, sbg, sba = self.sig
         self._q_idx, self._q_basis = process_noise_basis(self.sig, has_imu)
+        # a hold longer than [motion] max_gap_s: its motion unmeasured (white acceleration and
+        # rotation of the gap densities on top of the hold's own noise)
+        mo = self.config.motion
+        self.max_gap_s, self._gap_sg2 = mo.max_gap_s, mo.gap_omega_sigma**2
+        self._qg_idx, self._qg_basis = process_noise_basis((mo.gap_omega_sigma, mo.gap_accel_sigma, 0.0, 0.0), False)
         self._g3 = tuple(self.g.tolist())
         self._gyro_R = np.zeros((6, 6))
         self._gyro_R[:3, :3] = sg**2 * I3
@@ -167,8 +174,19 @@ class Ekf:
                 return
             self._initialise(frame)
         else:
-            w_last, a_last = self._propagate(self._segments(frame))
+            segments = self._segments(frame)
+            self._blind |= any(seg[2] > self.max_gap_s for seg in segments)
+            w_last, a_last = self._propagate(segments)
             self.t = float(frame.t)
+            if self._blind:
+                # after a gap the attitude may be off by radians: a stacked update would linearise
+                # the twist there. Start again at the next tag pose (biases kept); until then
+                # only the honest, grown covariance.
+                if frame.tag_pose is not None:
+                    self._restart(frame)
+                self.stats["latency_s"].append(time.perf_counter() - t0)
+                self._states.append((float(frame.t), self.x.copy(), self.P.copy()))
+                return
             parts = []
             if self.variant == "filter1" and frame.tag_pose is not None:
                 parts.append(self._pose_part(frame.tag_pose))
@@ -243,6 +261,20 @@ class Ekf:
         if frame.imu is not None and not keep:
             self.last_sample = (frame.imu.gyro[-1], frame.imu.accel[-1])
 
+    def _restart(self, frame: Frame) -> None:
+        """After a gap: pose from the tag pose, velocity from the twist (else the propagated one
+        with its grown covariance), the biases (or, without IMU, the body rate) kept; the
+        cross-covariances of the old state dropped."""
+        x_old, P_old = self.x.copy(), self.P.copy()
+        self._initialise(frame)
+        tw = frame.twist
+        if tw is None:
+            self.x[V_], self.P[V_, V_] = x_old[V_], P_old[V_, V_]
+        if self.has_imu or tw is None:
+            self.x[9:], self.P[9:, 9:] = x_old[9:], P_old[9:, 9:]
+        self._blind = False
+        self.stats["restarts"] += 1
+
     def _segments(self, frame: Frame):
         """(gyro, accel, dt) holds covering [self.t, frame.t); gaps bridged by the last sample."""
         t_prev, t_now = self.t, float(frame.t)
@@ -293,6 +325,11 @@ class Ekf:
             c = sg2 * dt
             P.flat[self._q_idx] += self._q_basis @ (dt, dt * dt, dt * dt * dt, c * (1.0 + tp * tp), c * tp / cp,
                                                     c, c / (cp * cp), dt / total)
+            if dt > self.max_gap_s:              # unmeasured motion: the covariance says so
+                self.stats["gaps"] += 1
+                c = self._gap_sg2 * dt
+                P.flat[self._qg_idx] += self._qg_basis @ (dt, dt * dt, dt * dt * dt, c * (1.0 + tp * tp), c * tp / cp,
+                                                          c, c / (cp * cp), 0.0)
             # Mean: exact for the held sample (the smoother's preintegration does the same).
             E, Jl = _rodrigues(w[0] * dt, w[1] * dt, w[2] * dt, True)
             ax, ay, az = _mv(R, *_mv(Jl, *f))

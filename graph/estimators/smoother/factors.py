@@ -45,6 +45,11 @@ class _Builder:
         s = config.smoother
         self.params = noise.pim_params(config, has_imu)
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params)
+        # an interval with a hold longer than [motion] max_gap_s: its motion unmeasured
+        self.gap_params = noise.pim_params(config, has_imu, gap=True)
+        self.gap_pim = gtsam.PreintegratedCombinedMeasurements(self.gap_params)
+        self.max_gap_s = config.motion.max_gap_s
+        self.gaps = 0                      # intervals treated as unmeasured
         self.huber_k = s.huber_k
         self._huber = noise.huber(s.huber_k)
         self._dt_cov = None                # the interval the PIM's integration covariance is set for
@@ -83,12 +88,18 @@ class _Builder:
     def next(self, i: int, frame: Frame, t_prev: float, prev: _Nav, init_from_tag: bool = False):
         """Factors linking state i-1 (estimate ``prev``) to the new state i, and i's initial value."""
         dt = max(frame.t - t_prev, MIN_DT)
-        pim = self.pim
+        gap = _longest_hold(frame, t_prev, dt, self.has_imu) > self.max_gap_s
+        pim = self.gap_pim if gap else self.pim
         gbias = prev.gtsam_bias()
         pim.resetIntegrationAndSetBias(gbias)
-        if self._dt_cov is None or abs(dt - self._dt_cov) > 1e-9 * dt:   # a steady camera's frames share it
+        if gap:
+            self.gaps += 1
+            noise.set_integration_cov(self.gap_params, dt, None if self.has_imu else self.config.motion.gap_accel_sigma)
+            self._dt_cov = None
+        elif self._dt_cov is None or abs(dt - self._dt_cov) > 1e-9 * dt:   # a steady camera's frames share it
             noise.set_integration_cov(self.params, dt, None if self.has_imu else self.config.motion.accel_sigma)
             self._dt_cov = dt
+        self._active = pim
         if self.has_imu:
             self._integrate_imu(frame, t_prev, dt, prev.bias)
         else:
@@ -98,9 +109,9 @@ class _Builder:
         self._measurements(g, i, frame, dt)
         pred = pim.predict(gtsam.NavState(prev.pose, prev.v), gbias)
         pose, v = pred.pose(), pred.velocity()
-        if init_from_tag and frame.tag_pose is not None:
-            # Batch initialisation: anchor each guess on its own tag pose so dead reckoning cannot
-            # drift across a long flight; velocity from the twist where there is one.
+        if (init_from_tag or gap) and frame.tag_pose is not None:
+            # Batch initialisation (and after a gap): anchor each guess on its own tag pose so
+            # dead reckoning cannot drift; velocity from the twist where there is one.
             pose = noise.pose3(frame.tag_pose.T_world_body)
             if frame.twist is not None:
                 v = pose.rotation().matrix() @ frame.twist.v_body
@@ -128,7 +139,7 @@ class _Builder:
             if lead > 1e-9 and self.last_sample is not None:
                 self._hold(lead, bias)
                 covered += lead
-            noise.integrate(self.pim, imu, bias)
+            noise.integrate(self._active, imu, bias)
             covered += imu.t1 - imu.t0
             self.last_sample = (imu.gyro[-1], imu.accel[-1])
         rest = dt - covered
@@ -141,7 +152,18 @@ class _Builder:
     def _hold(self, dt: float, bias):
         from frontends.core.measurements import ImuSamples
         w, a = self.last_sample
-        noise.integrate(self.pim, ImuSamples(0.0, dt, [0.0], w[None], a[None]), bias)
+        noise.integrate(self._active, ImuSamples(0.0, dt, [0.0], w[None], a[None]), bias)
+
+
+def _longest_hold(frame: Frame, t_prev: float, dt: float, has_imu: bool) -> float:
+    """The longest stretch of [t_prev, t) without a motion measurement: the longest IMU sample
+    hold, the lead before the first sample and the rest after the last; without IMU the interval."""
+    imu = frame.imu
+    if not has_imu:
+        return dt
+    if imu is None:
+        return dt
+    return max(float(imu.dt.max()), imu.t0 - t_prev, (t_prev + dt) - imu.t1)
 
 
 def _nav_values(i: int, pose, v, gbias) -> gtsam.Values:

@@ -30,8 +30,10 @@ I3 = np.eye(3)
 # a constant-velocity model): a tight prior and a negligible walk.
 
 
-def pim_params(config: Config, has_imu: bool) -> gtsam.PreintegrationCombinedParams:
-    """Preintegration parameters.
+def pim_params(config: Config, has_imu: bool, gap: bool = False) -> gtsam.PreintegrationCombinedParams:
+    """Preintegration parameters (``gap``: for an interval with a hold longer than ``[motion]
+    max_gap_s``, whose motion is unmeasured: white acceleration and rotation of the ``gap_*``
+    densities instead of the IMU's or the motion model's).
 
     With IMU: gravity ``config.imu.gravity`` along -z (``MakeSharedU``), white-noise densities
     and bias random walks from ``config.imu``.
@@ -56,6 +58,9 @@ def pim_params(config: Config, has_imu: bool) -> gtsam.PreintegrationCombinedPar
         p.setAccelerometerCovariance(m.accel_sigma**2 * I3)
         p.setBiasOmegaCovariance(m.alpha_sigma**2 * I3)
         p.setBiasAccCovariance(FROZEN_ACCEL_BIAS_WALK**2 * I3)
+    if gap:
+        p.setGyroscopeCovariance(config.motion.gap_omega_sigma**2 * I3)
+        p.setAccelerometerCovariance(config.motion.gap_accel_sigma**2 * I3)
     set_integration_cov(p, 0.02, None if has_imu else config.motion.accel_sigma)
     return p
 

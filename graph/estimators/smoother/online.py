@@ -81,7 +81,8 @@ class Smoother:
     ``trajectory()`` -> the smoothed estimate of every frame so far (fixed-lag: each frame as
     last smoothed before it left the window). ``stats``: per-frame ``latency_s`` (update and
     estimate) and ``cov_s`` (marginal covariance), ``recovered`` updates, ``downweighted`` tag
-    poses (Huber), ``imu_gaps``, ``frames``, ``waiting`` (frames before the first tag pose).
+    poses (Huber), ``imu_gaps``, ``gaps`` (intervals longer than ``[motion] max_gap_s`` without a
+    motion measurement, taken as unmeasured), ``frames``, ``waiting`` (frames before the first tag pose).
     """
 
     def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, mode: str = "online",
@@ -188,6 +189,7 @@ class Smoother:
         self._last = nav
         self._count_downweighted(frame, nav)
         self.stats["imu_gaps"] = self._b.imu_gaps
+        self.stats["gaps"] = self._b.gaps
         self._online.append(nav.state(frame.t, self.has_imu))
 
     def estimate(self, with_cov: bool | None = None) -> State | None:
