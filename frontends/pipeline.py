@@ -246,7 +246,7 @@ def warm_up(calib, config: FrontendConfig | None = None) -> float:
     Returns the seconds it took."""
     t0 = time.perf_counter()
     cfg = config or FrontendConfig()
-    ids = np.arange(calib.tagmap.first_id, calib.tagmap.first_id + min(4, calib.tagmap.n_tags))
+    ids = calib.tagmap.ids[:4]
     X = calib.tagmap.corners_world(ids).reshape(-1, 3)
     T_world_cam = np.eye(4)
     T_world_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])          # looking down the world's -z

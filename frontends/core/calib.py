@@ -14,6 +14,7 @@ import numpy as np
 
 from scipy.spatial.transform import Rotation
 
+from frontends.core.board import Board, BoardGeometry, aruco_dictionary
 from frontends.core.errors import ConfigError
 from frontends.core.files import read_text
 from frontends.core.geometry import make_T
@@ -98,11 +99,13 @@ def course_T_body_cam(xyz=(-0.04, 0.0, -0.03), yaw: float = np.pi / 4) -> np.nda
 
 
 @dataclass(frozen=True)
-class TagMap:
+class TagMap(BoardGeometry):
     """A rectangular mat of square tags, ``id = rows * col + row`` (column-major).
 
     World frame: origin at the top-left corner of tag 0, x down a column of tags, y across the
     columns, z up. ``col_gaps`` adds extra spacing (m) before the given zero-based columns.
+    The board interface (``frontends.core.board.BoardGeometry``): tags drawn as cv2.aruco draws
+    them, upright, with a 1-bit border; any other board is a ``frontends.core.board.Board``.
     """
 
     rows: int = 12
@@ -129,12 +132,37 @@ class TagMap:
             raise ConfigError(f"tag map: col_gaps: at most 64 [column, gap_m] pairs with gaps in [0, 10] m, got {gaps!r}")
         if not isinstance(self.family, str):
             raise ConfigError(f"tag map: family must be a name like 'tag36h11', got {self.family!r}")
+        n_codes = aruco_dictionary(self.family).bytesList.shape[0]
+        if self.first_id + self.n_tags > n_codes:
+            raise ConfigError(f"tag map: ids {self.first_id}-{self.first_id + self.n_tags - 1} go beyond the "
+                              f"{n_codes} codes of {self.family}")
         object.__setattr__(self, "col_gaps", gaps)
         object.__setattr__(self, "_corners", self._all_corners())
 
     @property
     def n_tags(self) -> int:
         return self.rows * self.cols
+
+    # the board interface (frontends.core.board)
+    border_bits = 1
+    aruco_order = (4, 3, 2, 1)
+    name = "course mat"
+    table_key = "tagmap"
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self.first_id + np.arange(self.n_tags)
+
+    @property
+    def corners(self) -> np.ndarray:
+        return self._corners
+
+    def to_table(self) -> dict:
+        return {"rows": self.rows, "cols": self.cols, "tag_size": self.tag_size, "spacing": self.spacing,
+                "col_gaps": [list(g) for g in self.col_gaps], "family": self.family, "first_id": self.first_id}
+
+    def key(self) -> tuple:
+        return ("tagmap", self.rows, self.cols, self.tag_size, self.spacing, self.col_gaps, self.family, self.first_id)
 
     def contains(self, ids) -> np.ndarray:
         ids = np.asarray(ids)
@@ -180,7 +208,8 @@ class Calibration:
     """Everything the frontends and estimators assume about the sensors, resolved once per run.
 
     camera: the pinhole model. T_body_cam: the camera mount (camera in the body = IMU frame).
-    tagmap: the board. time_offset_imu_s = d: the IMU sample stored with stamp t was measured at
+    tagmap: the board (the course ``TagMap`` or any ``frontends.core.board.Board``: one interface,
+    ``BoardGeometry``). time_offset_imu_s = d: the IMU sample stored with stamp t was measured at
     t - d (images and truth are at their stamps). time_offset_twist_s = d: a twist stored with
     stamp t describes the motion at t - d (vision-estimate logs). ``sources``: which source gave
     each part (``resolve``), for the start-up log.
@@ -188,7 +217,7 @@ class Calibration:
 
     camera: Camera = field(default_factory=Camera)
     T_body_cam: np.ndarray = field(default_factory=course_T_body_cam)
-    tagmap: TagMap = field(default_factory=TagMap)
+    tagmap: BoardGeometry = field(default_factory=TagMap)
     time_offset_imu_s: float = 0.0
     time_offset_twist_s: float = 0.0
     sources: tuple = ()
@@ -200,6 +229,8 @@ class Calibration:
             raise ConfigError("calibration: T_body_cam must be a finite 4x4 rigid transform (rotation, "
                               "translation within 10 m)")
         object.__setattr__(self, "T_body_cam", T)
+        if not isinstance(self.tagmap, BoardGeometry):
+            raise ConfigError(f"calibration: tagmap must be a TagMap or a Board, got {type(self.tagmap).__name__}")
         for k in ("time_offset_imu_s", "time_offset_twist_s"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= MAX_TIME_OFFSET_S:
@@ -218,8 +249,7 @@ class Calibration:
         c, tm = self.camera, self.tagmap
         return {"camera": {"K": c.K.tolist(), "dist": c.dist.tolist(), "width_px": c.width_px, "height_px": c.height_px},
                 "extrinsics": {"T_body_cam": self.T_body_cam.tolist()},
-                "tagmap": {"rows": tm.rows, "cols": tm.cols, "tag_size": tm.tag_size, "spacing": tm.spacing,
-                           "col_gaps": [list(g) for g in tm.col_gaps], "family": tm.family, "first_id": tm.first_id},
+                tm.table_key: tm.to_table(),          # "tagmap" (the course mat's layout) or "board"
                 "time_offset_imu_s": self.time_offset_imu_s, "time_offset_twist_s": self.time_offset_twist_s}
 
     @classmethod
@@ -231,17 +261,25 @@ class Calibration:
         """This calibration with the parts a table gives replaced: ``{parameters_txt: PATH,
         camera: {K, dist, width_px, height_px}, extrinsics: {xyz, yaw} | {T_body_cam},
         tagmap: {rows, cols, tag_size, spacing, col_gaps, family, first_id},
-        time_offset_imu_s, time_offset_twist_s}`` (each optional; a course parameters.txt first,
-        the rest on top). ConfigError names ``source`` and the key."""
+        board: {file: PATH} | {ids, corners, family, border_bits, aruco_order, name},
+        file: PATH, time_offset_imu_s, time_offset_twist_s}`` (each optional; a course
+        parameters.txt first, then a calibration ``file`` of any format ``calibration_file``
+        reads, the rest on top). ConfigError names ``source`` and the key."""
         if not isinstance(d, dict):
             raise ConfigError(f"{source}: must be a table")
-        check_keys(d, {"camera", "extrinsics", "tagmap", "parameters_txt", "time_offset_imu_s", "time_offset_twist_s"},
-                   source)
+        check_keys(d, {"camera", "extrinsics", "tagmap", "board", "file", "parameters_txt", "time_offset_imu_s",
+                       "time_offset_twist_s"}, source)
+        if "tagmap" in d and "board" in d:
+            raise ConfigError(f"{source}: give tagmap (the course mat's layout) or board, not both")
         base = self
         if "parameters_txt" in d:
             if not isinstance(d["parameters_txt"], str):
                 raise ConfigError(f"{source}.parameters_txt: must be a path (a string), got {d['parameters_txt']!r}")
             base = base.patched(parameters_txt_dict(d["parameters_txt"]), d["parameters_txt"])
+        if "file" in d:
+            if not isinstance(d["file"], str):
+                raise ConfigError(f"{source}.file: must be a path (a string), got {d['file']!r}")
+            base = base.patched(calibration_file(d["file"]), d["file"])
         parts = dict(camera=base.camera, T_body_cam=base.T_body_cam, tagmap=base.tagmap,
                      time_offset_imu_s=base.time_offset_imu_s, time_offset_twist_s=base.time_offset_twist_s)
         given = set()
@@ -265,11 +303,14 @@ class Calibration:
                 given.add("T_body_cam")
             if "tagmap" in d:
                 t = _table(d["tagmap"], f"{source}.tagmap", {"rows", "cols", "tag_size", "spacing", "col_gaps", "family", "first_id"})
-                tm = parts["tagmap"]
+                tm = parts["tagmap"] if isinstance(parts["tagmap"], TagMap) else TagMap()
                 kw = {k: getattr(tm, k) for k in ("rows", "cols", "tag_size", "spacing", "col_gaps", "family", "first_id")}
                 kw.update(t)
                 kw["col_gaps"] = tuple(tuple(g) for g in kw["col_gaps"])
                 parts["tagmap"] = TagMap(**kw)
+                given.add("tagmap")
+            if "board" in d:
+                parts["tagmap"] = board_from_table(d["board"], f"{source}.board")
                 given.add("tagmap")
             for k in ("time_offset_imu_s", "time_offset_twist_s"):
                 if k in d:
@@ -294,12 +335,14 @@ class Calibration:
         """One line: what the run assumes and where each part came from."""
         src = dict(self.sources)
         c, tm = self.camera, self.tagmap
+        board = (f"{tm.rows}x{tm.cols} {tm.family} {tm.tag_size * 1e3:.0f} mm" if isinstance(tm, TagMap)
+                 else tm.describe())
         ypr = np.degrees(Rotation.from_matrix(self.T_body_cam[:3, :3]).as_euler("ZYX"))
         return (f"calibration: camera fx {c.K[0, 0]:.1f} {c.width_px}x{c.height_px}"
                 f"{' with distortion' if c.has_distortion else ''} ({src.get('camera', '?')}); "
                 f"T_body_cam xyz {np.round(self.T_body_cam[:3, 3], 4).tolist()} m, yaw/pitch/roll "
-                f"{np.round(ypr, 2).tolist()} deg ({src.get('T_body_cam', '?')}); board {tm.rows}x{tm.cols} "
-                f"{tm.family} {tm.tag_size * 1e3:.0f} mm ({src.get('tagmap', '?')}); time offsets imu "
+                f"{np.round(ypr, 2).tolist()} deg ({src.get('T_body_cam', '?')}); board {board} "
+                f"({src.get('tagmap', '?')}); time offsets imu "
                 f"{self.time_offset_imu_s * 1e3:.1f} ms ({src.get('time_offset_imu_s', '?')}), twist "
                 f"{self.time_offset_twist_s * 1e3:.1f} ms ({src.get('time_offset_twist_s', '?')})")
 
@@ -329,8 +372,45 @@ def _int(v, where: str, lo: int, hi: int) -> int:
 
 
 def calibration_file(path) -> dict:
-    """A calibration file (``--calib``) as a ``[calibration]`` table: a course parameters.txt."""
-    return parameters_txt_dict(path)
+    """A calibration file (``--calib FILE``, ``[calibration] file = ...``) as a ``[calibration]``
+    table, the format picked by content: a course ``parameters.txt`` (its ``[...]`` camera matrix,
+    ``XYZ`` and ``Yaw``), a Kalibr camchain-imucam YAML or an EuRoC camera ``sensor.yaml``
+    (``frontends.core.calibfiles``)."""
+    from frontends.core.calibfiles import yaml_calibration_table
+    from frontends.core.yamlfiles import load_yaml
+    text = read_text(path, "calibration", ConfigError, 2**20)
+    if re.search(r"XYZ\s*=\s*\[", text) and re.search(r"Yaw\s*=", text) and not re.search(r"^\s*cam\d+\s*:", text, re.M):
+        return parameters_txt_dict(path)
+    try:
+        data = load_yaml(path, "calibration file")
+    except ConfigError as e:
+        why = str(e)[len(f"{path}: "):] if str(e).startswith(f"{path}: ") else str(e)
+        raise ConfigError(f"{path}: not a course parameters file (a [...] camera matrix, XYZ = [...], Yaw = ...) "
+                          f"nor a Kalibr or EuRoC calibration YAML ({why})") from None
+    return yaml_calibration_table(path, data=data)
+
+
+def board_from_table(t, where: str = "board") -> BoardGeometry:
+    """The ``board`` table of a ``[calibration]`` section: ``{file = PATH}`` (a board file,
+    ``frontends.core.boardfiles``) or the explicit form ``Board.to_table`` writes."""
+    if not isinstance(t, dict):
+        raise ConfigError(f"{where}: must be a table, got {t!r}")
+    if "file" in t:
+        check_keys(t, {"file"}, where)
+        from frontends.core.boardfiles import read_board_file
+        if not isinstance(t["file"], str):
+            raise ConfigError(f"{where}.file: must be a path (a string), got {t['file']!r}")
+        return read_board_file(t["file"])
+    check_keys(t, {"ids", "corners", "family", "border_bits", "aruco_order", "name"}, where)
+    for k in ("ids", "corners"):
+        if k not in t:
+            raise ConfigError(f"{where}.{k}: missing (or give file = PATH)")
+    try:
+        return Board.from_table(t)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
 
 
 def parameters_txt_dict(path) -> dict:

@@ -139,7 +139,7 @@ def _visible(T_world_body: np.ndarray, calib) -> np.ndarray:
     """(N,) True where at least one tag lies fully in the image."""
     T_world_cam = T_world_body @ calib.T_body_cam
     T_cam_world = inv_T(T_world_cam)
-    corners = calib.tagmap.corners_world(np.arange(calib.tagmap.n_tags) + calib.tagmap.first_id)[:, 1:]  # (n,4,3)
+    corners = calib.tagmap.corners[:, 1:]  # (n,4,3)
     pts = corners.reshape(-1, 3)
     p_cam = np.einsum("nij,mj->nmi", T_cam_world[:, :3, :3], pts) + T_cam_world[:, None, :3, 3]
     cam = calib.camera

@@ -11,7 +11,8 @@ pinhole canvas and ``cv2.remap``s it through a precomputed map.
 Orientation (DATA.md): a tag is drawn upright with its top edge at x0 (world x down the mat, y to
 the right), so the marker image's rows run along world x and its columns along world y. The
 marker's top-left, top-right, bottom-right, bottom-left corners -- the order in which cv2.aruco
-returns corners -- are the tag's p4, p3, p2, p1.
+returns corners -- are the tag's p4, p3, p2, p1. Any other board (``frontends.core.board``) is
+drawn as its ``aruco_order`` says, with its border width (``frontends.sim.board_texture``).
 
 Pixel convention: OpenCV's (integer coordinates are pixel centres), the same as the zero-indexed
 calibration.
@@ -23,8 +24,10 @@ import threading
 import cv2
 import numpy as np
 
+from frontends.core.board import aruco_dictionary as _board_dictionary
 from frontends.core.calib import Calibration
 from frontends.core.geometry import inv_T
+from frontends.sim.board_texture import paint_board
 
 TEXEL_M = 0.001          # level-0 texel size (m): every course dimension is a whole number of mm
 MAT_MARGIN_M = 0.10      # white paper beyond the outermost tags
@@ -33,11 +36,8 @@ N_LEVELS = 6             # mip levels: 1, 2, 4, ..., 32 mm per texel
 
 
 def aruco_dictionary(family: str = "tag36h11"):
-    names = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11, "tag25h9": cv2.aruco.DICT_APRILTAG_25h9,
-             "tag16h5": cv2.aruco.DICT_APRILTAG_16h5, "tag36h10": cv2.aruco.DICT_APRILTAG_36h10}
-    if family not in names:
-        raise ValueError(f"tag family {family!r} has no cv2.aruco dictionary (known: {', '.join(names)})")
-    return cv2.aruco.getPredefinedDictionary(names[family])
+    """The cv2.aruco dictionary of a tag family (``frontends.core.board.aruco_dictionary``)."""
+    return _board_dictionary(family)
 
 
 class MatRenderer:
@@ -61,24 +61,18 @@ class MatRenderer:
 
     # ---- textures (built once) -------------------------------------------------------------
     def _mat_texture(self):
-        tm = self.calib.tagmap
-        corners = tm._corners  # (n, 5, 3) world, p0..p4
-        x_min, y_min = -MAT_MARGIN_M, -MAT_MARGIN_M
-        x_max, y_max = tm.extent
+        board = self.calib.tagmap
+        (x_lo, y_lo, _), (x_max, y_max, _) = board.bounds
+        # the paper's corner on a whole number of texels (0 for the course mat's tag 0)
+        x_min = np.floor((x_lo - MAT_MARGIN_M) / TEXEL_M) * TEXEL_M
+        y_min = np.floor((y_lo - MAT_MARGIN_M) / TEXEL_M) * TEXEL_M
         align = 2 ** (N_LEVELS - 1)  # every level an exact 2x downsample of the one before
         rows = int(np.ceil((x_max + MAT_MARGIN_M - x_min) / TEXEL_M / align)) * align
         cols = int(np.ceil((y_max + MAT_MARGIN_M - y_min) / TEXEL_M / align)) * align
+        if rows * cols > 2**28:
+            raise ValueError(f"board {board.name}: {rows * TEXEL_M:.0f} x {cols * TEXEL_M:.0f} m is too large to render")
         tex = np.full((rows, cols), PAPER, np.uint8)
-        side = int(round(tm.tag_size / TEXEL_M))
-        d = aruco_dictionary(tm.family)
-        # Tags whose size or position is not a whole number of texels are still drawn (resized
-        # marker, nearest texel): only the course layout is exact, which the tests rely on.
-        for k in range(tm.n_tags):
-            marker = cv2.aruco.generateImageMarker(d, tm.first_id + k, side, borderBits=1)
-            x0, y0 = corners[k, 4, 0], corners[k, 4, 1]   # p4: top-left = (x0, y0)
-            r0 = int(round((x0 - x_min) / TEXEL_M))
-            c0 = int(round((y0 - y_min) / TEXEL_M))
-            tex[r0:r0 + side, c0:c0 + side] = np.where(marker > 127, PAPER, INK)
+        paint_board(tex, board, x_min, y_min, TEXEL_M, INK, PAPER)
         levels = [tex]
         for _ in range(N_LEVELS - 1):
             t = levels[-1]
@@ -207,7 +201,7 @@ def get_renderer(calib: Calibration | None = None) -> MatRenderer:
     """A renderer for ``calib``, built once per process and calibration (the texture is ~15 MB)."""
     calib = calib if calib is not None else Calibration.default()
     cam, tm = calib.camera, calib.tagmap
-    key = (cam.K.tobytes(), cam.dist.tobytes(), cam.width_px, cam.height_px, tm)
+    key = (cam.K.tobytes(), cam.dist.tobytes(), cam.width_px, cam.height_px, tm.key())
     with _LOCK:
         r = _CACHE.get(key)
         if r is None:

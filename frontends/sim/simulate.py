@@ -19,8 +19,9 @@ course MAT file atomically; ``studentdata_dict(flight)`` gives the dict it passe
 
 Models. Packet times: 20 ms gaps with 8 % jitter, occasional late frames (a long gap followed by
 a short one, down to 3 ms) and missed frames (up to 52 ms), as in the real logs. IMU: one sample
-per packet at the packet time, ``omega_body + b_g + n_g`` and ``f_body + b_a + n_a``; white noise
-with the per-sample sigma ``sigma_c / sqrt(dt)`` for the nominal sample period dt = 1/rate (the
+per packet at the packet time (with ``imu_rate_hz``: a stream at its own rate from t_0 on, as EuRoC
+folders and ROS bags carry it, ``frontends.sim.imu``), ``omega_body + b_g + n_g`` and
+``f_body + b_a + n_a``; white noise with the per-sample sigma ``sigma_c / sqrt(dt)`` for the nominal sample period dt = 1/rate (the
 sensor's own bandwidth does not depend on when the packet is sent), biases a random walk with
 increments ``N(0, walk_c^2 dt_k)`` over the actual gaps. Tags: every tag with all five points in
 front of the camera and inside the image by ``margin_px`` is detected; its p0..p4 are the
@@ -64,6 +65,7 @@ class SimOptions:
     blur_sigma_px: float = 0.7           # Gaussian optical blur of rendered images (px)
     image_noise: float = 2.0             # white sensor noise of rendered images (grey levels)
     imu: bool = True                     # IMU samples in the packets
+    imu_rate_hz: float = 0.0             # > 0: the IMU at its own rate and clock (EuRoC, bags); 0: one per packet
     imu_noise: ImuNoise = field(default_factory=ImuNoise)   # continuous-time densities
     gyro_bias0: tuple = (0.004, -0.003, 0.002)   # initial gyro bias (rad/s)
     accel_bias0: tuple = (0.05, -0.03, 0.04)     # initial accelerometer bias (m/s²)
@@ -97,6 +99,9 @@ class SimOptions:
             raise FlightError(f"simulate: euler must be 'ZYX' or 'ZXY', got {self.euler!r}")
         if isinstance(self.imu_noise, dict):
             self.imu_noise = ImuNoise(**self.imu_noise)
+        if not 0.0 <= self.imu_rate_hz <= 10000.0:
+            raise FlightError(f"simulate: imu_rate_hz must be 0 (one sample per packet) or a rate up to 10 kHz, "
+                              f"got {self.imu_rate_hz}")
         if self.off_mat is not None:
             self.off_mat = tuple(float(x) for x in self.off_mat)
             if len(self.off_mat) != 2 or not self.off_mat[0] <= self.off_mat[1]:
@@ -133,7 +138,7 @@ def _project_all(calib: Calibration, T_world_cam: np.ndarray, margin_px: float, 
     """Project every tag's p0..p4 into every frame: (N, n_tags, 5, 2) pixels and (N, n_tags)
     visibility (all five points in front and inside the image)."""
     tm, cam = calib.tagmap, calib.camera
-    P = tm._corners.reshape(-1, 3)                           # (n_tags*5, 3) world
+    P = tm.corners.reshape(-1, 3)                            # (n_tags*5, 3) world
     T_cw = inv_T(T_world_cam)                                # (N, 4, 4)
     p_cam = np.einsum("nij,mj->nmi", T_cw[:, :3, :3], P) + T_cw[:, None, :3, 3]
     N, M = p_cam.shape[:2]
@@ -193,6 +198,13 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
         # the trajectory's gravity is what the IMU feels; the file's g unit uses ImuNoise.gravity
         accel = smp.accel_body + bias_a + sig_a * white[1]
     rpy = R_to_euler(smp.R_world_body, opts.euler) + opts.rpy_noise_rad * r_rpy.standard_normal((n_all, 3))
+    own = None
+    if opts.imu and opts.imu_rate_hz > 0:
+        # the IMU on its own clock and rate (frontends.sim.imu), from its own random stream
+        from frontends.sim.imu import imu_times, simulate_imu
+        t_imu = imu_times(max(t_all[0] - 1.0 / opts.imu_rate_hz, 0.0), t_all[-1], opts.imu_rate_hz)
+        own = simulate_imu(traj, t_imu, noise, opts.gyro_bias0, opts.accel_bias0,
+                           np.random.default_rng(np.random.SeedSequence(opts.seed, spawn_key=(6,))))
 
     # ---- tags ------------------------------------------------------------------------------
     # in blocks of frames: one block of 2000 frames x 108 tags x 5 points is ~30 MB per array
@@ -204,7 +216,7 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
         vis[(t_all >= opts.off_mat[0]) & (t_all <= opts.off_mat[1])] = False
     vis[dropped] = False
     noisy = px + opts.pixel_noise_px * r_px.standard_normal(px.shape)
-    all_ids = tm.first_id + np.arange(tm.n_tags)
+    all_ids = tm.ids
     tags, wrong_masks = [], []
     for k in range(n_all):
         idx = np.flatnonzero(vis[k])
@@ -254,6 +266,10 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
         "dropped_tags": [],
         "packets_before_truth": int(np.sum(t_all[sel] < truth.t[0])),
     }
+    if own is not None:        # the true biases at the packets, the per-sample sigmas of the stream
+        interp = lambda b: np.column_stack([np.interp(t_all[sel], own.t, b[:, i]) for i in range(3)])
+        meta.update(bias_gyro=interp(own.bias_gyro), bias_accel=interp(own.bias_accel),
+                    imu_sigma_gyro=own.sigma_gyro, imu_sigma_accel=own.sigma_accel)
     meta = {k: v for k, v in meta.items() if v is not None}
     meta["packet_arrays"] = [k for k in ("bias_gyro", "bias_accel", "true_p_world_body", "true_R_world_body",
                                          "true_v_world", "true_omega_body", "true_accel_body", "wrong_id_mask")
@@ -261,6 +277,7 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
     return Flight(
         name=f"sim-{traj.name}", t=t_all[sel], tags=[tags[k] for k in sel], calib=calib,
         images=None if images is None else [images[k] for k in sel],
-        imu=None if gyro is None else ImuData(t_all[sel], gyro[sel], accel[sel]), rpy=rpy[sel], truth=truth,
+        imu=(ImuData(own.t, own.gyro, own.accel) if own is not None else
+             None if gyro is None else ImuData(t_all[sel], gyro[sel], accel[sel])), rpy=rpy[sel], truth=truth,
         skipped=skipped, meta=meta,
     )

@@ -1,22 +1,22 @@
-"""AprilTag (36h11) detection in camera images, for logs that carry images but no detections.
+"""AprilTag detection in camera images, for logs that carry images but no detections.
 
-``cv2.aruco`` with its AprilTag 36h11 dictionary and sub-pixel corner refinement. Its corners
-come in the marker's own order top-left, top-right, bottom-right, bottom-left (as the marker is
-drawn). The mat's tags are drawn upright with their top edge at x0 (DATA.md), so marker
-top-left = p4, top-right = p3, bottom-right = p2, bottom-left = p1; p0 is the intersection of the
-diagonals (the projective centre: the image of the tag centre, unlike the corner mean).
+``cv2.aruco`` with the board's dictionary (the course mat: AprilTag 36h11) and border width, and
+sub-pixel corner refinement. Its corners come in the marker's own order top-left, top-right,
+bottom-right, bottom-left (as the marker is drawn); the board says which of p1..p4 each is
+(``aruco_order``, ``frontends.core.board``). The mat's tags are drawn upright with their top edge
+at x0 (DATA.md), so marker top-left = p4, top-right = p3, bottom-right = p2, bottom-left = p1;
+p0 is the intersection of the diagonals (the projective centre: the image of the tag centre,
+unlike the corner mean).
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
+from frontends.core.board import aruco_dictionary
 from frontends.core.flight import Tags
 
 __all__ = ["detect_tags", "make_detector", "diagonal_centre"]
-
-# aruco corner index for p1..p4 (p1 = bottom-left = aruco 3, ..., p4 = top-left = aruco 0)
-_P1_TO_P4 = np.array([3, 2, 1, 0])
 
 _DETECTORS: dict = {}
 
@@ -63,12 +63,14 @@ _MIN_PERIMETER_RATE = 0.15
 _BIT_MARGIN_RATE = 0.3
 
 
-def make_detector(refine: str = "subpix",
-                  thresh_win_px: int = _THRESH_WIN_PX) -> cv2.aruco.ArucoDetector:
-    """An ArucoDetector for tag36h11. refine: 'subpix' (cornerSubPix on the detected corners),
-    'apriltag' (aruco's AprilTag-style edge refinement) or 'none'. thresh_win_px: the one
-    adaptive threshold window (odd, >= 3; see the notes above)."""
+def make_detector(refine: str = "subpix", thresh_win_px: int = _THRESH_WIN_PX, family: str = "tag36h11",
+                  border_bits: int = 1) -> cv2.aruco.ArucoDetector:
+    """An ArucoDetector for a tag family (a board's ``family`` and ``border_bits``). refine:
+    'subpix' (cornerSubPix on the detected corners), 'apriltag' (aruco's AprilTag-style edge
+    refinement) or 'none'. thresh_win_px: the one adaptive threshold window (odd, >= 3; see the
+    notes above)."""
     params = cv2.aruco.DetectorParameters()
+    params.markerBorderBits = int(border_bits)
     params.adaptiveThreshWinSizeMin = thresh_win_px
     params.adaptiveThreshWinSizeMax = thresh_win_px
     params.minMarkerPerimeterRate = _MIN_PERIMETER_RATE
@@ -85,8 +87,7 @@ def make_detector(refine: str = "subpix",
     params.cornerRefinementWinSize = 8
     params.cornerRefinementMaxIterations = 30
     params.cornerRefinementMinAccuracy = 0.01
-    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    return cv2.aruco.ArucoDetector(dictionary, params)
+    return cv2.aruco.ArucoDetector(aruco_dictionary(family), params)
 
 
 def diagonal_centre(p1234: np.ndarray) -> np.ndarray:
@@ -107,7 +108,7 @@ def diagonal_centre(p1234: np.ndarray) -> np.ndarray:
 
 
 def detect_tags(image, calib, detector: cv2.aruco.ArucoDetector | None = None) -> Tags:
-    """Detect the mat's tags in one image -> ``Tags`` (ids (n,), corners_px (n, 5, 2) p0..p4).
+    """Detect the board's tags in one image -> ``Tags`` (ids (n,), corners_px (n, 5, 2) p0..p4).
 
     image: (H, W) uint8 grey (RGB and other dtypes are converted). Ids that are not on the mat
     (``calib.tagmap``) are dropped; so are duplicate ids (both copies: one of them is wrong and
@@ -121,12 +122,16 @@ def detect_tags(image, calib, detector: cv2.aruco.ArucoDetector | None = None) -
         img = np.clip(img, 0, 255).astype(np.uint8)
     if detector is not None:
         return _tags(*detector.detectMarkers(img)[:2], calib)
-    if not _DETECTORS:
-        _DETECTORS["default"] = make_detector()
-        _DETECTORS["fallback"] = make_detector(thresh_win_px=_FALLBACK_WIN_PX)
-    tags = _tags(*_DETECTORS["default"].detectMarkers(img)[:2], calib)
+    board = calib.tagmap
+    key = (board.family, board.border_bits)
+    if key not in _DETECTORS:      # one pair per tag family and border width
+        _DETECTORS[key] = (make_detector(family=board.family, border_bits=board.border_bits),
+                           make_detector(thresh_win_px=_FALLBACK_WIN_PX, family=board.family,
+                                         border_bits=board.border_bits))
+    default, fallback = _DETECTORS[key]
+    tags = _tags(*default.detectMarkers(img)[:2], calib)
     if len(tags) == 0:
-        tags = _tags(*_DETECTORS["fallback"].detectMarkers(img)[:2], calib)
+        tags = _tags(*fallback.detectMarkers(img)[:2], calib)
     return tags
 
 
@@ -147,7 +152,7 @@ def _tags(corners, ids, calib) -> Tags:
     if not keep.any():
         return Tags.empty()
     ids, quads = ids[keep], quads[keep]
-    p1234 = quads[:, _P1_TO_P4]
+    p1234 = quads[:, calib.tagmap.p_index_of_aruco]
     out = np.empty((len(ids), 5, 2))
     out[:, 0] = diagonal_centre(p1234)
     out[:, 1:] = p1234

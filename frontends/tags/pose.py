@@ -217,14 +217,18 @@ def _pose_world_body(R_cw, p_cw, T_cam_body):
 class _Constants:
     """What every frame of one calibration shares (``_constants``)."""
 
-    __slots__ = ("calib", "X_centre", "X_corners", "lo", "hi", "fx", "fy", "focal", "T_body_cam",
+    __slots__ = ("calib", "X_centre", "X_corners", "lo", "hi", "holes", "fx", "fy", "focal", "T_body_cam",
                  "T_cam_body", "R_cb", "t_cb")
 
     def __init__(self, calib):
         self.calib = calib                        # keeps id(calib) from being reused while cached
         tagmap, cam = calib.tagmap, calib.camera
-        self.lo, self.hi = tagmap.first_id, tagmap.first_id + tagmap.n_tags
-        X = np.ascontiguousarray(tagmap.corners_world(np.arange(self.lo, self.hi)), dtype=float)  # (n_tags, 5, 3)
+        ids = tagmap.ids                          # sorted; a board's may have holes (NaN rows here)
+        self.lo, self.hi = int(ids[0]), int(ids[-1]) + 1
+        self.holes = len(ids) != self.hi - self.lo
+        X = np.full((self.hi - self.lo, 5, 3), np.nan)
+        X[ids - self.lo] = tagmap.corners                                    # (n_ids, 5, 3) by id - lo
+        X = np.ascontiguousarray(X)
         self.X_centre, self.X_corners = X, np.ascontiguousarray(X[:, 1:])
         self.focal = np.array([cam.K[0, 0], cam.K[1, 1]])
         self.fx, self.fy = float(cam.K[0, 0]), float(cam.K[1, 1])
@@ -291,11 +295,11 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
     notes = []
     n_off = 0
     try:   # all ids on the mat: two calls (an id past the end makes take raise)
-        if np.minimum.reduce(ids) < C.lo:
+        if np.minimum.reduce(ids) < C.lo or C.holes:
             raise IndexError
         Xw = table.take(ids - C.lo if C.lo else ids, 0)        # (n, m, 3)
     except IndexError:
-        off = (ids < C.lo) | (ids >= C.hi)              # ~TagMap.contains(ids)
+        off = ~np.asarray(calib.tagmap.contains(ids), bool)
         n_off = int(np.count_nonzero(off))
         notes.append(f"dropped id(s) {ids[off].tolist()} (not on the mat)")
         ids, corners = ids[~off], corners[~off]
