@@ -192,7 +192,8 @@ class Flight:
             self,
             t=self.t[idx],
             tags=[self.tags[i] for i in idx],
-            images=None if self.images is None else [self.images[i] for i in idx],
+            images=None if self.images is None else self.images.take(idx) if hasattr(self.images, "take")
+            else [self.images[i] for i in idx],         # (images read when needed: take, not load)
             rpy=take(self.rpy),
             vision=vision, skipped=list(self.skipped), meta=meta,
         )

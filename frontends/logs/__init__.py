@@ -6,7 +6,13 @@ reads it into a ``Flight``. ``read_flight`` tries the formats of ``FORMATS`` in 
 
 - course MAT files (``studentdata``: a ``data`` struct array; course vision-estimate files:
   ``time position angle linearVel angVel``), one MAT load shared by both;
-- the project's own ``.npz`` (``frontends.logs.npz``).
+- the project's own ``.npz`` (``frontends.logs.npz``);
+- EuRoC/ASL folders (``frontends.logs.euroc``: a folder holding ``mav0/``, or ``mav0/`` itself);
+- ROS 2 bag folders (``metadata.yaml``) and ROS 1 ``.bag`` files (their ``#ROSBAG V2.0`` magic),
+  ``frontends.logs.rosbag``; ``topics`` (``--topics``) names topics by role.
+
+A format that takes reader options (``LogFormat.options``) gets them from ``read_flight(...,
+options=)``; an option given for a format that has none of that name is a UsageError.
 
 The calibration of the flight is resolved once, here, in the order of ``frontends.core.calib.
 resolve``: the defaults, the log's own (formats that store one), then ``calib_patches`` -- by
@@ -15,16 +21,18 @@ its sniff and read, and an entry in ``FORMATS``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 from frontends.config import FrontendConfig
 from frontends.core.calib import Calibration
-from frontends.core.errors import FlightError
+from frontends.core.errors import FlightError, UsageError
 from frontends.core.flight import Flight
 from frontends.logs.matfile import _head, _loadmat
+from frontends.logs.euroc import read_euroc, sniff_euroc
 from frontends.logs.npz import load_flight
+from frontends.logs.rosbag import read_bag, sniff_ros1, sniff_ros2
 from frontends.logs.studentdata import read_studentdata
 from frontends.logs.vision import VISION_KEYS, read_vision
 
@@ -34,6 +42,7 @@ class LogFormat:
     name: str
     sniff: Callable[[Path, bytes], bool]
     read: Callable[..., Flight]
+    options: tuple = field(default=())       # reader options it takes (``read_flight(options=)``)
 
 
 def _read_mat(path, truth=None, config=None, calib_patches=()) -> Flight:
@@ -46,8 +55,18 @@ def _read_mat(path, truth=None, config=None, calib_patches=()) -> Flight:
     raise FlightError(f"{path}: data: no 'data' variable and not a vision-estimate file (variables found: {found})")
 
 
+def _unknown_folder(path, **_):
+    inside = sorted(p.name for p in Path(path).iterdir())[:8]
+    raise FlightError(f"{path}: is a directory, but neither an EuRoC/ASL log (no mav0/ inside) nor a ROS 2 bag "
+                      f"(no metadata.yaml); found: {', '.join(inside) or 'nothing'}")
+
+
 FORMATS: list[LogFormat] = [
     LogFormat("tagsmooth .npz", lambda p, head: head.startswith(b"PK"), load_flight),
+    LogFormat("EuRoC/ASL folder", sniff_euroc, read_euroc),
+    LogFormat("ROS 2 bag", sniff_ros2, read_bag, ("topics",)),
+    LogFormat("ROS 1 bag", sniff_ros1, read_bag, ("topics",)),
+    LogFormat("a folder", lambda p, head: p.is_dir(), _unknown_folder),
     # the course format is the default: anything no other format claims is read as a MAT file,
     # whose reader says what is wrong with it (no MAT header, MATLAB v7.3, ...)
     LogFormat("course MAT (studentdata, vision estimates)", lambda p, head: True, _read_mat),
@@ -64,18 +83,23 @@ def calibration_patches(config: FrontendConfig | None, extra=(), source: str | N
 
 
 def read_flight(path, truth=None, config: FrontendConfig | None = None, calib_patches=None,
-                calib: Calibration | None = None) -> Flight:
+                calib: Calibration | None = None, options: dict | None = None) -> Flight:
     """Read any supported flight log. ``truth``: None, a Vicon file path or a ``Truth``; it
     replaces the log's own. ``calib_patches``: the calibration sources after the log's own
     (default: ``calibration_patches(config)``); ``calib``: a whole calibration to use instead of
-    the log's (tests, library callers), applied last."""
+    the log's (tests, library callers), applied last. ``options``: reader options (``topics``
+    for bags), None values ignored."""
     path = Path(path)
     patches = calibration_patches(config) if calib_patches is None else list(calib_patches)
     if calib is not None:
         patches.append(("given", calib.to_dict()))
     head = b"" if path.is_dir() else _head(path)
+    options = {k: v for k, v in (options or {}).items() if v is not None}
     for fmt in FORMATS:
         if fmt.sniff(path, head):
-            return fmt.read(path, truth=truth, config=config, calib_patches=patches)
+            extra = set(options) - set(fmt.options)
+            if extra:
+                raise UsageError(f"--{sorted(extra)[0]} applies to ROS bags, and {path} is read as {fmt.name}")
+            return fmt.read(path, truth=truth, config=config, calib_patches=patches, **options)
     raise FlightError(f"{path}: file: not a flight log this version reads "
                       f"(formats: {'; '.join(f.name for f in FORMATS)})")
