@@ -13,9 +13,11 @@ from frontends.config import FlowConfig, FrontendConfig, ImuNoise, MeasurementNo
 from frontends.core.errors import ConfigError
 from frontends.core.settings import changed, check_keys, check_section, load_toml, section_from_dict
 from graph.estimators.settings import EkfSettings, MotionSettings, PriorSettings, SmootherSettings
+from graph.evaluation.truthnoise import TruthSettings
 
 SECTIONS = {"tagpose": TagPoseConfig, "flow": FlowConfig, "imu": ImuNoise, "noise": MeasurementNoise,
-            "prior": PriorSettings, "motion": MotionSettings, "smoother": SmootherSettings, "ekf": EkfSettings}
+            "prior": PriorSettings, "motion": MotionSettings, "smoother": SmootherSettings, "ekf": EkfSettings,
+            "truth": TruthSettings}
 # keys that moved (the message says where to)
 MOVED = {f"{s}.{a}": f"{b}" for s in ("smoother", "ekf") for a, b in (
     ("const_vel_accel_sigma", "motion.accel_sigma"), ("const_vel_alpha_sigma", "motion.alpha_sigma"),
@@ -31,6 +33,7 @@ class Config(FrontendConfig):
     motion: MotionSettings = field(default_factory=MotionSettings)
     smoother: SmootherSettings = field(default_factory=SmootherSettings)
     ekf: EkfSettings = field(default_factory=EkfSettings)
+    truth: TruthSettings = field(default_factory=TruthSettings)    # the evaluation's view of the truth
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "config") -> "Config":

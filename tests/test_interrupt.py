@@ -89,7 +89,8 @@ def leftovers(root: Path) -> list:
 def assert_complete_run(out: Path, estimators):
     m = json.loads((out / "metrics.json").read_text())
     assert sorted(m["estimates"]) == sorted(estimators)
-    assert sorted(p.stem for p in (out / "trajectories").iterdir()) == sorted(estimators)
+    # the contract's CSVs (beside them: TUM, covariance and truth files, DESIGN.md's additions)
+    assert sorted(p.stem for p in (out / "trajectories").glob("*.csv") if p.stem != "truth") == sorted(estimators)
     for name in estimators:
         lines = (out / "trajectories" / f"{name}.csv").read_text().splitlines()
         assert lines[0] == graph.outputs.contract.CSV_HEADER and len(lines) - 1 == m["estimates"][name]["frames_total"]

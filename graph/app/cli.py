@@ -42,10 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run vision, EKF, online and offline smoother on one flight; write "
                                    "trajectories/*.csv, metrics.json, figures and report.html.")
     r.add_argument("flight", nargs="?", help="course studentdata .mat, vision-estimate .mat (with --truth), "
-                                             "or tagsmooth .npz; default: the embedded demo flight")
-    r.add_argument("--truth", help="Vicon file for a vision-estimate flight")
+                                             "tagsmooth .npz, EuRoC/ASL folder (holding mav0/), ROS 2 bag folder "
+                                             "or ROS 1 .bag; default: the embedded demo flight")
+    r.add_argument("--truth", help="Vicon file for a vision-estimate flight (replaces a log's own truth)")
     r.add_argument("--config", help="TOML configuration (see README: configuration)")
-    r.add_argument("--calib", help="course parameters.txt to use instead of the default calibration")
+    r.add_argument("--calib", help="calibration file: course parameters.txt, Kalibr camchain-imucam YAML or "
+                                   "EuRoC cam0/sensor.yaml (over the log's own and [calibration])")
+    r.add_argument("--board", help="tag board file: Kalibr aprilgrid YAML, TagSLAM YAML or a tag list "
+                                   "(default: the course mat)")
+    r.add_argument("--topics", help="ROS bag topics by role, e.g. image=/cam0/image_raw,imu=/imu0"
+                                    "[,camera_info=...,truth=...] (needed when a role has several)")
+    r.add_argument("--bag", metavar="OUT", help="also write the estimates and the truth as nav_msgs/Odometry "
+                                                "with covariance: a ROS 2 bag folder (mcap), or ROS 1 if OUT ends in .bag")
     r.add_argument("--out", default="tagsmooth-out", help="output directory (default: %(default)s)")
     r.add_argument("--mode", choices=("online", "offline", "both"), default="both")
     r.add_argument("--estimators", nargs="+", metavar="NAME",
@@ -53,10 +61,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t0", type=float, default=None, help="start time (s, log clock)")
     r.add_argument("--t1", type=float, default=None, help="end time (s, log clock)")
 
-    s = sub.add_parser("simulate", help="write a synthetic flight in the course studentdata format",
-                       description="Simulate a flight over the mat and write it as a course studentdata .mat "
-                                   "(with Vicon truth inside), or as a tagsmooth .npz.")
-    s.add_argument("out", help="output file (.mat: course format; .npz: tagsmooth format)")
+    s = sub.add_parser("simulate", help="write a synthetic flight (course .mat, .npz, EuRoC folder, ROS bags)",
+                       description="Simulate a flight over the mat (or --board) and write it, with its truth, as a "
+                                   "course studentdata .mat, a tagsmooth .npz, an EuRoC/ASL folder, a ROS 1 .bag or "
+                                   "a ROS 2 bag folder (--format ros2).")
+    s.add_argument("out", help="output: .mat (course format), .npz (tagsmooth), .bag (ROS 1), or a new folder "
+                               "(EuRoC/ASL; a ROS 2 bag with --format ros2)")
+    s.add_argument("--format", default="auto", choices=("auto", "mat", "npz", "euroc", "ros1", "ros2"),
+                   help="the writer (default: from OUT)")
+    s.add_argument("--imu-rate", type=float, default=None,
+                   help="IMU rate, Hz, on its own clock (default: 200 for EuRoC and bags, one sample per packet for "
+                        ".mat and .npz)")
+    s.add_argument("--board", help="fly over this tag board file instead of the course mat")
+    s.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"), help="ROS 2 bag storage")
+    s.add_argument("--truth-type", default="Odometry", choices=("Odometry", "PoseStamped", "TransformStamped"),
+                   help="message type of the truth in bags (default: %(default)s, which carries the velocity)")
     s.add_argument("--trajectory", default="figure8",
                    help="hover, figure8, lawnmower, fast_yaw, or a file of t x y z roll pitch yaw (default: %(default)s)")
     s.add_argument("--duration", type=float, default=None, help="seconds (default: the preset's)")
@@ -93,16 +112,21 @@ def _load_flight(args, config):
     from frontends.core.calib import calibration_file, resolve
     from frontends.logs import calibration_patches
     extra = [(f"--calib {args.calib}", calibration_file(args.calib))] if getattr(args, "calib", None) else []
+    if getattr(args, "board", None):
+        extra.append((f"--board {args.board}", {"board": {"file": args.board}}))
     patches = calibration_patches(config, extra, source=f"{args.config} [calibration]" if args.config else None)
     if args.flight is None:
         if args.truth:
             raise UsageError("--truth needs a FLIGHT")
+        if getattr(args, "topics", None):
+            raise UsageError("--topics needs a FLIGHT (a ROS bag)")
         from frontends.sim.demo import demo_flight
         flight = demo_flight()
         flight.calib = resolve(flight.calib, patches)
     else:
         from frontends.logs import read_flight
-        flight = read_flight(args.flight, truth=args.truth, config=config, calib_patches=patches)
+        flight = read_flight(args.flight, truth=args.truth, config=config, calib_patches=patches,
+                             options={"topics": getattr(args, "topics", None)})
     log.info("%s", flight.calib.describe())
     return flight
 
@@ -121,6 +145,9 @@ def cmd_run(args) -> int:
     diff = config.changed()
     log.info("configuration: %s", f"defaults but {json.dumps(diff, default=str)}" if diff else "the defaults "
              "(all of it goes to config.json)")
+    if args.bag:     # checked before any work, as the output folder is
+        from graph.outputs.odometry import check_bag_target
+        check_bag_target(args.bag, args.out)
     # the output folder is checked and locked before any work: a folder that cannot take the
     # run fails now, not after the estimators
     with RunDir(args.out, inputs=[args.flight, args.truth]) as out:
@@ -152,31 +179,41 @@ def _run_into(args, config, out) -> int:
         why = "; ".join(f"{k}: {v}" for k, v in measurement_skips(result.frames).items() if k.startswith("tagpose"))
         raise FlightError(f"{name}: no frame gave a tag pose ({why or 'no tags'}): nothing written")
     m = write_run(result, out, config)
+    if args.bag:
+        from graph.outputs.odometry import write_run_bag
+        counts = write_run_bag(args.bag, result, config)
+        log.info("wrote %s: %s", args.bag, ", ".join(f"{t} ({n})" for t, n in counts.items()))
     if not args.quiet:
         from graph.outputs.plots import metrics_table
+        from graph.outputs.truth_report import truth_text
         print(metrics_table(m))
+        if truth_text(m):
+            print(truth_text(m))
         t = m["timing"]
         print(f"real-time factor (online) {t['real_time_factor_online']:.1f}; outputs in {Path(args.out).resolve()}")
     return 0
 
 
 def cmd_simulate(args) -> int:
-    from frontends.logs.npz import save_flight
+    from frontends.core.calib import Calibration
     from frontends.sim.simulate import SimOptions, simulate
-    from frontends.sim.studentdata import write_studentdata
     from frontends.sim.trajectory_spec import parse_trajectory
+    from frontends.sim.writers import format_for, write_flight
 
-    traj = parse_trajectory(args.trajectory, duration=args.duration, height=args.height)
+    fmt = format_for(args.out, args.format)
+    calib = Calibration.default()
+    if args.board:
+        calib = calib.patched({"board": {"file": args.board}}, f"--board {args.board}")
+    board = calib.tagmap if args.board else None
+    traj = parse_trajectory(args.trajectory, duration=args.duration, height=args.height, board=board)
+    imu_rate = args.imu_rate if args.imu_rate is not None else (200.0 if fmt in ("euroc", "ros1", "ros2") else 0.0)
     opts = SimOptions(rate_hz=args.rate, seed=args.seed, pixel_noise_px=args.pixel_noise, images=not args.no_images,
                       jitter=not args.no_jitter, wrong_id_rate=args.wrong_id_rate, drop_rate=args.drop_rate,
                       off_mat=tuple(args.off_mat) if args.off_mat else None, acc_in_g=args.acc_in_g,
-                      gyro_field="drpy" if args.drpy else "omg", rgb=args.rgb)
-    flight = simulate(traj, None, opts)
+                      gyro_field="drpy" if args.drpy else "omg", rgb=args.rgb, imu_rate_hz=imu_rate)
+    flight = simulate(traj, calib, opts)
     out = Path(args.out)
-    if out.suffix == ".npz":
-        save_flight(flight, out)
-    else:
-        write_studentdata(flight, out)
+    write_flight(flight, out, fmt, storage=args.storage, truth_type=args.truth_type, imu_noise=opts.imu_noise)
     if not args.quiet:
         print(flight.summary_text())
         print(f"wrote {out}")

@@ -14,21 +14,26 @@ from importlib import metadata
 
 import numpy as np
 
+from graph.evaluation.against_truth import evaluate_against_truth, shifted_truth
 from graph.evaluation.errors import errors
 from graph.evaluation.metrics import metrics
 from graph.evaluation.stats import chi2_interval
 from graph.outputs import plots
 from graph.outputs.contract import to_json, trajectory_csv
+from graph.outputs.exports import export_files
 from graph.outputs.rundir import RunDir
+from graph.outputs.truth_report import truth_html
 
 
-def compute_metrics(result) -> tuple[dict, dict, object]:
-    """metrics.json content, per-estimate Errors, and the truth at the frame times (or None)."""
+def compute_metrics(result, config=None) -> tuple[dict, dict, object]:
+    """metrics.json content, per-estimate Errors, and the truth at the frame times (or None).
+    ``config``: its ``[truth]`` section (the truth's noise and time offset; the defaults without)."""
     flight = result.flight
+    truth_settings = getattr(config, "truth", None)
     truth = None
     if flight.truth is not None and result.estimates:
         t = next(iter(result.estimates.values())).t
-        truth = flight.truth.at(t)
+        truth = shifted_truth(flight.truth, getattr(truth_settings, "time_offset_s", 0.0)).at(t)
     errs, per = {}, {}
     for name, est in result.estimates.items():
         if truth is not None:
@@ -45,6 +50,10 @@ def compute_metrics(result) -> tuple[dict, dict, object]:
     m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
          "timing": result.timing, "summary": summary,
          "versions": _versions()}
+    if truth is not None:       # aligned figures, NEES with the truth's noise, the truth's time offset
+        extra, m["truth"] = evaluate_against_truth(result.estimates, truth, flight, truth_settings)
+        for name, e in extra.items():
+            per[name].update(e)
     return m, errs, truth
 
 
@@ -161,6 +170,7 @@ estimator gives about 6).</p>
 <table><tr><th>estimate</th><th>position RMSE [cm]</th><th>rotation RMSE [deg]</th><th>velocity RMSE [cm/s]</th>
 <th>pose NEES</th><th>frames (with truth / all)</th><th>step median [ms]</th></tr>
 {''.join(rows)}</table>
+{truth_html(m)}
 <div class="grid">
 <div><h2>Flight</h2><table>{summary_rows}</table></div>
 <div><h2>Runtime</h2><table>{timing_rows}</table></div>
@@ -176,13 +186,15 @@ estimator gives about 6).</p>
 def write_run(result, out, config) -> dict:
     """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
     and locked before the run: it stays open); return the metrics dict."""
-    m, errs, truth = compute_metrics(result)
+    m, errs, truth = compute_metrics(result, config)
     figs = figures(result, errs, truth)
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
     try:
         for name, est in result.estimates.items():
             rd.write_text(f"trajectories/{name}.csv", trajectory_csv(est))
+        for rel, data in export_files(result.estimates, truth).items():     # TUM, truth, covariances
+            rd.write_bytes(rel, data if isinstance(data, bytes) else data.encode())
         rd.write_text("metrics.json", to_json(m) + "\n")
         for name, data in figs.items():
             rd.write_bytes(f"figures/{name}", data)
