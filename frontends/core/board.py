@@ -184,7 +184,8 @@ class Board(BoardGeometry):
         except (TypeError, ValueError):
             order = ()
         if sorted(order) != [1, 2, 3, 4]:
-            raise ConfigError(f"board {self.name}: aruco_order must be a permutation of 1, 2, 3, 4, got {self.aruco_order!r}")
+            raise ConfigError(f"board {self.name}: aruco_order must be a permutation of 1, 2, 3, 4, "
+                              f"got {self.aruco_order!r}")
         o = np.argsort(ids)
         object.__setattr__(self, "ids", ids[o])
         object.__setattr__(self, "corners", c[o])

@@ -11,8 +11,8 @@ Stamps: ``header.stamp`` (the sensor's time), the bag time only where a header s
 (counted in ``meta['stamps_from_bag_time']``), in seconds of the log's clock (``ns × 1e-9``).
 Truth: taken as the body pose in the truth's world (a Vicon object frame that is not the IMU needs
 its fixed transform applied first); an Odometry's twist is in its child frame, so
-``v_world = R v_child``, and its angular twist is the body's rate. Calibration, as the log's own (then the run's patches): the camera from the
-first CameraInfo, the camera-IMU extrinsics from ``/tf_static`` when it links the IMU's and the
+``v_world = R v_child``, and its angular twist is the body's rate. Calibration, as the log's own
+(then the run's patches): the camera from the first CameraInfo, the camera-IMU extrinsics from ``/tf_static`` when it links the IMU's and the
 image's ``frame_id`` (directly, inverted, or through one common frame).
 """
 from __future__ import annotations
@@ -274,7 +274,8 @@ def read_bag(path, truth=None, config: FrontendConfig | None = None, calib_patch
             raise FlightError(f"{path}: {img_topic}: image {k} is {images[k].shape[1]}x{images[k].shape[0]}, the "
                               f"calibration says {cam.width_px}x{cam.height_px}")
     ros = 2 if reader.is2 else 1
-    meta = {"format": f"ros{ros} bag", "path": str(path), "ros_version": ros, "topics": {r: t for t, r in role_of.items()}, "stamps_from_bag_time": from_bag_time,
+    meta = {"format": f"ros{ros} bag", "path": str(path), "ros_version": ros,
+            "topics": {r: t for t, r in role_of.items()}, "stamps_from_bag_time": from_bag_time,
             "first_stamp_ns": int(img_ns[0])}
     name = path.stem if path.suffix in (".bag", ".db3", ".mcap") else path.name
     return Flight(name=name, t=ns_to_s(img_ns), tags=[Tags.empty() for _ in images], calib=calib, images=images,

@@ -87,11 +87,13 @@ def write_euroc(out, flight, imu_noise=None, origin_ns: int = 0, vicon: bool = F
             gdir = m / "state_groundtruth_estimate0"
             gdir.mkdir()
             _csv(gdir / "data.csv", GT_HEADER, gns, np.column_stack([tr.p_world_body, q, v, bg, ba]))
-            (gdir / "sensor.yaml").write_text(euroc_body_yaml_text("visual-inertial", None, "ground truth of the body (= IMU)"))
+            (gdir / "sensor.yaml").write_text(euroc_body_yaml_text("visual-inertial", None,
+                                                                   "ground truth of the body (= IMU)"))
             if vicon:
                 (m / "vicon0").mkdir()
                 _csv(m / "vicon0" / "data.csv", VICON_HEADER, gns, np.column_stack([tr.p_world_body, q]))
-                (m / "vicon0" / "sensor.yaml").write_text(euroc_body_yaml_text("visual-inertial", None, "Vicon markers = body"))
+                (m / "vicon0" / "sensor.yaml").write_text(euroc_body_yaml_text("visual-inertial", None,
+                                                                           "Vicon markers = body"))
         if out.exists():
             out.rmdir()                 # empty (checked): replaced by the finished folder
         os.replace(tmp, out)

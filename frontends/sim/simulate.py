@@ -254,6 +254,7 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
     take = lambda a: None if a is None else a[sel]
     meta = {
         "format": "simulated", "trajectory": traj.name, "sim_version": SIM_VERSION, "euler": opts.euler,
+        "truth_noise": {"position_sigma_m": 0.0, "rotation_sigma_rad": 0.0, "what": "simulated: exact"},
         "sim_options": opts.to_dict(),
         "studentdata": {"acc_in_g": opts.acc_in_g, "gyro_field": opts.gyro_field, "rgb": opts.rgb,
                         "gravity": noise.gravity},

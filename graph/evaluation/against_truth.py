@@ -7,12 +7,17 @@ verdict (``truthnoise``), aligned and not; for the flight, the truth's time offs
                                          alignment: {T_truth_est, translation_m, rotation_deg, ...},
                                          nees_truth_noise: {pose: {mean, dof, frames, interval, verdict}}}
     estimates.<name>.nees_truth_noise   {pose: {...}[, full: {... 9 dof}]}   (unaligned)
-    truth                               {noise: {position_sigma_m, rotation_sigma_rad, velocity_sigma_mps},
+    truth                               {noise: {position_sigma_m, rotation_sigma_rad, velocity_sigma_mps, source},
                                          time_offset: {offset_s, peak_correlation, signal, ...} | {error},
                                          time_offset_applied_s, alignment: {estimate, ...}}
+
+The truth's noise: ``[truth]`` when the configuration sets it; else what the log says of its own
+truth (``flight.meta['truth_noise']``: the simulator's is exact, 0 and 0); else a typical Vicon's
+(the ``[truth]`` defaults).
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -25,7 +30,7 @@ from graph.evaluation.truthnoise import TruthSettings, nees_verdict, nees_with_t
 
 log = logging.getLogger("tagsmooth")
 
-__all__ = ["shifted_truth", "evaluate_against_truth", "PREFERRED"]
+__all__ = ["shifted_truth", "evaluate_against_truth", "truth_noise_settings", "PREFERRED"]
 
 # the estimate whose alignment is "the" mat-to-truth offset, and whose velocity finds the truth's
 # time offset when the log has no IMU: the best one the run has
@@ -48,12 +53,26 @@ def _nees(est, truth_at_t, s: TruthSettings) -> dict:
     return out
 
 
+def truth_noise_settings(settings: TruthSettings | None, flight) -> tuple[TruthSettings, str]:
+    """The [truth] settings with the noise to assume, and where it came from (see the docstring)."""
+    s = settings or TruthSettings()
+    d = TruthSettings()
+    set_here = (s.position_sigma, s.rotation_sigma, s.velocity_sigma) != (d.position_sigma, d.rotation_sigma, d.velocity_sigma)
+    own = getattr(flight, "meta", {}).get("truth_noise") if flight is not None else None
+    if set_here or not own:
+        return s, "[truth]" if set_here else "[truth] defaults (a typical Vicon)"
+    return dataclasses.replace(s, position_sigma=float(own.get("position_sigma_m", 0.0)),
+                               rotation_sigma=float(own.get("rotation_sigma_rad", 0.0)),
+                               velocity_sigma=float(own.get("velocity_sigma_mps", 0.0))), \
+        f"the log ({own.get('what', 'its own truth')})"
+
+
 def evaluate_against_truth(estimates: dict, truth_at_t: Truth, flight, settings: TruthSettings | None = None,
                            truth_raw: Truth | None = None) -> tuple[dict, dict]:
     """(per-estimate additions, the flight's ``truth`` entry). ``truth_at_t``: the truth (shifted
     by ``[truth] time_offset_s``) at the frame times; ``truth_raw``: the truth as the log gave it
     (for the time offset estimate)."""
-    s = settings or TruthSettings()
+    s, source = truth_noise_settings(settings, flight)
     per = {}
     for name, est in estimates.items():
         entry = {}
@@ -71,7 +90,7 @@ def evaluate_against_truth(estimates: dict, truth_at_t: Truth, flight, settings:
                 entry["aligned"]["nees_truth_noise"] = _nees(al, truth_at_t, s)
         per[name] = entry
     top = {"noise": {"position_sigma_m": s.position_sigma, "rotation_sigma_rad": s.rotation_sigma,
-                     "velocity_sigma_mps": s.velocity_sigma or None},
+                     "velocity_sigma_mps": s.velocity_sigma or None, "source": source},
            "time_offset_applied_s": s.time_offset_s}
     best = next((n for n in PREFERRED if "alignment" in per.get(n, {}).get("aligned", {})), None)
     if best is not None:

@@ -13,8 +13,8 @@ overlap length on short clips). The peak is found on a grid of ``dt`` and refine
 through the three best points. Signals, frame-free so that a truth frame that is not the IMU's
 does not matter:
 
-- ``gyro``: |omega| of the IMU against |omega| of the truth (given, or differentiated from its
-  attitude: omega_body = Log(R_k^T R_{k+1}) / dt at the mid-times);
+- ``gyro``: |omega| of the IMU against |omega| of the truth (given, or a symmetric difference of
+  its attitude), both averaged over ~0.2 s;
 - ``velocity``: the world velocity of an estimate (components jointly) against the truth's
   velocity (given, or a symmetric difference of its positions over ~40 ms). Weaker than the
   gyro: an estimate's velocity is smoother and noisier than a gyro, and its own lag (a vision
@@ -28,7 +28,9 @@ import numpy as np
 
 from frontends.core.geometry import so3_log
 
-__all__ = ["OffsetResult", "estimate_offset", "truth_angular_rate", "truth_velocity", "truth_time_offset"]
+MIN_RELIABLE_PEAK = 0.8
+
+__all__ = ["OffsetResult", "estimate_offset", "truth_angular_rate", "truth_velocity", "truth_time_offset", "box_mean"]
 
 
 @dataclass(frozen=True)
@@ -40,8 +42,11 @@ class OffsetResult:
     max_lag_s: float
 
     def to_dict(self) -> dict:
+        edge = bool(abs(self.offset_s) > 0.95 * self.max_lag_s)
         return {"offset_s": self.offset_s, "peak_correlation": self.peak, "samples": self.n, "signal": self.signal,
-                "search_s": self.max_lag_s, "at_search_edge": bool(abs(self.offset_s) > 0.95 * self.max_lag_s)}
+                "search_s": self.max_lag_s, "at_search_edge": edge,
+                # a flight that barely moves (a hover) has no timing in its signal: a low peak says so
+                "reliable": bool(self.peak >= MIN_RELIABLE_PEAK and not edge)}
 
 
 def _interp(t, tq, x):
@@ -51,9 +56,23 @@ def _interp(t, tq, x):
     return np.column_stack([np.interp(tq, t, x[:, i]) for i in range(x.shape[1])])
 
 
-def estimate_offset(t_a, a, t_b, b, max_lag_s: float = 0.2, dt: float = 0.002, signal: str = "") -> OffsetResult:
+def _highpass(x: np.ndarray, n: int) -> np.ndarray:
+    """x (G, k) on a uniform grid minus its centred moving average over n samples (edges: the
+    average over what there is)."""
+    if n < 2:
+        return x - x.mean(axis=0)
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    i = np.arange(x.shape[0])
+    lo, hi = np.clip(i - n // 2, 0, x.shape[0]), np.clip(i + n // 2 + 1, 0, x.shape[0])
+    return x - (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+
+def estimate_offset(t_a, a, t_b, b, max_lag_s: float = 0.2, dt: float = 0.002, signal: str = "",
+                    highpass_s: float = 2.0) -> OffsetResult:
     """tau maximising corr(a(t), b(t + tau)) (see the module docstring). a, b: (N,) or (N, k)
-    (components correlated jointly). ValueError when the overlap is too short or a signal flat."""
+    (components correlated jointly). Both are high-passed (their ``highpass_s`` moving average
+    removed), so a slow drift in one of them -- a gyro's bias walk -- does not pull the peak.
+    ValueError when the overlap is too short or a signal flat."""
     t_a, t_b = np.asarray(t_a, float), np.asarray(t_b, float)
     a, b = np.asarray(a, float), np.asarray(b, float)
     oka = np.isfinite(t_a) & np.all(np.isfinite(a.reshape(len(t_a), -1)), axis=1)
@@ -65,13 +84,14 @@ def estimate_offset(t_a, a, t_b, b, max_lag_s: float = 0.2, dt: float = 0.002, s
     if not hi - lo > 10 * max_lag_s:
         raise ValueError(f"time offset: the overlap {max(hi - lo, 0):.2f} s is too short for a +-{max_lag_s} s search")
     grid = np.arange(lo, hi, dt)
-    A = _interp(t_a, grid, a).reshape(grid.size, -1)
+    n_hp = int(round(highpass_s / dt))
+    A = _highpass(_interp(t_a, grid, a).reshape(grid.size, -1), n_hp)
     A = (A - A.mean(axis=0)).ravel()
     AA = np.einsum("i,i->", A, A)      # einsum, not BLAS: a threaded ddot per lag costs ~30x on a busy machine
     lags = np.arange(-max_lag_s, max_lag_s + 0.5 * dt, dt)
     rho = np.empty(lags.size)
     for i, tau in enumerate(lags):
-        B = _interp(t_b, grid + tau, b).reshape(grid.size, -1)
+        B = _highpass(_interp(t_b, grid + tau, b).reshape(grid.size, -1), n_hp)
         B = (B - B.mean(axis=0)).ravel()
         den = np.sqrt(AA * np.einsum("i,i->", B, B))
         rho[i] = np.einsum("i,i->", A, B) / den if den > 0 else np.nan
@@ -87,13 +107,36 @@ def estimate_offset(t_a, a, t_b, b, max_lag_s: float = 0.2, dt: float = 0.002, s
     return OffsetResult(float(tau), float(rho[i]), int(grid.size), signal, float(max_lag_s))
 
 
-def truth_angular_rate(truth):
-    """(t, omega_body (N, 3)) of the truth: its own rate when it has one that moves, else
-    differentiated from its attitude."""
+def _half_width(t, baseline_s: float) -> int:
+    return max(1, int(round(0.5 * baseline_s / float(np.median(np.diff(t))))))
+
+
+def box_mean(t, x, width_s: float) -> np.ndarray:
+    """The mean of x (N, k) over [t_i - w/2, t_i + w/2] at every t_i (time-weighted; what the
+    attitude difference over that window is to the rate)."""
+    t, x = np.asarray(t, float), np.asarray(x, float)
+    dt = np.gradient(t) if t.size > 1 else np.ones(1)
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * dt[:, None], axis=0)])
+    ct = np.r_[0.0, np.cumsum(dt)]
+    lo, hi = np.searchsorted(t, t - 0.5 * width_s), np.searchsorted(t, t + 0.5 * width_s, side="right")
+    return (c[hi] - c[lo]) / (ct[hi] - ct[lo])[:, None]
+
+
+def truth_angular_rate(truth, baseline_s: float = 0.2):
+    """(t, omega_body (N, 3)) of the truth, averaged over ~baseline_s: its own rate when it has one
+    that moves, else the symmetric difference of its attitude Log(R[i-k]^T R[i+k]) / (t[i+k] -
+    t[i-k]): no lag, and a Vicon's 0.1 deg per sample at 100 Hz gives ~0.01 rad/s of rate noise
+    instead of 0.25 rad/s from neighbouring samples (more than a slow flight turns)."""
     if truth.omega is not None and np.nanmax(np.abs(truth.omega)) > 0:
-        return truth.t, truth.omega
-    dR = np.einsum("nji,njk->nik", truth.R_world_body[:-1], truth.R_world_body[1:])
-    return 0.5 * (truth.t[1:] + truth.t[:-1]), so3_log(dR) / np.diff(truth.t)[:, None]
+        return truth.t, box_mean(truth.t, truth.omega, baseline_s)
+    t, R = truth.t, truth.R_world_body
+    k = _half_width(t, baseline_s)
+    if t.size <= 2 * k:
+        k = 1 if t.size > 2 else 0
+        if k == 0:
+            raise ValueError("time offset: fewer than 3 truth samples")
+    dR = np.einsum("nji,njk->nik", R[:-2 * k], R[2 * k:])
+    return t[k:-k], so3_log(dR) / (t[2 * k:] - t[:-2 * k])[:, None]
 
 
 def truth_velocity(truth, baseline_s: float = 0.04):
@@ -104,19 +147,23 @@ def truth_velocity(truth, baseline_s: float = 0.04):
     if truth.v_world is not None and np.nanmax(np.abs(truth.v_world)) > 0:
         return truth.t, truth.v_world
     t, p = truth.t, truth.p_world_body
-    dt = float(np.median(np.diff(t)))
-    k = max(1, int(round(0.5 * baseline_s / dt)))
+    k = _half_width(t, baseline_s)
     if t.size <= 2 * k:
         return t, np.gradient(p, t, axis=0)
     return t[k:-k], (p[2 * k:] - p[:-2 * k]) / (t[2 * k:] - t[:-2 * k])[:, None]
 
 
-def truth_time_offset(truth, imu=None, estimate=None, max_lag_s: float = 0.2, dt: float = 0.002) -> OffsetResult:
+def truth_time_offset(truth, imu=None, estimate=None, max_lag_s: float = 0.2, dt: float = 0.002,
+                      baseline_s: float = 0.2) -> OffsetResult:
     """The truth's offset to the log from the gyro (``imu``: ``ImuData`` or ``ImuStream`` on the
-    camera clock) when given, else from an estimate's world velocity (a ``TrajectoryEstimate``)."""
+    camera clock) when given, else from an estimate's world velocity (a ``TrajectoryEstimate``).
+    The gyro is averaged over the same ``baseline_s`` window as the truth's rate (measured:
+    1-2 ms on 12 s simulated flights with a Vicon's noise, the figure-eight, the lawnmower and a
+    fast yaw; a flight that barely turns has no timing in its rate: see ``peak``)."""
     if imu is not None:
-        tw, w = truth_angular_rate(truth)
-        return estimate_offset(imu.t, np.linalg.norm(imu.gyro, axis=1), tw, np.linalg.norm(w, axis=1),
+        tw, w = truth_angular_rate(truth, baseline_s)
+        g = box_mean(imu.t, imu.gyro, baseline_s)
+        return estimate_offset(imu.t, np.linalg.norm(g, axis=1), tw, np.linalg.norm(w, axis=1),
                                max_lag_s, dt, "gyro |omega|")
     if estimate is None:
         raise ValueError("time offset: needs an IMU or an estimate's velocity")

@@ -153,9 +153,8 @@ def read_odometry_bag(path) -> dict:
 def write_run_bag(path, result, config=None) -> dict:
     """``write_odometry_bag`` of a run: its estimates and its truth at the frame times (on the
     log's clock: ``[truth] time_offset_s`` applied), the truth's noise of ``[truth]``."""
-    from graph.evaluation.against_truth import shifted_truth
-    from graph.evaluation.truthnoise import TruthSettings
-    s = getattr(config, "truth", None) or TruthSettings()
+    from graph.evaluation.against_truth import shifted_truth, truth_noise_settings
+    s, _ = truth_noise_settings(getattr(config, "truth", None), result.flight)
     truth = None
     if result.flight.truth is not None and result.estimates:
         t = next(iter(result.estimates.values())).t

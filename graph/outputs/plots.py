@@ -13,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
 from scipy.stats import chi2  # noqa: E402
 
 from frontends.core.geometry import R_to_euler  # noqa: E402
@@ -83,10 +84,9 @@ def angular_rates(t, omega_meas, truth, title: str = "angular rates"):
 def top_view(estimates: dict, truth, tagmap):
     """The trajectory from above, over the mat (x down the mat, y to the right, as in the course)."""
     fig, ax = plt.subplots(figsize=(7, 8))
-    corners = tagmap.corners_world(np.arange(tagmap.first_id, tagmap.first_id + tagmap.n_tags))
-    for c in corners:
-        x0, y0 = c[4, 0], c[4, 1]
-        ax.add_patch(Rectangle((y0, x0), tagmap.tag_size, tagmap.tag_size, color="0.85", lw=0))
+    # every tag of the board (the course mat or any other: frontends.core.board), as (y, x) quads
+    ax.add_collection(PolyCollection(tagmap.corners[:, 1:, 1::-1], facecolors="0.85", edgecolors="none"))
+    ax.autoscale_view()
     if truth is not None:
         ax.plot(truth.p_world_body[:, 1], truth.p_world_body[:, 0], "k", lw=1.6, label="truth")
     for name, e in estimates.items():

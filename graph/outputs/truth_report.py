@@ -29,7 +29,8 @@ def _offset(t: dict) -> str:
         return ""
     if "error" in off:
         return f"truth time offset: not estimated ({off['error']})"
-    edge = " (at the edge of the search: [truth] max_time_offset_s)" if off.get("at_search_edge") else ""
+    edge = " (at the edge of the search: [truth] max_time_offset_s)" if off.get("at_search_edge") else \
+        "" if off.get("reliable", True) else " (unreliable: the signal has too little motion to time)"
     applied = t.get("time_offset_applied_s") or 0.0
     return (f"truth time offset: {1e3 * off['offset_s']:+.1f} ms ({off['signal']}, peak correlation "
             f"{off['peak_correlation']:.3f}){edge}; applied {1e3 * applied:+.1f} ms ([truth] time_offset_s)")
@@ -42,12 +43,12 @@ def truth_text(m: dict) -> str:
         return ""
     nz = t["noise"]
     lines = [f"aligned (SE(3), Umeyama as evo -a) and NEES with the truth's noise "
-             f"({1e3 * nz['position_sigma_m']:.2f} mm, {np.degrees(nz['rotation_sigma_rad']):.3f} deg; 6 dof, "
-             f"95 % chi2 interval of the frames):"]
+             f"({1e3 * nz['position_sigma_m']:.2f} mm, {np.degrees(nz['rotation_sigma_rad']):.3f} deg from "
+             f"{nz.get('source', '[truth]')}; 6 dof, 95 % chi2 interval of the frames):"]
     for name, e in m["estimates"].items():
         a = e.get("aligned", {})
-        lines.append(f"  {name:<18} aligned {_num(a.get('position_rmse_m'), 1e3)} mm {_num(a.get('rotation_rmse_deg'), 1, 3)} "
-                     f"deg {_num(a.get('velocity_rmse_mps'), 1e3, 1)} mm/s; NEES "
+        lines.append(f"  {name:<18} aligned {_num(a.get('position_rmse_m'), 1e3)} mm "
+                     f"{_num(a.get('rotation_rmse_deg'), 1, 3)} deg {_num(a.get('velocity_rmse_mps'), 1e3, 1)} mm/s; NEES "
                      f"{_nees(e.get('nees_truth_noise', {}).get('pose'))}, aligned "
                      f"{_nees(a.get('nees_truth_noise', {}).get('pose'))}")
     al = t.get("alignment")
@@ -85,7 +86,8 @@ def truth_html(m: dict) -> str:
     off = _offset(t)
     return (f"<h2>Aligned, and NEES with the truth's noise</h2><p>SE(3) alignment by Umeyama (positions, as "
             f"<code>evo_ape -a</code>); NEES on P + R<sub>truth</sub> with the truth's own noise "
-            f"({1e3 * nz['position_sigma_m']:.2f} mm, {np.degrees(nz['rotation_sigma_rad']):.3f}°, <code>[truth]</code>), "
+            f"({1e3 * nz['position_sigma_m']:.2f} mm, {np.degrees(nz['rotation_sigma_rad']):.3f}°, from "
+            f"{html.escape(nz.get('source', '[truth]'))}), "
             "mean over the frames with its 95 % χ² interval (independent frames assumed: correlated errors widen "
             "the true spread).</p><table><tr><th>estimate</th><th>aligned position RMSE [cm]</th>"
             "<th>aligned rotation RMSE [deg]</th><th>aligned velocity RMSE [cm/s]</th><th>pose NEES, truth noise</th>"
