@@ -137,7 +137,7 @@ def c_hdf5(tmp, base):
 
 
 def c_directory(tmp, base):
-    return [tmp], tmp, r"is a folder"
+    return [tmp], tmp, r"is a directory, but neither an EuRoC/ASL log"
 
 
 def c_no_such_file(tmp, base):

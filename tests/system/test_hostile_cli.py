@@ -78,7 +78,7 @@ def test_simulate_refuses_what_it_cannot_make(case, tmp_path, capsys):
 
 
 def test_simulate_needs_a_file_name_that_says_the_format(tmp_path, capsys):
-    _expect(capsys, ["simulate", tmp_path / "foo.csv", "--duration", "1"], 2, r"\.mat \(course studentdata\) or \.npz")
+    _expect(capsys, ["simulate", tmp_path / "foo.csv", "--duration", "1"], 2, r"\.mat \(course studentdata\), \.npz \(tagsmooth\), \.bag")
     assert not (tmp_path / "foo.csv").exists()
 
 
