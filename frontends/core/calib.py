@@ -271,22 +271,15 @@ class Calibration:
         if "tagmap" in d and "board" in d:
             raise ConfigError(f"{source}: give tagmap (the course mat's layout) or board, not both")
         base = self
-        if "parameters_txt" in d:
-            if not isinstance(d["parameters_txt"], str):
-                raise ConfigError(f"{source}.parameters_txt: must be a path (a string), got {d['parameters_txt']!r}")
-            try:
-                table = parameters_txt_dict(d["parameters_txt"])
-            except ConfigError as e:
-                raise ConfigError(f"{source}.parameters_txt: {e}") from None
-            base = base.patched(table, d["parameters_txt"])
-        if "file" in d:
-            if not isinstance(d["file"], str):
-                raise ConfigError(f"{source}.file: must be a path (a string), got {d['file']!r}")
-            try:
-                table = calibration_file(d["file"])
-            except ConfigError as e:
-                raise ConfigError(f"{source}.file: {e}") from None
-            base = base.patched(table, d["file"])
+        for key, read in (("parameters_txt", parameters_txt_dict), ("file", calibration_file)):
+            if key in d:             # a file first, the table's own parts on top
+                if not isinstance(d[key], str):
+                    raise ConfigError(f"{source}.{key}: must be a path (a string), got {d[key]!r}")
+                try:
+                    table = read(d[key])
+                except ConfigError as e:
+                    raise ConfigError(f"{source}.{key}: {e}") from None
+                base = base.patched(table, d[key])
         parts = dict(camera=base.camera, T_body_cam=base.T_body_cam, tagmap=base.tagmap,
                      time_offset_imu_s=base.time_offset_imu_s, time_offset_twist_s=base.time_offset_twist_s)
         given = set()

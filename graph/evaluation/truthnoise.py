@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from graph.evaluation.errors import _mahalanobis
+
 from frontends.core.geometry import make_T, pose_error
 from frontends.core.settings import setting
 from graph.evaluation.stats import chi2_interval
@@ -52,15 +54,6 @@ def truth_noise_cov(rotation_sigma: float, position_sigma: float, velocity_sigma
     if velocity_sigma is not None:
         d += [velocity_sigma**2] * 3
     return np.diag(d)
-
-
-def _mahalanobis(e, C) -> float:
-    try:
-        L = np.linalg.cholesky(C)
-    except np.linalg.LinAlgError:
-        return np.nan
-    z = np.linalg.solve(L, e)
-    return float(z @ z)
 
 
 def nees_with_truth_noise(est, truth_at_t, rotation_sigma: float, position_sigma: float,
