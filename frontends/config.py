@@ -118,7 +118,7 @@ class SmootherConfig:
     #                                      at times (p99 16 ms); offline smoothing converges fully anyway
     relinearize_skip: int = 1           # iSAM2: check for relinearisation every n updates
     online_cov: bool = True             # marginal covariance of the newest state after each update
-    lag_s: float = 2.0                  # fixed-lag window
+    lag_s: float = 2.0                  # s: fixed-lag window, the delay of smoother_lagged (>= 0)
     fixed_lag: str = "incremental"      # "incremental" (gtsam IncrementalFixedLagSmoother) or "batch"
 
 
@@ -200,7 +200,7 @@ class Config:
         positive("noise", "vision_rot_sigma", "vision_pos_sigma", "vision_omega_sigma", "vision_vel_sigma",
                  "cov_scale_tagpose", "cov_scale_twist")
         positive("smoother", "huber_k", "prior_rot_sigma", "prior_pos_sigma", "prior_vel_sigma",
-                 "prior_gyro_bias_sigma", "prior_accel_bias_sigma", "lag_s", "const_vel_accel_sigma",
+                 "prior_gyro_bias_sigma", "prior_accel_bias_sigma", "const_vel_accel_sigma",
                  "const_vel_alpha_sigma", "const_vel_omega_sigma", "const_vel_prior_omega_sigma",
                  "relinearize_threshold", "relinearize_skip")
         positive("ekf", "const_vel_accel_sigma", "const_vel_alpha_sigma", "const_vel_omega_sigma",
@@ -208,6 +208,9 @@ class Config:
                  "prior_accel_bias_sigma", "gate_reinit_after")
         if not 0 <= self.ekf.gate_chi2_p < 1:
             raise FlightError(f"{source}: ekf.gate_chi2_p: must lie in [0, 1), got {self.ekf.gate_chi2_p!r}")
+        lag = self.smoother.lag_s    # 0: each state leaves the window at the next frame (a filter)
+        if not (isinstance(lag, (int, float)) and lag >= 0 and math.isfinite(lag)):
+            raise FlightError(f"{source}: smoother.lag_s: must be >= 0 and finite, got {lag!r}")
         if self.smoother.fixed_lag not in ("incremental", "batch"):
             raise FlightError(f"{source}: smoother.fixed_lag: must be 'incremental' or 'batch', got {self.smoother.fixed_lag!r}")
         if not 0 < self.flow.ransac_p_success < 1 or not 0 < self.flow.ransac_eps < 1:

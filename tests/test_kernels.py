@@ -172,3 +172,119 @@ def test_covariance_status_agrees_with_numpy_and_lapack():
         assert core_kernels.covariance_status(C) == expect, (kind, C)
     assert core_kernels.covariance_status(np.diag([1.0, 1, 1, 1, 1, 0])) == 3
     assert core_kernels.all_finite(np.eye(4)[:3, 3]) and not core_kernels.all_finite(np.array([0.0, np.nan]))
+
+
+# --- the lagged chain's kernels (graph.estimators.smoother.kernels) against numpy ----------------
+
+def _spd(rng, n, scale=1.0):
+    M = rng.normal(size=(n, n + 3))
+    return scale * (M @ M.T) + 1e-3 * np.eye(n)
+
+
+def test_lagged_information_spd_inverse_and_condition_match_numpy():
+    from graph.estimators.smoother import kernels as L
+    rng = np.random.default_rng(7)
+    A, b = rng.normal(size=(27, 30)), rng.normal(size=27)
+    A[15:21, 6:15] = A[15:21, 21:] = A[21:, :15] = A[21:, 21:] = 0.0       # a frame's sparsity
+    P, r = L.information(A, b)
+    np.testing.assert_allclose(P, A.T @ A, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(r, A.T @ b, rtol=1e-12, atol=1e-12)
+    assert (P == P.T).all()
+    M, out = _spd(rng, 15, 1e6), np.empty((15, 15))
+    assert L.spd_inverse(M, out)
+    np.testing.assert_allclose(out @ M, np.eye(15), atol=1e-8)
+    assert (out == out.T).all()
+    assert not L.spd_inverse(M - 2 * np.linalg.eigvalsh(M)[-1] * np.eye(15), out)
+    assert not L.spd_inverse(np.full((15, 15), np.nan), out)
+    # one frame: the backward map of s_{j-1} and the forward information on s_j
+    F, h = _spd(rng, 15), rng.normal(size=15)
+    G, Q, c, Fn, hn, Sn = (np.empty((15, 15)), np.empty((15, 15)), np.empty(15), np.empty((15, 15)),
+                           np.empty(15), np.empty((15, 15)))
+    assert L.condition(A, b, F, h, G, Q, c, Fn, hn, Sn)
+    J = F + P[:15, :15]
+    np.testing.assert_allclose(Q, np.linalg.inv(J), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(G, -np.linalg.solve(J, P[:15, 15:]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(c, np.linalg.solve(J, h + r[:15]), rtol=1e-9, atol=1e-12)
+    # the dense joint (s_{j-1}, s_j) marginalised onto s_j is the forward information
+    Lj = P.copy()
+    Lj[:15, :15] += F
+    eta = r.copy()
+    eta[:15] += h
+    Sig = np.linalg.inv(Lj)
+    np.testing.assert_allclose(Sn, Sig[15:, 15:], rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(Sn @ hn, (Sig @ eta)[15:], rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(Fn, np.linalg.inv(Sig[15:, 15:]), rtol=1e-6, atol=1e-8)
+
+
+def test_lagged_compositions_match_numpy():
+    from graph.estimators.smoother import kernels as L
+    rng = np.random.default_rng(8)
+    maps = [(0.3 * rng.normal(size=(15, 15)), _spd(rng, 15), rng.normal(size=15)) for _ in range(5)]
+
+    def apply(f, mu, S):
+        G, Q, c = f
+        return G @ mu + c, G @ S @ G.T + Q
+    S, mu = _spd(rng, 15), rng.normal(size=15)
+    # compose(f1, f2) applied = f1(f2(.))
+    out = np.empty((15, 15)), np.empty((15, 15)), np.empty(15)
+    L.compose(*maps[0], *maps[1], *out)
+    m_ref, S_ref = apply(maps[0], *apply(maps[1], mu, S))
+    m, C = L.apply(*out, S, mu, 15)
+    np.testing.assert_allclose(m, m_ref, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(C, S_ref, rtol=1e-10, atol=1e-10)
+    assert (C == C.T).all()
+    m9 = L.apply(*out, S, mu, 9)[1]
+    np.testing.assert_allclose(m9, S_ref[:9, :9], rtol=1e-10, atol=1e-10)
+    # composing onto an aggregate in place (outputs aliasing f1)
+    agg = [x.copy() for x in maps[0]]
+    L.compose(*agg, *maps[1], *agg)
+    for a, b in zip(agg, out):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    # suffix scan and the backward pass against applying the maps one by one
+    G, Q, c = (np.array([f[k] for f in maps]) for k in range(3))
+    sG, sQ, sc = np.empty_like(G), np.empty_like(Q), np.empty_like(c)
+    L.suffix_scan(G, Q, c, 5, sG, sQ, sc)
+    mu_b, S_b = np.empty((6, 15)), np.empty((6, 15, 15))
+    h = np.linalg.solve(S, mu)                       # the newest state's information vector
+    L.backward(G, Q, c, 5, S, h, mu_b, S_b)
+    ref = [(mu, S)]
+    for f in maps[::-1]:
+        ref.insert(0, apply(f, *ref[0]))
+    for i in range(6):
+        np.testing.assert_allclose(mu_b[i], ref[i][0], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(S_b[i], ref[i][1], rtol=1e-9, atol=1e-9)
+        if i < 5:
+            m, C = L.apply(sG[i], sQ[i], sc[i], S, mu, 15)
+            np.testing.assert_allclose(m, ref[i][0], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(C, ref[i][1], rtol=1e-9, atol=1e-9)
+    # oldest: a front suffix over the back aggregate over the newest
+    back = [x.copy() for x in maps[3]]
+    L.compose(*back, *maps[4], *back)
+    m, C = L.oldest(sG[0], sQ[0], sc[0], *back, S, h, True, 9)   # maps 0..4, then the back (3, 4) again
+    m_ref, S_ref = apply((sG[0], sQ[0], sc[0]), *apply(back, mu, S))
+    np.testing.assert_allclose(m, m_ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(C, S_ref[:9, :9], rtol=1e-9, atol=1e-9)
+    m, C = L.oldest(sG[0], sQ[0], sc[0], *back, S, h, False, 9)
+    np.testing.assert_allclose(m, ref[0][0], rtol=1e-9, atol=1e-9)
+
+
+def test_lagged_warm_up_compiles_every_kernel_a_flight_uses():
+    """After warm_up (LaggedChain calls it), a lagged fixed-lag flight compiles nothing more."""
+    from frontends.config import Config
+    from frontends.sim import trajectory
+    from frontends.sim.frames import simulate_frames
+    from graph.estimators.smoother import kernels as L
+    from graph.estimators.smoother.online import Smoother
+
+    def signatures():
+        return {n: len(getattr(L, n).signatures) for n in L.__all__ if hasattr(getattr(L, n), "signatures")}
+    L.warm_up()
+    before = signatures()
+    assert before["push"] and before["oldest"] and before["backward"]
+    cfg = Config()
+    cfg.smoother.lag_s = 0.2
+    sm = Smoother(cfg, mode="fixed_lag", lagged=True)
+    for f in simulate_frames(trajectory.hover(duration=2.0), seed=1).frames:
+        sm.add(f)
+    assert sm.lagged_trajectory().valid.all() and sm.stats["lagged_full_lag"] > 50
+    assert signatures() == before

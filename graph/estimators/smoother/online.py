@@ -29,6 +29,8 @@ re-added (``stats['recovered']``). Offline: ``smooth_offline`` (batch LM with ``
 or iSAM2 run to the end and converged). Fixed-lag: gtsam's ``IncrementalFixedLagSmoother``
 (or ``BatchFixedLagSmoother``) over ``lag_s``; ``trajectory()`` keeps each frame as it was last
 smoothed before it left the window (20,000 frames run without a failure: tests/bench_estimators.py).
+With ``lagged=True`` each of those states also gets its marginal covariance at that moment
+(``graph.estimators.smoother.lagged``): ``lagged_trajectory()``, the ``smoother_lagged`` estimate.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ from gtsam.symbol_shorthand import B, V, X
 from frontends.config import Config
 from frontends.core.measurements import Frame
 from graph.estimators.base import State, TrajectoryEstimate
+from graph.estimators.smoother import lagged as lagcov
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.factors import (
     _Builder,
@@ -81,11 +84,21 @@ class Smoother:
     last smoothed before it left the window). ``stats``: per-frame ``latency_s`` (update and
     estimate) and ``cov_s`` (marginal covariance), ``recovered`` updates, ``downweighted`` tag
     poses (Huber), ``imu_gaps``, ``frames``, ``waiting`` (frames before the first tag pose).
+
+    ``lagged=True`` (fixed-lag only): the states leaving the window keep their marginal
+    covariance then, too; ``lagged_trajectory()`` -> the ``smoother_lagged`` estimate; stats
+    ``lag_s``, ``lagged_full_lag`` (states that left the window, lag_s after their frame),
+    ``lagged_early`` (states a recovery froze before that), ``lagged_no_cov`` (states that left
+    without a covariance: a failed step) and ``lagged_in_window`` (the states still in the
+    window at the last ``lagged_trajectory()``: the end of the flight).
     """
 
-    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, mode: str = "online"):
+    def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, mode: str = "online",
+                 lagged: bool = False):
         if mode not in ("online", "fixed_lag"):
             raise ValueError(f"Smoother: mode must be 'online' or 'fixed_lag', got {mode!r}")
+        if lagged and mode != "fixed_lag":
+            raise ValueError("Smoother: lagged=True needs mode='fixed_lag' (the states leaving its window)")
         self.config = config or Config()
         self.calib = calib  # twists arrive in the body frame; kept for interface symmetry
         self.has_imu, self.mode = has_imu, mode
@@ -102,6 +115,10 @@ class Smoother:
         self._live: list[int] = []         # fixed-lag: state indices in the window, oldest first
         self.stats = {"latency_s": [], "cov_s": [], "recovered": 0, "downweighted": 0, "imu_gaps": 0,
                       "frames": 0, "waiting": 0}
+        self._lag = lagcov.LaggedChain() if lagged else None
+        if lagged:
+            self.stats.update(lag_s=float(self.config.smoother.lag_s), lagged_full_lag=0, lagged_early=0,
+                              lagged_no_cov=0, lagged_in_window=0)
 
     # --- backend ---------------------------------------------------------------------------
     def _new_backend(self):
@@ -132,18 +149,23 @@ class Smoother:
         return _Nav(be.calculateEstimatePose3(X(i)), np.asarray(be.calculateEstimateVector(V(i)), float),
                     noise.from_gtsam_bias(gbias), gbias=gbias)
 
+    def _marginals(self):
+        """What answers marginal queries on the current graph: iSAM2 itself, or (batch
+        fixed-lag) gtsam.Marginals of its window's graph."""
+        isam = self._isam()
+        if isam is not None:
+            return isam
+        be = self._backend
+        graph = gtsam.NonlinearFactorGraph()
+        factors = be.getFactors()
+        for j in range(factors.size()):
+            if factors.exists(j):
+                graph.add(factors.at(j))
+        return gtsam.Marginals(graph, be.calculateEstimate())
+
     def _cov(self, i: int) -> np.ndarray | None:
         try:
-            isam = self._isam()
-            if isam is not None:
-                return _joint_cov(isam, i)
-            be = self._backend  # batch fixed-lag: marginals of its window's graph
-            graph = gtsam.NonlinearFactorGraph()
-            factors = be.getFactors()
-            for j in range(factors.size()):
-                if factors.exists(j):
-                    graph.add(factors.at(j))
-            return _joint_cov(gtsam.Marginals(graph, be.calculateEstimate()), i)
+            return _joint_cov(self._marginals(), i)
         except (RuntimeError, IndexError):
             return None
 
@@ -172,6 +194,9 @@ class Smoother:
             nav = self._read(i)
         except RuntimeError:
             nav = self._recover(i, frame, g, vals, stamps, guess)
+        else:
+            if self._lag is not None:
+                self._lag_add(i, g, vals, first=i == 0)
         self._n = i + 1
         self._key.append(i)
         if self.mode == "fixed_lag":
@@ -180,7 +205,11 @@ class Smoother:
         self.stats["latency_s"].append(latency)
         if self.online_cov:
             t_cov = time.perf_counter()
-            nav.cov = self._cov(i)
+            # lagged: the chain holds the newest state's marginal already (what iSAM2's marginal
+            # query costs, ~0.1 ms, is saved; they agree to 1e-6: tests/test_lagged.py)
+            nav.cov = self._lag.newest_covariance(i) if self._lag is not None else None
+            if nav.cov is None:
+                nav.cov = self._cov(i)
             self.stats["cov_s"].append(time.perf_counter() - t_cov)
         self._last = nav
         self._count_downweighted(frame, nav)
@@ -233,6 +262,27 @@ class Smoother:
                 states.append(self._online[row])
         return TrajectoryEstimate.from_states(name, self._t, states)
 
+    def lagged_trajectory(self) -> TrajectoryEstimate:
+        """``smoother_lagged``: every frame as smoothed when its state left the window, lag_s
+        after the frame, with its marginal covariance at that moment; the states still in the
+        window (the last lag_s of the flight, at its end) as the window's current solution, with
+        their marginals given every frame so far."""
+        if self._lag is None:
+            raise ValueError("Smoother.lagged_trajectory needs Smoother(mode='fixed_lag', lagged=True)")
+        live = set(self._live)
+        window = {i: self._lagged_state(i, lg) for i, lg in self._lag.window() if i in live}
+        for i in self._live:              # after a failure of the chain: the backend's window
+            if i not in window:
+                row = self._row_of(i)
+                try:
+                    window[i] = self._read(i).state(self._t[row], self.has_imu)
+                except RuntimeError:
+                    window[i] = self._online[row]
+        self.stats["lagged_in_window"] = len(window)
+        states = [None if i < 0 else self._frozen.get(i) or window.get(i) or self._online[row]
+                  for row, i in enumerate(self._key)]
+        return TrajectoryEstimate.from_states("smoother_lagged", self._t, states)
+
     def finish(self, iterations: int = 10, tol: float = 1e-6) -> None:
         """Converge iSAM2 at the end of a flight (offline use). Online, a variable is
         relinearised only when its delta exceeds ``relinearize_threshold`` (that is what keeps an
@@ -263,10 +313,37 @@ class Smoother:
         while self._live and self._t[self._row_of(self._live[0])] < t_now - lag:
             i = self._live.pop(0)
             row = self._row_of(i)
-            try:
+            lagged = self._lag.pop(i) if self._lag is not None else None
+            if lagged is not None:          # the chain's exact window solution
+                self._frozen[i] = self._lagged_state(i, lagged)
+                self.stats["lagged_full_lag"] += 1
+                continue
+            if self._lag is not None:
+                self.stats["lagged_no_cov"] += 1
+            try:   # iSAM2's own estimate (its deepest states can be stale by ~1e-3: see lagged.py)
                 self._frozen[i] = self._read(i).state(self._t[row], self.has_imu)
             except RuntimeError:
                 self._frozen[i] = self._online[row]
+
+    def _lagged_state(self, i: int, lg) -> State:
+        bias = noise.from_gtsam_bias(lg.bias) if self.has_imu else None
+        return State(self._t[self._row_of(i)], lg.pose.matrix(), lg.v, bias, lg.cov)
+
+    def _lag_add(self, i: int, g, vals, first: bool = False) -> None:
+        """Lagged: frame i's factors into the chain, linearised where iSAM2 linearises them when
+        they are added (the initial values of states i-1 and i; first: i starts the chain, g
+        holds its own factors only). A step that fails restarts the chain at state i from the
+        backend's estimate and joint marginal information of X(i), V(i), B(i) (the newest
+        state: cheap); the states before it then leave with iSAM2's estimate and no covariance."""
+        ok = self._lag.start(i, vals, graph=g) if first else self._lag.add(i, g, vals)
+        if ok:
+            return
+        try:
+            nav = self._read(i)
+            F = self._marginals().jointMarginalInformation(lagcov.state_keys(i)).fullMatrix()
+            self._lag.start(i, _nav_values(i, nav.pose, nav.v, nav.gtsam_bias()), info=F)
+        except (RuntimeError, IndexError):
+            self._lag.start(i, vals)      # no information: answers None until a start succeeds
 
     def _row_of(self, i: int) -> int:
         # rows and state indices differ only by the frames before the first tag pose
@@ -278,6 +355,9 @@ class Smoother:
         frame's own measurements."""
         self.stats["recovered"] += 1
         old = self._backend
+        if self._lag is not None:  # the window's states, as the chain has them now (delay < lag_s)
+            live = set(self._live)
+            self._frozen.update({j: self._lagged_state(j, lg) for j, lg in self._lag.window() if j in live})
         if self.mode == "online":
             try:  # keep what the old backend knew about earlier frames
                 est = old.calculateEstimate()
@@ -289,6 +369,8 @@ class Smoother:
         for j in range(self._n):
             if j not in self._frozen and self._online[self._row_of(j)] is not None:
                 self._frozen[j] = self._online[self._row_of(j)]
+        if self._lag is not None:
+            self.stats["lagged_early"] += len(self._live)
         self._live = []
         self._backend = self._new_backend()
         if i > 0 and self._last is not None:
@@ -308,9 +390,14 @@ class Smoother:
             try:
                 self._update(pg, pv, st)
                 self._live = [i - 1]
-                return self._read(i)
+                nav = self._read(i)
             except RuntimeError:
                 self._backend = self._new_backend()
+            else:
+                if self._lag is not None:   # the chain restarts at i-1, its priors in frame i's factors
+                    self._lag.start(i - 1, _nav_values(i - 1, p.pose, p.v, noise.to_gtsam_bias(p.bias)))
+                    self._lag_add(i, pg, vals)
+                return nav
         # Last resort: this frame alone, as a first frame (prior on the guess if no tag pose).
         fg = gtsam.NonlinearFactorGraph()
         fg.add(gtsam.PriorFactorPose3(X(i), guess.pose, self._b.prior_pose))
@@ -319,10 +406,16 @@ class Smoother:
         fv = _nav_values(i, guess.pose, guess.v, noise.to_gtsam_bias(guess.bias))
         try:
             self._update(fg, fv, {X(i): frame.t, V(i): frame.t, B(i): frame.t})
-            return self._read(i)
+            nav = self._read(i)
         except RuntimeError:
             self._backend = self._new_backend()
-            return guess
+            nav = guess
+            if self._lag is not None:
+                self._lag.start(i, fv)    # no information: answers None until a start succeeds
+        else:
+            if self._lag is not None:
+                self._lag_add(i, fg, fv, first=True)
+        return nav
 
     def _count_downweighted(self, frame: Frame, nav: _Nav) -> None:
         tp = frame.tag_pose
