@@ -7,6 +7,8 @@ Estimates produced (names of the output contract, plus optional extras):
     ekf_twist           EKF "filter 2" (twist only), when asked for
     smoother_online     iSAM2, the estimate available right after each frame's update (causal)
     smoother_fixed_lag  bounded-window online smoother, when asked for
+    smoother_lagged     the same smoother's lagged output: each frame as smoothed when it leaves the
+                        window, lag_s later, with its marginal covariance then, when asked for
     smoother            the offline smoother over the whole flight (batch LM), with marginals
 """
 from __future__ import annotations
@@ -24,7 +26,7 @@ from graph.estimators.base import State, TrajectoryEstimate, step
 
 log = logging.getLogger("tagsmooth")
 
-ONLINE = ("vision", "ekf", "ekf_twist", "smoother_online", "smoother_fixed_lag")
+ONLINE = ("vision", "ekf", "ekf_twist", "smoother_online", "smoother_fixed_lag", "smoother_lagged")
 OFFLINE = ("smoother",)
 ALL = ONLINE + OFFLINE
 DEFAULT = ("vision", "ekf", "smoother_online", "smoother")
@@ -92,6 +94,8 @@ def _make_online(name: str, config: Config, flight: Flight):
         return Smoother(config, calib=calib, has_imu=imu, mode="online")
     if name == "smoother_fixed_lag":
         return Smoother(config, calib=calib, has_imu=imu, mode="fixed_lag")
+    if name == "smoother_lagged":
+        return Smoother(config, calib=calib, has_imu=imu, mode="fixed_lag", lagged=True)
     raise ValueError(name)
 
 
@@ -151,6 +155,8 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         estimates["vision"] = TrajectoryEstimate.from_states("vision", t, vision)
     for n in online:
         estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
+    if "smoother_lagged" in online:      # not its causal states: each frame as it left the window
+        estimates["smoother_lagged"] = online["smoother_lagged"].lagged_trajectory()
     timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s}
     if "smoother" in names:
         from graph.estimators.smoother.offline import smooth_offline

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -49,7 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="tagsmooth-out", help="output directory (default: %(default)s)")
     r.add_argument("--mode", choices=("online", "offline", "both"), default="both")
     r.add_argument("--estimators", nargs="+", metavar="NAME",
-                   help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother")
+                   help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother_lagged smoother")
+    r.add_argument("--lag", type=float, metavar="SECONDS",
+                   help="fixed-lag window, the delay of smoother_lagged (config [smoother] lag_s; default 2)")
+    r.add_argument("--lag-sweep", metavar="LAGS",
+                   help="comma-separated lags in seconds, e.g. 0,0.1,0.25,0.5,1,2,5: the fixed-lag smoother once per "
+                        "lag on the same frames, accuracy against delay in metrics.json, a figure and the report")
     r.add_argument("--t0", type=float, default=None, help="start time (s, log clock)")
     r.add_argument("--t1", type=float, default=None, help="end time (s, log clock)")
 
@@ -109,6 +115,13 @@ def cmd_run(args) -> int:
     config = Config.load(args.config) if args.config else Config()
     try:
         select(args.estimators, args.mode)
+        if args.lag is not None:
+            if not (math.isfinite(args.lag) and args.lag >= 0):
+                raise ValueError(f"--lag {args.lag!r}: must be >= 0 and finite (seconds)")
+            config.smoother.lag_s = float(args.lag)
+        if args.lag_sweep is not None:
+            from graph.lagsweep import parse_lags
+            args.lag_sweep = parse_lags(args.lag_sweep)
     except ValueError as e:
         print(f"tagsmooth run: error: {e}", file=sys.stderr)
         return 2
@@ -137,16 +150,25 @@ def _run_into(args, config, out) -> int:
         raise FlightError(f"{name}: data: no packet has a usable tag{' (dropped ' + why + ')' if why else ''}: "
                           "no pose to estimate")
     log.info("%s", flight.summary_text())
+    if args.lag_sweep and flight.truth is None:
+        raise FlightError(f"{name}: --lag-sweep needs a flight with truth (nothing to measure the delays against)")
     progress = Progress(enabled=not args.quiet)
     result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress)
     if not any(f.tag_pose is not None for f in result.frames):
         from graph.outputs.report import measurement_skips
         why = "; ".join(f"{k}: {v}" for k, v in measurement_skips(result.frames).items() if k.startswith("tagpose"))
         raise FlightError(f"{name}: no frame gave a tag pose ({why or 'no tags'}): nothing written")
-    m = write_run(result, out, config)
+    sweep = None
+    if args.lag_sweep:
+        from graph.lagsweep import lag_sweep
+        sweep = lag_sweep(result.frames, flight, config, args.lag_sweep, known=result.estimates, progress=progress)
+    m = write_run(result, out, config, lag_sweep=sweep)
     if not args.quiet:
         from graph.outputs.plots import metrics_table
         print(metrics_table(m))
+        if sweep is not None:
+            print("accuracy against delay (the fixed-lag smoother's lagged estimate, once per lag):")
+            print(sweep.text())
         t = m["timing"]
         print(f"real-time factor (online) {t['real_time_factor_online']:.1f}; outputs in {Path(args.out).resolve()}")
     return 0

@@ -19,7 +19,8 @@ from frontends.core.geometry import R_to_euler  # noqa: E402
 from graph.evaluation.metrics import rmse_windows  # noqa: E402
 
 COLORS = {"truth": "k", "vision": "#999999", "ekf": "#d62728", "ekf_twist": "#ff9896",
-          "smoother_online": "#1f77b4", "smoother_fixed_lag": "#17becf", "smoother": "#2ca02c"}
+          "smoother_online": "#1f77b4", "smoother_fixed_lag": "#17becf", "smoother_lagged": "#9467bd",
+          "smoother": "#2ca02c"}
 STYLE = {"vision": dict(marker=".", ms=2, lw=0, alpha=0.6)}
 
 
@@ -163,6 +164,33 @@ def latency_hist(latencies: dict, period_s: float | None = None):
     ax.set_ylabel("frames")
     ax.legend(fontsize=8)
     ax.set_title("online latency per frame")
+    fig.tight_layout()
+    return fig
+
+
+def lag_sweep(sweep: dict):
+    """Accuracy against delay (``graph.lagsweep.LagSweep.to_dict()``): position and rotation RMSE
+    of the lagged fixed-lag estimate against its lag, the online smoother at delay 0 and the
+    offline smoother (delay infinity) as the two ends. Symmetric-log delay axis (0 included)."""
+    lags = np.asarray(sweep["lags_s"], float)
+    rows = sweep["rows"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for ax, (key, label, scale) in zip(axes, (("position_rmse_m", "position RMSE [mm]", 1e3),
+                                              ("rotation_rmse_deg", "rotation RMSE [deg]", 1.0))):
+        y = scale * np.array([r.get(key, np.nan) for r in rows], float)
+        ax.plot(lags, y, "o-", color=COLORS["smoother_lagged"], label="smoother_lagged (fixed-lag, delay = lag)")
+        on, off = scale * sweep["online"].get(key, np.nan), scale * sweep["offline"].get(key, np.nan)
+        ax.plot([0.0], [on], "s", ms=9, mfc="none", mew=1.6, color=COLORS["smoother_online"],
+                label=f"smoother_online (delay 0): {on:.3g}")
+        ax.axhline(off, color=COLORS["smoother"], ls="--", lw=1.2, label=f"smoother, offline (delay ∞): {off:.3g}")
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_xlim(-0.02, max(1.0, float(lags.max()) * 1.5) if lags.size else 1.0)
+        ax.set_xlabel("delay = lag [s]")
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{sweep.get('flight', '')}: accuracy against delay")
     fig.tight_layout()
     return fig
 

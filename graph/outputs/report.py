@@ -40,6 +40,8 @@ def compute_metrics(result) -> tuple[dict, dict, object]:
                          "frames_estimated": int(np.sum(est.valid)), "frames_total": len(est)}
         if name in result.stats:
             per[name]["stats"] = {k: v for k, v in result.stats[name].items() if np.isscalar(v)}
+            if "lag_s" in result.stats[name]:       # a lagged estimate states its delay
+                per[name]["lag_s"] = result.stats[name]["lag_s"]
     summary = flight.summary()
     summary["measurements_skipped"] = measurement_skips(result.frames)
     m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
@@ -165,6 +167,7 @@ estimator gives about 6).</p>
 <div><h2>Flight</h2><table>{summary_rows}</table></div>
 <div><h2>Runtime</h2><table>{timing_rows}</table></div>
 </div>
+{lag_sweep_html(m["lag_sweep"]) if "lag_sweep" in m else ""}
 <h2>Figures</h2>
 {imgs}
 <details><summary>Resolved configuration</summary><pre>{cfg}</pre></details>
@@ -173,11 +176,30 @@ estimator gives about 6).</p>
 """
 
 
-def write_run(result, out, config) -> dict:
+def lag_sweep_html(sweep: dict) -> str:
+    """The accuracy-against-delay table of ``graph.lagsweep`` (metrics.json's "lag_sweep")."""
+    def row(label, e):
+        return (f"<tr><td><b>{html.escape(label)}</b></td><td>{_fmt(1e3 * e.get('position_rmse_m', np.nan), 3)}</td>"
+                f"<td>{_fmt(e.get('rotation_rmse_deg', np.nan), 4)}</td>"
+                f"<td>{_fmt(1e3 * e.get('velocity_rmse_mps', np.nan), 2)}</td><td>{_fmt(e.get('nees_pose_mean'), 2)}</td></tr>")
+    rows = [row("smoother_online (delay 0)", sweep["online"])]
+    rows += [row(f"smoother_lagged, lag {r['lag_s']:g} s", r) for r in sweep["rows"]]
+    rows.append(row("smoother, offline (delay ∞)", sweep["offline"]))
+    return ("<h2>Accuracy against delay</h2><p>The fixed-lag smoother run once per lag on the same frames; its "
+            "estimate of a frame is the state as smoothed when it left the window, lag after the frame.</p>"
+            "<table><tr><th>estimate</th><th>position RMSE [mm]</th><th>rotation RMSE [deg]</th>"
+            "<th>velocity RMSE [mm/s]</th><th>pose NEES</th></tr>" + "".join(rows) + "</table>")
+
+
+def write_run(result, out, config, lag_sweep=None) -> dict:
     """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
-    and locked before the run: it stays open); return the metrics dict."""
+    and locked before the run: it stays open); return the metrics dict. lag_sweep: a
+    ``graph.lagsweep.LagSweep`` to add (metrics.json "lag_sweep", its figure and table)."""
     m, errs, truth = compute_metrics(result)
     figs = figures(result, errs, truth)
+    if lag_sweep is not None:
+        m["lag_sweep"] = lag_sweep.to_dict()
+        figs["lag_sweep.png"] = plots.png_bytes(plots.lag_sweep(m["lag_sweep"]))
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
     try:
