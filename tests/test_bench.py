@@ -92,3 +92,25 @@ def test_offline_chain_marginals_equal_gtsam_marginals():
     est = S.smooth_offline(frames, Config(), with_cov=True)
     rows = np.flatnonzero(np.isfinite(est.p_world_body[:, 0]))
     assert np.isfinite(est.cov[rows]).all()
+
+
+def test_bench_lagged_section_quick():
+    """The lagged output's figures (issue 18) on a 12 s flight: shapes and consistency only; the
+    timing and memory claims are the benchmark's (README), not a test's."""
+    from frontends.config import Config
+    from graph.app.bench_lagged import lagged_bench, summary_lines
+
+    r = lagged_bench(Config(), 0.2)
+    t, m = r["timing"], r["memory"]
+    assert t["frames"] > 500 and t["lag_s"] == 2.0 and t["lagged_full_lag"] > 0.7 * t["frames"]
+    for k in ("plain_median_ms", "lagged_median_ms", "lagged_output_median_ms", "cov_plain_median_ms"):
+        assert _finite_pos(t[k]), k
+    assert math.isclose(t["ratio_median"], t["lagged_median_ms"] / t["plain_median_ms"], rel_tol=1e-9)
+    assert t["lagged_output_median_ms"] < t["lagged_median_ms"]
+    assert len(t["stretches"]) >= 9 and all(_finite_pos(s["ratio_median"]) for s in t["stretches"])
+    for v in ("plain", "lagged"):
+        rss = m[v]["rss_mb"]
+        assert [k for k, _ in rss][-1] == m[v]["frames"] == t["frames"] and all(_finite_pos(x) for _, x in rss)
+    assert m["lagged"]["lagged_rows_valid"] == t["frames"]
+    assert 100 <= m["lagged"]["window_states"] <= 2.0 * 60 + 5 and m["lagged"]["chain_capacity_states"] >= 100
+    assert len(summary_lines(r)) == 3

@@ -288,3 +288,18 @@ def test_lagged_warm_up_compiles_every_kernel_a_flight_uses():
         sm.add(f)
     assert sm.lagged_trajectory().valid.all() and sm.stats["lagged_full_lag"] > 50
     assert signatures() == before
+
+
+def test_lagged_retract_is_gtsams():
+    import gtsam
+
+    from graph.estimators.smoother import kernels as L
+    rng = np.random.default_rng(9)
+    for scale in (0.0, 1e-9, 1e-4, 0.3, 2.5):
+        T = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+        v, b, mu = rng.normal(size=3), rng.normal(size=6), scale * rng.normal(size=15)
+        T2, v2, b2 = L.retract(T.matrix(), v, b, mu)
+        np.testing.assert_allclose(T2, T.retract(mu[:6]).matrix(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(v2, v + mu[6:9], rtol=0, atol=1e-15)
+        moved = gtsam.imuBias.ConstantBias(b[3:], b[:3]).retract(mu[9:])    # the tangent in gtsam's order
+        np.testing.assert_allclose(b2, np.r_[moved.gyroscope(), moved.accelerometer()], rtol=0, atol=1e-15)

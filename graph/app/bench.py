@@ -22,7 +22,10 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
   and the offline batch smoother (with marginals) on 1, 5 and 10 minutes, each in a child
   process so that its time and peak memory are its own. Full iSAM2 is skipped at 20 minutes
   (it grows without bound: that is what fixed-lag is for), offline at 20 minutes (the 10-minute
-  figure is the target).
+  figure is the target);
+- the lagged output (``smoother_lagged``, issue 18) against the fixed-lag smoother without it on
+  the 20-minute flight: per-frame cost interleaved in one process, memory in child processes
+  (``graph.app.bench_lagged``).
 
 ``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
 and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
@@ -273,6 +276,10 @@ def _print_summary(r: dict) -> None:
             p(f"{m} {mode} ({row['frames']} frames): {v['total_s']:.1f} s, median first {v['first_frames']['median_ms']:.3f} "
               f"/ last {v['last_frames']['median_ms']:.3f} ms (x{v['last_over_first_median']:.2f}), "
               f"max RSS {v['peak_rss_mb_before']:.0f} -> {v['peak_rss_mb_after']:.0f} MB")
+    if "lagged" in r:
+        from graph.app.bench_lagged import summary_lines
+        for line in summary_lines(r["lagged"]):
+            p(line)
 
 
 def main(args) -> int:
@@ -333,6 +340,8 @@ def main(args) -> int:
         report["scaling"] = smoother_scaling(config, (0.1, 0.2), online_max=1, offline=(0.1,))
     else:
         report["scaling"] = smoother_scaling(config, (1, 5, 20), online_max=5, offline=(1, 5, 10))
+    from graph.app.bench_lagged import lagged_bench
+    report["lagged"] = lagged_bench(config, 0.2 if quick else 20.0)
     report["peak_rss_mb"] = peak_rss_mb()
     report["machine"]["load_after"] = _load()
     report["wall_s"] = time.perf_counter() - t_all

@@ -17,7 +17,7 @@ import numpy as np
 from frontends.core.kernels import _cholesky
 
 __all__ = ["information", "spd_inverse", "condition", "push", "compose", "apply", "oldest", "suffix_scan",
-           "backward", "warm_up"]
+           "backward", "retract", "warm_up"]
 
 D = 15      # state tangent dimension (X 6, V 3, B 6)
 _WARM = False
@@ -250,6 +250,40 @@ def backward(G, Q, c, n, S_last, h_last, mu_out, S_out):
         S_out[i] = C
 
 
+@nb.njit(cache=True, nogil=True)
+def retract(T, v, b, mu):
+    """A state at its linearisation point (T_world_body 4x4, v_world, bias [gyro, accel]) moved
+    by the tangent mu (15): gtsam's retractions -- ``T Exp(mu[:6])`` (Pose3's chart is its
+    exponential map, [rotation, translation]), velocity and bias added (the bias tangent in
+    gtsam's order [accel, gyro]). Returns (T', v', b')."""
+    w0, w1, w2 = mu[0], mu[1], mu[2]
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    if th2 < 1e-16:       # series of sin(t)/t, (1 - cos t)/t^2, (t - sin t)/t^3
+        a, bb, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
+    else:
+        th = np.sqrt(th2)
+        a, bb, c = np.sin(th) / th, (1.0 - np.cos(th)) / th2, (th - np.sin(th)) / (th2 * th)
+    W = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+    W2 = W @ W
+    E = np.eye(3)
+    R = E + a * W + bb * W2               # Rodrigues
+    J = E + bb * W + c * W2               # the SO(3) left Jacobian: Exp's translation is J rho
+    out = np.eye(4)
+    for i in range(3):
+        out[i, 3] = T[i, 3]
+    for i in range(3):          # R' = R R_d, p' = p + R (J rho)
+        ti = J[i, 0] * mu[3] + J[i, 1] * mu[4] + J[i, 2] * mu[5]
+        for k in range(3):
+            out[i, k] = T[i, 0] * R[0, k] + T[i, 1] * R[1, k] + T[i, 2] * R[2, k]
+        for k in range(3):
+            out[k, 3] += T[k, i] * ti
+    v2 = v + mu[6:9]
+    b2 = np.empty(6)
+    b2[:3] = b[:3] + mu[12:15]
+    b2[3:] = b[3:] + mu[9:12]
+    return out, v2, b2
+
+
 def warm_up() -> None:
     """Compile (a machine's first use: ~10-30 s) or load (well under a second) every kernel with
     the argument types ``LaggedChain`` passes, on a small well-conditioned chain, once per
@@ -273,4 +307,5 @@ def warm_up() -> None:
     oldest(fG[0], fQ[0], fc[0], aG, aQ, ac, S, h, True, 9)
     apply(fG[0], fQ[0], fc[0], S, h, 9)
     backward(bG, bQ, bc, 1, S, h, np.empty((2, D)), np.empty((2, D, D)))
+    retract(np.eye(4), np.zeros(3), np.zeros(6), np.ascontiguousarray(h))
     _WARM = True

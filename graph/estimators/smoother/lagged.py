@@ -71,14 +71,20 @@ def frame_system(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys) 
     return np.ascontiguousarray(A), np.ascontiguousarray(b)
 
 
+def lin_point(pose: gtsam.Pose3, v, bias_gyro_accel) -> tuple:
+    """A state's linearisation point as the chain keeps it: (T_world_body 4x4, v_world,
+    bias [gyro, accel]), float arrays."""
+    return (np.ascontiguousarray(pose.matrix()), np.asarray(v, float).copy(), np.asarray(bias_gyro_accel, float).copy())
+
+
 @dataclass(frozen=True, eq=False)
 class Lagged:
-    """One state of the chain: its estimate and 9x9 covariance [rotation, position, velocity]
-    (right perturbation of the pose, world velocity)."""
+    """One state of the chain: T_world_body (4x4), v_world, bias [gyro, accel] and the 9x9
+    covariance [rotation, position, velocity] (right perturbation of the pose, world velocity)."""
 
-    pose: gtsam.Pose3
-    v: np.ndarray
-    bias: gtsam.imuBias.ConstantBias
+    T_world_body: np.ndarray
+    v_world: np.ndarray
+    bias: np.ndarray
     cov: np.ndarray
 
 
@@ -86,11 +92,11 @@ class LaggedChain:
     """Means and marginal covariances of the states of a sliding window over the chain (module
     docstring).
 
-    ``start(i, values, graph=None, info=None)``: state i is the first, linearised at values
-    (X(i), V(i), B(i)), with the information of graph (its own factors), or info (a 15x15 prior
-    centred at values), or none (its priors come with the next frame's graph);
-    ``add(j, graph, values)``: frame j's factors, j = newest + 1, values the initial values of
-    state j; ``pop(i)``: the oldest state i given every frame added, and i leaves the window
+    ``start(i, values, point, graph=None, info=None)``: state i is the first, linearised at
+    values (X(i), V(i), B(i); the same as ``point``, ``lin_point``), with the information of
+    graph (its own factors), or info (a 15x15 prior centred at values), or none (its priors come
+    with the next frame's graph); ``add(j, graph, values, point)``: frame j's factors,
+    j = newest + 1, values / point the initial values of state j; ``pop(i)``: the oldest state i given every frame added, and i leaves the window
     (None for a state before the last ``start``, or after a failure); ``window()``: every state
     in the window; ``newest_covariance(i)``. A failure (a matrix that is not positive definite:
     only non-finite input gives one) makes the answers None until the next ``start``.
@@ -108,8 +114,9 @@ class LaggedChain:
         self._a = [np.eye(D), np.zeros((D, D)), np.zeros(D)]      # composition of the back's maps
         self._f = [np.empty((capacity, D, D)), np.empty((capacity, D, D)), np.empty((capacity, D))]  # front
         self._f0 = self._nf = 0            # front entries f0..nf-1, oldest state first
-        self._lin: deque = deque()         # linearisation points (Values) of the states first..newest
-        self._lin_newest: gtsam.Values | None = None
+        self._lin: deque = deque()         # linearisation points (lin_point) of the states first..newest
+        self._lin_newest: gtsam.Values | None = None   # the newest's, for the next frame's factors
+        self._has_S = False                # _S holds the newest state's covariance
 
     def __len__(self) -> int:
         """States in the window."""
@@ -119,44 +126,46 @@ class LaggedChain:
     def capacity(self) -> int:
         return len(self._b[0])
 
-    def start(self, i: int, values: gtsam.Values, graph=None, info: np.ndarray | None = None) -> bool:
+    def start(self, i: int, values: gtsam.Values, point, graph=None, info: np.ndarray | None = None) -> bool:
+        self._lin_newest = values
         if graph is not None:
             try:
-                return self.start_system(i, values, *K.information(*frame_system(graph, values, state_keys(i))))
+                return self.start_system(i, point, *K.information(*frame_system(graph, values, state_keys(i))))
             except RuntimeError:
-                return self.start_system(i, values, np.full((D, D), np.nan))
-        return self.start_system(i, values, np.zeros((D, D)) if info is None else info)
+                return self.start_system(i, point, np.full((D, D), np.nan))
+        return self.start_system(i, point, np.zeros((D, D)) if info is None else info)
 
-    def start_system(self, i: int, values, F: np.ndarray, h: np.ndarray | None = None) -> bool:
-        """State i first, at linearisation point values, with information (F, h) (h = 0: its
-        mean at values)."""
+    def start_system(self, i: int, point, F: np.ndarray, h: np.ndarray | None = None) -> bool:
+        """State i first, at linearisation point ``point``, with information (F, h) (h = 0: its
+        mean at the point)."""
         self.first = self.newest = int(i)
         self._nb = self._f0 = self._nf = 0
         self._a = [np.eye(D), np.zeros((D, D)), np.zeros(D)]
-        self._lin = deque([values])
-        self._lin_newest = values
+        self._lin = deque([point])
         self._F = np.ascontiguousarray(0.5 * (F + F.T), dtype=float)
         self._h = np.zeros(D) if h is None else np.array(h, float)
         self.ok = bool(np.all(np.isfinite(self._F)) and np.all(np.isfinite(self._h)))
         self._S = np.full((D, D), np.nan)  # no information of its own yet: a prior comes with frame i+1
+        self._has_S = False
         if self.ok and self._F.any():
-            self.ok = K.spd_inverse(self._F, self._S)
+            self.ok = self._has_S = K.spd_inverse(self._F, self._S)
         return self.ok
 
-    def add(self, j: int, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> bool:
+    def add(self, j: int, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, point) -> bool:
         A = b = None
         if self.ok:
-            lin = gtsam.Values(self._lin_newest)
-            lin.insert(values)
+            lin = gtsam.Values(values)
+            lin.insert(self._lin_newest)
             try:
                 A, b = frame_system(graph, lin, state_keys(j - 1) + state_keys(j))
             except RuntimeError:
                 self.ok = False
-        return self.add_system(j, A, b, values)
+        self._lin_newest = values
+        return self.add_system(j, A, b, point)
 
-    def add_system(self, j: int, A, b, values) -> bool:
+    def add_system(self, j: int, A, b, point) -> bool:
         """Frame j's whitened linear system ``A x ~ b`` (m, 30) over (s_{j-1}, s_j) at their
-        linearisation points; values: s_j's."""
+        linearisation points; point: s_j's."""
         if j != self.newest + 1:
             raise ValueError(f"LaggedChain.add: frame {j} after state {self.newest}")
         keep = self.first <= j - 1         # s_{j-1} still in the window: keep its map
@@ -165,13 +174,11 @@ class LaggedChain:
         self.newest = j
         if self.ok:
             nb, (bG, bQ, bc), (aG, aQ, ac) = self._nb, self._b, self._a
-            self.ok = K.push(np.ascontiguousarray(A, float), np.ascontiguousarray(b, float), self._F, self._h,
-                             self._S, bG[nb], bQ[nb], bc[nb], aG, aQ, ac, keep)
-        self._lin_newest = values
+            self.ok = self._has_S = K.push(A, b, self._F, self._h, self._S, bG[nb], bQ[nb], bc[nb], aG, aQ, ac, keep)
         if not keep:                       # the window had run empty (lag 0): j alone
             self.first = j
             self._lin.clear()
-        self._lin.append(values)
+        self._lin.append(point)
         if self.ok and keep:
             self._nb += 1
         return self.ok
@@ -179,7 +186,7 @@ class LaggedChain:
     def pop(self, i: int) -> Lagged | None:
         lin = self._lin[0] if i == self.first and self._lin else None
         t = self.pop_tangent(i)
-        return None if t is None else _retract(lin, i, *t)
+        return None if t is None else _retract(lin, *t)
 
     def pop_tangent(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
         """``pop`` as (mean tangent (15,) at the linearisation point, 9x9 covariance)."""
@@ -192,40 +199,36 @@ class LaggedChain:
         if not self.ok:
             return None
         if i == self.newest:               # the newest itself (lag 0)
-            mu, cov = self._S @ self._h, self._S[:ROWS, :ROWS].copy()
-        else:
-            if self._f0 == self._nf:
-                self._flip()
-            f, a = self._f, self._a
-            mu, cov = K.oldest(f[0][self._f0], f[1][self._f0], f[2][self._f0], a[0], a[1], a[2],
-                               self._S, self._h, self._nb > 0, ROWS)
-            self._f0 += 1
-        return mu, 0.5 * (cov + cov.T)
+            return (self._S @ self._h, self._S[:ROWS, :ROWS].copy()) if self._has_S else None
+        if self._f0 == self._nf:
+            self._flip()
+        f, a, k = self._f, self._a, self._f0
+        self._f0 = k + 1
+        return K.oldest(f[0][k], f[1][k], f[2][k], a[0], a[1], a[2], self._S, self._h, self._nb > 0, ROWS)
 
     def newest_covariance(self, i: int) -> np.ndarray | None:
         """The 9x9 covariance of the newest state i given every frame added (None when i is not
         the newest or the chain has failed)."""
-        if not self.ok or i != self.newest:
+        if not (self.ok and self._has_S) or i != self.newest:
             return None
-        S = self._S[:ROWS, :ROWS]
-        return 0.5 * (S + S.T) if np.all(np.isfinite(S)) else None
+        return self._S[:ROWS, :ROWS].copy()        # exactly symmetric: the kernels make it so
 
     def window(self) -> list:
         """[(i, Lagged)] of every state in the window, oldest first, given every frame added
         (empty after a failure): at the end of a flight, what the last lag_s of it gets."""
-        return [(i, _retract(lin, i, mu, cov)) for (i, mu, cov), lin in zip(self.window_tangents(), self._lin)]
+        return [(i, _retract(lin, mu, cov)) for (i, mu, cov), lin in zip(self.window_tangents(), self._lin)]
 
     def window_tangents(self) -> list:
         """``window`` as [(i, mean tangent (15,), 9x9 covariance)]."""
-        if not self.ok or not self._lin:
+        if not (self.ok and self._has_S) or not self._lin:
             return []
         nb = self._nb
         mu_b, S_b = np.empty((nb + 1, D)), np.empty((nb + 1, D, D))
         K.backward(*self._b, nb, self._S, self._h, mu_b, S_b)
         f = self._f
         front = [K.apply(f[0][k], f[1][k], f[2][k], S_b[0], mu_b[0], ROWS) for k in range(self._f0, self._nf)]
-        states = front + [(mu_b[k], S_b[k][:ROWS, :ROWS]) for k in range(nb + 1)]
-        return [(self.first + n, mu, 0.5 * (cov + cov.T)) for n, (mu, cov) in enumerate(states)]
+        states = front + [(mu_b[k], S_b[k][:ROWS, :ROWS].copy()) for k in range(nb + 1)]
+        return [(self.first + n, mu, cov) for n, (mu, cov) in enumerate(states)]
 
     def _flip(self) -> None:
         n = self._nb
@@ -239,11 +242,6 @@ class LaggedChain:
         self._b = [np.concatenate([x, np.empty_like(x)]) for x in self._b]
 
 
-def _retract(lin: gtsam.Values, i: int, mu: np.ndarray, cov: np.ndarray) -> Lagged:
-    """The state at its linearisation point moved by the tangent mu (gtsam's own retractions:
-    Pose3's chart, vectors and biases added)."""
-    pose = lin.atPose3(X(i)).retract(mu[:6])
-    v = np.asarray(lin.atVector(V(i)), float) + mu[6:9]
-    bv = lin.atConstantBias(B(i)).vector() + mu[9:]      # gtsam's order: [accel, gyro]
-    bias = gtsam.imuBias.ConstantBias(bv[:3], bv[3:])
-    return Lagged(pose, v, bias, cov)
+def _retract(lin: tuple, mu: np.ndarray, cov: np.ndarray) -> Lagged:
+    """The state at its linearisation point moved by the tangent mu (gtsam's retractions)."""
+    return Lagged(*K.retract(*lin, mu), cov)

@@ -89,8 +89,9 @@ class Smoother:
     covariance then, too; ``lagged_trajectory()`` -> the ``smoother_lagged`` estimate; stats
     ``lag_s``, ``lagged_full_lag`` (states that left the window, lag_s after their frame),
     ``lagged_early`` (states a recovery froze before that), ``lagged_no_cov`` (states that left
-    without a covariance: a failed step) and ``lagged_in_window`` (the states still in the
-    window at the last ``lagged_trajectory()``: the end of the flight).
+    without a covariance: a failed step), ``lagged_in_window`` (the states still in the
+    window at the last ``lagged_trajectory()``: the end of the flight) and ``lagged_step_s``
+    (per frame, the seconds spent on the lagged output: the chain's step and the states leaving).
     """
 
     def __init__(self, config: Config | None = None, calib=None, has_imu: bool = True, mode: str = "online",
@@ -118,7 +119,7 @@ class Smoother:
         self._lag = lagcov.LaggedChain() if lagged else None
         if lagged:
             self.stats.update(lag_s=float(self.config.smoother.lag_s), lagged_full_lag=0, lagged_early=0,
-                              lagged_no_cov=0, lagged_in_window=0)
+                              lagged_no_cov=0, lagged_in_window=0, lagged_step_s=[])
 
     # --- backend ---------------------------------------------------------------------------
     def _new_backend(self):
@@ -187,8 +188,10 @@ class Smoother:
             i = self._n
             g, vals, guess = self._b.next(i, frame, self._t[self._row_of(i - 1)], self._last)
         stamps = {X(i): frame.t, V(i): frame.t, B(i): frame.t}
+        t_lag = time.perf_counter()
         if self.mode == "fixed_lag":
             self._freeze_leaving(frame.t)
+        t_lag = time.perf_counter() - t_lag
         try:
             self._update(g, vals, stamps)
             nav = self._read(i)
@@ -196,7 +199,11 @@ class Smoother:
             nav = self._recover(i, frame, g, vals, stamps, guess)
         else:
             if self._lag is not None:
-                self._lag_add(i, g, vals, first=i == 0)
+                t0 = time.perf_counter()
+                self._lag_add(i, g, vals, guess, first=i == 0)
+                t_lag += time.perf_counter() - t0
+        if self._lag is not None:
+            self.stats["lagged_step_s"].append(t_lag)
         self._n = i + 1
         self._key.append(i)
         if self.mode == "fixed_lag":
@@ -326,24 +333,25 @@ class Smoother:
                 self._frozen[i] = self._online[row]
 
     def _lagged_state(self, i: int, lg) -> State:
-        bias = noise.from_gtsam_bias(lg.bias) if self.has_imu else None
-        return State(self._t[self._row_of(i)], lg.pose.matrix(), lg.v, bias, lg.cov)
+        return State(self._t[self._row_of(i)], lg.T_world_body, lg.v_world, lg.bias if self.has_imu else None, lg.cov)
 
-    def _lag_add(self, i: int, g, vals, first: bool = False) -> None:
+    def _lag_add(self, i: int, g, vals, guess: _Nav, first: bool = False) -> None:
         """Lagged: frame i's factors into the chain, linearised where iSAM2 linearises them when
         they are added (the initial values of states i-1 and i; first: i starts the chain, g
         holds its own factors only). A step that fails restarts the chain at state i from the
         backend's estimate and joint marginal information of X(i), V(i), B(i) (the newest
         state: cheap); the states before it then leave with iSAM2's estimate and no covariance."""
-        ok = self._lag.start(i, vals, graph=g) if first else self._lag.add(i, g, vals)
+        point = lagcov.lin_point(guess.pose, guess.v, guess.bias)    # = vals
+        ok = self._lag.start(i, vals, point, graph=g) if first else self._lag.add(i, g, vals, point)
         if ok:
             return
         try:
             nav = self._read(i)
             F = self._marginals().jointMarginalInformation(lagcov.state_keys(i)).fullMatrix()
-            self._lag.start(i, _nav_values(i, nav.pose, nav.v, nav.gtsam_bias()), info=F)
+            self._lag.start(i, _nav_values(i, nav.pose, nav.v, nav.gtsam_bias()),
+                            lagcov.lin_point(nav.pose, nav.v, nav.bias), info=F)
         except (RuntimeError, IndexError):
-            self._lag.start(i, vals)      # no information: answers None until a start succeeds
+            self._lag.start(i, vals, point)   # no information: answers None until a start succeeds
 
     def _row_of(self, i: int) -> int:
         # rows and state indices differ only by the frames before the first tag pose
@@ -395,8 +403,9 @@ class Smoother:
                 self._backend = self._new_backend()
             else:
                 if self._lag is not None:   # the chain restarts at i-1, its priors in frame i's factors
-                    self._lag.start(i - 1, _nav_values(i - 1, p.pose, p.v, noise.to_gtsam_bias(p.bias)))
-                    self._lag_add(i, pg, vals)
+                    self._lag.start(i - 1, _nav_values(i - 1, p.pose, p.v, noise.to_gtsam_bias(p.bias)),
+                                    lagcov.lin_point(p.pose, p.v, p.bias))
+                    self._lag_add(i, pg, vals, guess)
                 return nav
         # Last resort: this frame alone, as a first frame (prior on the guess if no tag pose).
         fg = gtsam.NonlinearFactorGraph()
@@ -411,10 +420,10 @@ class Smoother:
             self._backend = self._new_backend()
             nav = guess
             if self._lag is not None:
-                self._lag.start(i, fv)    # no information: answers None until a start succeeds
+                self._lag.start(i, fv, lagcov.lin_point(guess.pose, guess.v, guess.bias))   # answers None
         else:
             if self._lag is not None:
-                self._lag_add(i, fg, fv, first=True)
+                self._lag_add(i, fg, fv, guess, first=True)
         return nav
 
     def _count_downweighted(self, frame: Frame, nav: _Nav) -> None:
