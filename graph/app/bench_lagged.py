@@ -75,7 +75,9 @@ def timing(config, frames) -> dict:
             "plain_median_ms": 1e3 * float(np.median(a)), "lagged_median_ms": 1e3 * float(np.median(b)),
             "plain_mean_ms": 1e3 * float(a.mean()), "lagged_mean_ms": 1e3 * float(b.mean()),
             "ratio_median": float(np.median(b) / np.median(a)), "ratio_mean": float(b.mean() / a.mean()),
+            "plain_p99_ms": 1e3 * float(np.percentile(a, 99)), "lagged_p99_ms": 1e3 * float(np.percentile(b, 99)),
             "lagged_output_median_ms": 1e3 * float(np.median(own)), "lagged_output_mean_ms": 1e3 * float(own.mean()),
+            "lagged_output_p99_ms": 1e3 * float(np.percentile(own, 99)),      # the flips: O(window) once a window
             # the lagged output's own work against the plain step: the cost if the newest state's
             # covariance still came from iSAM2 (its marginal query, cov_s, is what it saves)
             "lagged_output_over_plain_median": float(np.median(own) / np.median(a)),
@@ -135,7 +137,8 @@ def summary_lines(r: dict) -> list:
     lines = [f"lagged output, {r['minutes']:g} min ({t['frames']} frames, lag {t['lag_s']:g} s), interleaved: "
              f"fixed-lag {t['plain_median_ms']:.3f} ms, with the lagged output {t['lagged_median_ms']:.3f} ms per frame "
              f"(median; x{t['ratio_median']:.3f}, means x{t['ratio_mean']:.3f}); the lagged output itself "
-             f"{t['lagged_output_median_ms']:.3f} ms ({100 * t['lagged_output_over_plain_median']:.1f} % of a plain step), "
+             f"{t['lagged_output_median_ms']:.3f} ms ({100 * t['lagged_output_over_plain_median']:.1f} % of a plain step; "
+             f"p99 {t['lagged_output_p99_ms']:.3f} ms), "
              f"newest-state covariance {t['cov_plain_median_ms']:.3f} ms from iSAM2 -> {t['cov_lagged_median_ms']:.3f} ms "
              "from the chain",
              "  per tenth of the flight, ratio of medians: " + " ".join(f"{s['ratio_median']:.2f}" for s in t["stretches"])]

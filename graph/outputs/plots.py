@@ -185,6 +185,8 @@ def lag_sweep(sweep: dict):
         ax.axhline(off, color=COLORS["smoother"], ls="--", lw=1.2, label=f"smoother, offline (delay ∞): {off:.3g}")
         ax.set_xscale("symlog", linthresh=0.1)
         ax.set_xlim(-0.02, max(1.0, float(lags.max()) * 1.5) if lags.size else 1.0)
+        ax.set_xticks(lags, [f"{x:g}" for x in lags])
+        ax.minorticks_off()
         ax.set_xlabel("delay = lag [s]")
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)

@@ -230,7 +230,8 @@ class Smoother:
             return None
         s = self._online[-1]
         if with_cov and s.cov is None:
-            cov = self._cov(self._n - 1)
+            cov = self._lag.newest_covariance(self._n - 1) if self._lag is not None else None
+            cov = self._cov(self._n - 1) if cov is None else cov
             s = State(s.t, s.T_world_body, s.v_world, s.bias, cov)
             self._online[-1] = s
         return s
