@@ -94,14 +94,15 @@ def test_offline_chain_marginals_equal_gtsam_marginals():
     assert np.isfinite(est.cov[rows]).all()
 
 
-def test_bench_lagged_section_quick():
-    """The lagged output's figures (issue 18) on a 12 s flight: shapes and consistency only; the
-    timing and memory claims are the benchmark's (README), not a test's."""
-    from frontends.config import Config
-    from graph.app.bench_lagged import lagged_bench, summary_lines
-
-    r = lagged_bench(Config(), 0.2)
-    t, m = r["timing"], r["memory"]
+def test_bench_lagged_only_quick(tmp_path, capsys):
+    """``tagsmooth bench --lagged-only --quick``: the lagged output's figures (issue 18) on a 12 s
+    flight, shapes and consistency only; the timing and memory claims are the benchmark's
+    (README), not a test's."""
+    assert main(["bench", "--lagged-only", "--quick", "--out", str(tmp_path)]) == 0
+    assert "lagged output, 0.2 min" in capsys.readouterr().err
+    r = json.loads((tmp_path / "bench.json").read_text())
+    assert set(r) >= {"machine", "quick", "lagged"} and "scaling" not in r
+    t, m = r["lagged"]["timing"], r["lagged"]["memory"]
     assert t["frames"] > 500 and t["lag_s"] == 2.0 and t["lagged_full_lag"] > 0.7 * t["frames"]
     for k in ("plain_median_ms", "lagged_median_ms", "lagged_output_median_ms", "cov_plain_median_ms"):
         assert _finite_pos(t[k]), k
@@ -113,4 +114,3 @@ def test_bench_lagged_section_quick():
         assert [k for k, _ in rss][-1] == m[v]["frames"] == t["frames"] and all(_finite_pos(x) for _, x in rss)
     assert m["lagged"]["lagged_rows_valid"] == t["frames"]
     assert 100 <= m["lagged"]["window_states"] <= 2.0 * 60 + 5 and m["lagged"]["chain_capacity_states"] >= 100
-    assert len(summary_lines(r)) == 3

@@ -342,3 +342,30 @@ def test_lagged_needs_fixed_lag_and_the_online_trajectory_is_unchanged(flight12)
     for k in range(100, 110):
         frames[k] = Frame(frames[k].k, frames[k].t, None, None, frames[k].imu)
     assert _lagged(frames, 1.0).lagged_trajectory().valid.all()
+
+
+def test_frozen_rows_hold_states_as_a_dict_would():
+    from graph.estimators.base import State, TrajectoryEstimate
+    from graph.estimators.smoother.lagged import FrozenRows
+    rng = np.random.default_rng(11)
+    rows, ref = FrozenRows(has_imu=True, capacity=2), {}
+    for i in (0, 1, 2, 7, 3):                                # past the capacity, with a gap
+        C = rng.normal(size=(9, 9))
+        ref[i] = State(0.1 * i, make_T(np.eye(3), rng.normal(size=3)), rng.normal(size=3), rng.normal(size=6),
+                       None if i == 2 else C @ C.T)
+        rows[i] = ref[i]
+    assert len(rows) == 5 and 7 in rows and 5 not in rows and -1 not in rows and 10**6 not in rows
+    assert rows.get(5) is None and rows.held([0, 5, 7, -1]).tolist() == [True, False, True, False]
+    for i, s in ref.items():
+        got = rows[i]
+        assert got.t == s.t and (got.T_world_body == s.T_world_body).all() and (got.bias == s.bias).all()
+        assert (got.cov is None) if s.cov is None else (got.cov == s.cov).all()
+    with pytest.raises(KeyError):
+        rows[5]
+    est = TrajectoryEstimate.empty("x", np.arange(4.0), with_cov=True, with_bias=True)
+    rows.into(est, np.array([0, 1, 3]), np.array([7, 2, 0]))
+    assert (est.p_world_body[0] == ref[7].T_world_body[:3, 3]).all() and (est.cov[3] == ref[0].cov).all()
+    assert np.isnan(est.cov[1]).all() and np.isnan(est.p_world_body[2]).all()      # no cov; not filled
+    no_imu = FrozenRows(has_imu=False)
+    no_imu[0] = State(0.0, np.eye(4), np.zeros(3))
+    assert no_imu[0].bias is None and no_imu[0].cov is None

@@ -294,6 +294,8 @@ def main(args) -> int:
     report = {"machine": {"python": sys.version.split()[0], "cpus": os.cpu_count(), "opencv": cv2.__version__,
                           "cv2_threads": cv2.getNumThreads(), "load_before": _load()},
               "quick": quick}
+    if getattr(args, "lagged_only", False):
+        return _lagged_only(report, config, quick, args, t_all)
     if args.flight:
         from frontends.logs import read_flight
         t0 = time.perf_counter()
@@ -348,6 +350,25 @@ def main(args) -> int:
     text = json.dumps(report, indent=2)
     print(text)
     _print_summary(report)
+    if args.out:
+        from graph.outputs.contract import atomic_write_bytes
+        atomic_write_bytes(Path(args.out) / "bench.json", (text + "\n").encode())
+    return 0
+
+
+def _lagged_only(report: dict, config, quick: bool, args, t_all: float) -> int:
+    """``tagsmooth bench --lagged-only``: the lagged section alone (it takes ~6 of the bench's
+    ~25 minutes)."""
+    from graph.app.bench_lagged import lagged_bench, summary_lines
+    report["lagged"] = lagged_bench(config, 0.2 if quick else 20.0)
+    report["machine"]["load_after"] = _load()
+    report["wall_s"] = time.perf_counter() - t_all
+    text = json.dumps(report, indent=2)
+    print(text)
+    print(f"machine: {report['machine']['cpus']} cpus, load average before {report['machine']['load_before']} "
+          f"after {report['machine']['load_after']}", file=sys.stderr)
+    for line in summary_lines(report["lagged"]):
+        print(line, file=sys.stderr)
     if args.out:
         from graph.outputs.contract import atomic_write_bytes
         atomic_write_bytes(Path(args.out) / "bench.json", (text + "\n").encode())

@@ -11,9 +11,10 @@ memory against the fixed-lag smoother without it, on a long simulated flight (th
   marginal query, which the figures show too (``cov_s``);
 - memory: each variant alone in a child process, its resident memory (VmRSS) at every tenth of
   the flight; the chain's arrays (their capacity in states, and the states in the window).
-  Both smoothers keep every frame's output (the causal states and the frozen ones, with the
-  lagged covariance a 9x9 matrix more per frame), so both grow by the output's bytes per
-  frame; the difference between them is what the lagged output adds.
+  Both smoothers keep every frame's output (the causal states and the frozen ones; the lagged
+  one keeps its states in arrays, ``lagged.FrozenRows``: 107 floats, 0.84 KB a frame), so both
+  grow by the output's bytes per frame; the difference between them is what the lagged output
+  adds.
 """
 from __future__ import annotations
 
@@ -128,7 +129,7 @@ def lagged_bench(config, minutes: float) -> dict:
                      / max(diff[n_half - 1][0] - diff[0][0], 1) if n_half > 1 else float("nan"),
                      "extra_kb_per_frame_second_half": 1024 * (diff[-1][1] - diff[n_half - 1][1])
                      / max(diff[-1][0] - diff[n_half - 1][0], 1) if n_half > 1 else float("nan"),
-                     "covariance_row_kb": (9 * 9 * 8 + 112) / 1024}
+                     "lagged_row_kb": 107 * 8 / 1024}
     return out
 
 
@@ -145,6 +146,6 @@ def summary_lines(r: dict) -> list:
     lp, ll = m["plain"]["rss_mb"], m["lagged"]["rss_mb"]
     lines.append(f"  RSS plain {lp[0][1]:.0f} -> {lp[-1][1]:.0f} MB, lagged {ll[0][1]:.0f} -> {ll[-1][1]:.0f} MB; "
                  f"lagged - plain grows {m['extra_kb_per_frame_first_half']:.2f} / {m['extra_kb_per_frame_second_half']:.2f}"
-                 f" KB a frame (first / second half; a 9x9 covariance row is {m['covariance_row_kb']:.2f} KB); "
+                 f" KB a frame (first / second half; a stored lagged row is {m['lagged_row_kb']:.2f} KB); "
                  f"chain capacity {m['lagged']['chain_capacity_states']} states, {m['lagged']['window_states']} in the window")
     return lines

@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--truth")
     b.add_argument("--out", default=None, help="write the figures as JSON here")
     b.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+    b.add_argument("--lagged-only", action="store_true",
+                   help="only the lagged output against the fixed-lag smoother (20-minute flight; --quick: 12 s)")
     b.add_argument("--repeat", type=int, default=None,
                    help="runs of the online pipeline and the floor; the least is kept (default 3, --quick 1)")
 

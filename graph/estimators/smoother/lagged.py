@@ -245,3 +245,82 @@ class LaggedChain:
 def _retract(lin: tuple, mu: np.ndarray, cov: np.ndarray) -> Lagged:
     """The state at its linearisation point moved by the tangent mu (gtsam's retractions)."""
     return Lagged(*K.retract(*lin, mu), cov)
+
+
+class FrozenRows:
+    """The states a fixed-lag smoother has handed out (left the window), by state index, as a
+    dict of ``State`` would hold them -- ``rows[i] = state``, ``rows[i]``, ``i in rows``, ``get``,
+    ``update`` -- but in growing arrays: 107 floats a state (its time, T_world_body, v_world,
+    bias, 9x9 covariance) and no per-state objects, so that a 20-minute flight's lagged output
+    is its bytes (0.86 KB a frame) and not ~1.5 KB of numpy headers and State objects more.
+    ``into(est, rows, idx)`` copies states idx into rows of a TrajectoryEstimate at once."""
+
+    def __init__(self, has_imu: bool = True, capacity: int = 1024):
+        self.has_imu = has_imu
+        self._t = np.full(capacity, np.nan)
+        self._T = np.empty((capacity, 4, 4))
+        self._v = np.empty((capacity, 3))
+        self._b = np.empty((capacity, 6))
+        self._cov = np.empty((capacity, ROWS, ROWS))
+        self._has = np.zeros(capacity, bool)
+        self._has_cov = np.zeros(capacity, bool)
+
+    def __contains__(self, i) -> bool:
+        return 0 <= i < len(self._has) and bool(self._has[i])
+
+    def __len__(self) -> int:
+        return int(self._has.sum())
+
+    def __setitem__(self, i: int, s) -> None:
+        if i >= len(self._has):
+            self._grow(i + 1)
+        self._t[i] = s.t
+        self._T[i] = s.T_world_body
+        self._v[i] = s.v_world
+        if s.bias is not None:
+            self._b[i] = s.bias
+        self._has_cov[i] = s.cov is not None
+        if s.cov is not None:
+            self._cov[i] = s.cov
+        self._has[i] = True
+
+    def __getitem__(self, i: int):
+        from graph.estimators.base import State
+        if i not in self:
+            raise KeyError(i)
+        return State(float(self._t[i]), self._T[i].copy(), self._v[i].copy(),
+                     self._b[i].copy() if self.has_imu else None, self._cov[i].copy() if self._has_cov[i] else None)
+
+    def get(self, i: int, default=None):
+        return self[i] if i in self else default
+
+    def update(self, states: dict) -> None:
+        for i, s in states.items():
+            self[i] = s
+
+    def held(self, idx: np.ndarray) -> np.ndarray:
+        """Which of the state indices idx are held (bool array)."""
+        idx = np.asarray(idx, int)
+        out = (idx >= 0) & (idx < len(self._has))
+        out[out] = self._has[idx[out]]
+        return out
+
+    def into(self, est, rows: np.ndarray, idx: np.ndarray) -> None:
+        """est.<field>[rows] = the states idx (all of them held)."""
+        est.p_world_body[rows] = self._T[idx, :3, 3]
+        est.R_world_body[rows] = self._T[idx, :3, :3]
+        est.v_world[rows] = self._v[idx]
+        if est.bias is not None and self.has_imu:
+            est.bias[rows] = self._b[idx]
+        if est.cov is not None:
+            c = self._cov[idx]
+            c[~self._has_cov[idx]] = np.nan
+            est.cov[rows] = c
+
+    def _grow(self, n: int) -> None:
+        n = max(n, 2 * len(self._has))
+        for name in ("_t", "_T", "_v", "_b", "_cov", "_has", "_has_cov"):
+            a = getattr(self, name)
+            b = np.full((n, *a.shape[1:]), np.nan) if a.dtype != bool else np.zeros(n, bool)
+            b[:len(a)] = a
+            setattr(self, name, b)

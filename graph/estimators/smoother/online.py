@@ -117,7 +117,8 @@ class Smoother:
         self.stats = {"latency_s": [], "cov_s": [], "recovered": 0, "downweighted": 0, "imu_gaps": 0,
                       "frames": 0, "waiting": 0}
         self._lag = lagcov.LaggedChain() if lagged else None
-        if lagged:
+        if lagged:       # a long flight's lagged states in arrays, not as State objects
+            self._frozen = lagcov.FrozenRows(has_imu)
             self.stats.update(lag_s=float(self.config.smoother.lag_s), lagged_full_lag=0, lagged_early=0,
                               lagged_no_cov=0, lagged_in_window=0, lagged_step_s=[])
 
@@ -287,9 +288,15 @@ class Smoother:
                 except RuntimeError:
                     window[i] = self._online[row]
         self.stats["lagged_in_window"] = len(window)
-        states = [None if i < 0 else self._frozen.get(i) or window.get(i) or self._online[row]
-                  for row, i in enumerate(self._key)]
-        return TrajectoryEstimate.from_states("smoother_lagged", self._t, states)
+        est = TrajectoryEstimate.empty("smoother_lagged", self._t, with_cov=True, with_bias=self.has_imu)
+        key = np.asarray(self._key, int)
+        held = self._frozen.held(key)
+        self._frozen.into(est, np.flatnonzero(held), key[held])
+        for row in np.flatnonzero((key >= 0) & ~held):
+            s = window.get(int(key[row])) or self._online[row]
+            if s is not None:
+                est.set(int(row), s)
+        return est
 
     def finish(self, iterations: int = 10, tol: float = 1e-6) -> None:
         """Converge iSAM2 at the end of a flight (offline use). Online, a variable is
