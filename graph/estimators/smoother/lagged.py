@@ -4,16 +4,15 @@ amortised O(1) per frame.
 
 Why not read them from gtsam. ``IncrementalFixedLagSmoother`` keeps the window in one iSAM2
 Bayes tree whose ordering eliminates the oldest states first, so the state about to leave is its
-deepest leaf:
+deepest leaf (tests/bench_lagged.py measures both):
 - its marginal needs the shortcut from the root down the whole window, and every update
-  invalidates the cached shortcuts below the re-eliminated top: 6.8 ms for
-  ``jointMarginalCovariance`` of the oldest of a 2 s window (~100 states), against ~1 ms for
-  the whole update;
+  invalidates the cached shortcuts below the re-eliminated top: ``jointMarginalCovariance`` of
+  the oldest state of a 2 s window (~100 states) costs 2.9 ms, 2.5x the smoother's whole step;
 - its estimate is stale: iSAM2 back-substitutes only while a clique's delta changes by more
-  than the wildfire threshold (1e-3), so changes smaller than that never reach the deep states
-  and add up there. On the demo flight the oldest states read that way have 0.99 mm position
-  RMSE at a 2 s lag against 0.86 mm for the exact solution of the same window (wildfire 0:
-  twice the update's cost).
+  than the wildfire threshold (1e-3), so smaller changes never reach the deep states and add up
+  there -- up to 1.0 mm (rms 0.13 mm) from the exact window solution on a 60 s figure-eight;
+  on the demo flight 0.99 mm position RMSE at a 2 s lag against 0.86 mm exact. (A wildfire
+  threshold of 0 fixes the estimate for ~1.07x the step, not the covariance.)
 
 What is computed instead -- the Rauch-Tung-Striebel form of the window, which DESIGN.md's
 factors make a Markov chain of 15-dim states s_j = [X_j, V_j, B_j] (tangent at each state's
@@ -257,7 +256,7 @@ class FrozenRows:
 
     def __init__(self, has_imu: bool = True, capacity: int = 1024):
         self.has_imu = has_imu
-        self._t = np.full(capacity, np.nan)
+        self._t = np.empty(capacity)       # empty, not filled: pages become resident as rows are written
         self._T = np.empty((capacity, 4, 4))
         self._v = np.empty((capacity, 3))
         self._b = np.empty((capacity, 6))
@@ -321,6 +320,6 @@ class FrozenRows:
         n = max(n, 2 * len(self._has))
         for name in ("_t", "_T", "_v", "_b", "_cov", "_has", "_has_cov"):
             a = getattr(self, name)
-            b = np.full((n, *a.shape[1:]), np.nan) if a.dtype != bool else np.zeros(n, bool)
+            b = np.empty((n, *a.shape[1:])) if a.dtype != bool else np.zeros(n, bool)
             b[:len(a)] = a
             setattr(self, name, b)
