@@ -103,8 +103,9 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     estimates = {}
     if "vision" in names:
         estimates["vision"] = TrajectoryEstimate.from_states("vision", t, vision)
-    for n in online:
-        estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
+    for n, est in online.items():       # the causal states, or what the registry says the estimate is
+        final = REGISTRY[n].final
+        estimates[n] = final(est) if final is not None else TrajectoryEstimate.from_states(n, t, states[n])
     timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s}
     if "smoother" in names:
         from graph.estimators.smoother.offline import smooth_offline

@@ -5,7 +5,7 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
 
 - per-stage time per frame (median / p90 / p99): read (per frame of the flight file, when one is
   given), detection, tag pose, flow (corners, KLT, RANSAC), IMU, smoother update (iSAM2 update +
-  reading the new state) and its marginal covariance (``SmootherConfig.online_cov``) separately,
+  reading the new state) and its marginal covariance (``[smoother] online_cov``) separately,
   the EKF step; the real-time factor (flight duration / processing time) of the frontends alone,
   of frontends + EKF, of frontends + iSAM2 (the online pipeline) and of frontends + EKF + iSAM2
   (both estimators, as ``tagsmooth run`` compares them); peak memory (max RSS);
@@ -22,7 +22,10 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
   and the offline batch smoother (with marginals) on 1, 5 and 10 minutes, each in a child
   process so that its time and peak memory are its own. Full iSAM2 is skipped at 20 minutes
   (it grows without bound: that is what fixed-lag is for), offline at 20 minutes (the 10-minute
-  figure is the target).
+  figure is the target);
+- the lagged output (``smoother_lagged``, issue 18) against the fixed-lag smoother without it on
+  the 20-minute flight: per-frame cost interleaved in one process, memory in child processes
+  (``graph.app.bench_lagged``).
 
 ``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
 and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
@@ -273,6 +276,10 @@ def _print_summary(r: dict) -> None:
             p(f"{m} {mode} ({row['frames']} frames): {v['total_s']:.1f} s, median first {v['first_frames']['median_ms']:.3f} "
               f"/ last {v['last_frames']['median_ms']:.3f} ms (x{v['last_over_first_median']:.2f}), "
               f"max RSS {v['peak_rss_mb_before']:.0f} -> {v['peak_rss_mb_after']:.0f} MB")
+    if "lagged" in r:
+        from graph.app.bench_lagged import summary_lines
+        for line in summary_lines(r["lagged"]):
+            p(line)
 
 
 def main(args) -> int:
@@ -287,6 +294,8 @@ def main(args) -> int:
     report = {"machine": {"python": sys.version.split()[0], "cpus": os.cpu_count(), "opencv": cv2.__version__,
                           "cv2_threads": cv2.getNumThreads(), "load_before": _load()},
               "quick": quick}
+    if getattr(args, "lagged_only", False):
+        return _lagged_only(report, config, quick, args, t_all)
     if args.flight:
         from frontends.logs import read_flight
         t0 = time.perf_counter()
@@ -333,12 +342,33 @@ def main(args) -> int:
         report["scaling"] = smoother_scaling(config, (0.1, 0.2), online_max=1, offline=(0.1,))
     else:
         report["scaling"] = smoother_scaling(config, (1, 5, 20), online_max=5, offline=(1, 5, 10))
+    from graph.app.bench_lagged import lagged_bench
+    report["lagged"] = lagged_bench(config, 0.2 if quick else 20.0)
     report["peak_rss_mb"] = peak_rss_mb()
     report["machine"]["load_after"] = _load()
     report["wall_s"] = time.perf_counter() - t_all
     text = json.dumps(report, indent=2)
     print(text)
     _print_summary(report)
+    if args.out:
+        from frontends.core.files import atomic_write_bytes
+        atomic_write_bytes(Path(args.out) / "bench.json", (text + "\n").encode())
+    return 0
+
+
+def _lagged_only(report: dict, config, quick: bool, args, t_all: float) -> int:
+    """``tagsmooth bench --lagged-only``: the lagged section alone (it takes ~6 of the bench's
+    ~25 minutes)."""
+    from graph.app.bench_lagged import lagged_bench, summary_lines
+    report["lagged"] = lagged_bench(config, 0.2 if quick else 20.0)
+    report["machine"]["load_after"] = _load()
+    report["wall_s"] = time.perf_counter() - t_all
+    text = json.dumps(report, indent=2)
+    print(text)
+    print(f"machine: {report['machine']['cpus']} cpus, load average before {report['machine']['load_before']} "
+          f"after {report['machine']['load_after']}", file=sys.stderr)
+    for line in summary_lines(report["lagged"]):
+        print(line, file=sys.stderr)
     if args.out:
         from frontends.core.files import atomic_write_bytes
         atomic_write_bytes(Path(args.out) / "bench.json", (text + "\n").encode())

@@ -306,7 +306,7 @@ CONFIGS = {
     "gravity_huge": ("[imu]\ngravity = 1e30\n", r"imu\.gravity: must be <= 30"),
     "gravity_zero": ("[imu]\ngravity = 0\n", r"imu\.gravity: must be >= 1"),
     "huber_negative": ("[smoother]\nhuber_k = -1\n", r"smoother\.huber_k: must be > 0"),
-    "lag_zero": ("[smoother]\nlag_s = 0\n", r"smoother\.lag_s: must be > 0"),
+    "lag_negative": ("[smoother]\nlag_s = -1\n", r"smoother\.lag_s: must be >= 0"),
     "fixed_lag_unknown": ("[smoother]\nfixed_lag = 'fast'\n", r"smoother\.fixed_lag: must be one of"),
     "variant_unknown": ("[ekf]\nvariant = 'filter3'\n", r"ekf\.variant: must be one of"),
     "gate_one": ("[ekf]\ngate_chi2_p = 1.0\n", r"ekf\.gate_chi2_p: must be <= 0\.5"),
