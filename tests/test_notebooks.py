@@ -14,7 +14,6 @@ import json
 import os
 import re
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,8 +29,8 @@ from graph.evaluation import metrics as evaluate  # noqa: E402
 from graph.evaluation.errors import errors  # noqa: E402
 from graph.evaluation.metrics import metrics  # noqa: E402
 from graph.outputs import plots  # noqa: E402
+from tests.conftest import ROOT  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 NOTEBOOKS = ("tour.ipynb", "frontends.ipynb")
 CELL_TIMEOUT_S = 300

@@ -37,8 +37,8 @@ from frontends.sim.simulate import SimOptions, simulate
 from frontends.sim.studentdata import studentdata_dict, write_studentdata
 from frontends.sim.trajectory import figure_eight
 from frontends.tags.pose import estimate_tag_pose
+from tests.conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 CALIB = Calibration.default()
 W, H = CALIB.camera.width_px, CALIB.camera.height_px
 N_TAGS = CALIB.tagmap.n_tags

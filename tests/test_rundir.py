@@ -18,8 +18,7 @@ from frontends.sim.studentdata import write_studentdata
 from frontends.sim.trajectory import figure_eight
 from graph.app.cli import main
 from graph.outputs.rundir import HOME, OutputError, RunDir, check_run_dir, read_manifest
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import ROOT
 
 
 @pytest.fixture(scope="module")
