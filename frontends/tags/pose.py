@@ -23,7 +23,7 @@ Pixel residuals are ``f * (projection - measurement)`` in the undistorted normal
 for the rectified course camera; with distortion the noise is stretched by the local distortion
 Jacobian, a second-order effect for small distortion).
 
-Cost (tests/bench_tagpose.py, 60 s simulated figure eight, ~5 tags per frame, one core of the
+Cost (tests/bench/bench_tagpose.py, 60 s simulated figure eight, ~5 tags per frame, one core of the
 2-core project machine): 0.06 ms median per frame against 0.16 ms for the numpy implementation
 it replaced (itself 2.5x faster than the first, straightforward one), timed interleaved in the
 same run, with the same poses and covariances (5e-15 rad / m, 5e-12 relative). At tens of points

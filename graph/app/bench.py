@@ -30,7 +30,7 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
 ``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
 and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
 numbers then mean little).
-The scripts tests/bench_frontends.py and tests/bench_estimators.py give more detail per module.
+The scripts tests/bench/bench_frontends.py and tests/bench/bench_estimators.py give more detail per module.
 """
 from __future__ import annotations
 

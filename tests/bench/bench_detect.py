@@ -1,6 +1,6 @@
 """Micro-benchmark of the AprilTag detector, old vs new (not collected by pytest).
 
-    python tests/bench_detect.py [--flight /tmp/fig8_60.npz] [--step 1] [--no-extra]
+    python tests/bench/bench_detect.py [--flight /tmp/fig8_60.npz] [--step 1] [--no-extra]
                                  [--degrade] [--ref-rev 4c21d1b | --ref FILE] [--threads 1]
 
 Compares ``frontends.tags.detect.detect_tags`` with that of an older ``frontends/detect.py``
@@ -27,17 +27,14 @@ corner error median / p99 / max (px).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
@@ -49,19 +46,16 @@ from frontends.sim import trajectory  # noqa: E402
 from frontends.sim.simulate import SimOptions, simulate  # noqa: E402
 from frontends.tags import detect as new_detect  # noqa: E402
 
+import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
+
+DETECT_PATHS = ("frontends/tags/detect.py", "frontends/detect.py")   # since issue 13; before it
+
 
 def load_reference(path: str | None, rev: str):
-    """The old detect module (imported inside the package, for its relative imports)."""
-    if path is None:
-        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:frontends/detect.py"],
-                             capture_output=True, text=True, check=True).stdout
-        fd, path = tempfile.mkstemp(suffix="_detect_ref.py")
-        with os.fdopen(fd, "w") as f:
-            f.write(src)
-    spec = importlib.util.spec_from_file_location("frontends._detect_ref", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The old detect module: the file ``path``, or the detector's file at git revision ``rev``
+    (imported inside the package, for its relative imports: tests/bench/gitref.py)."""
+    text = Path(path).read_text() if path else gitref.source_at(rev, DETECT_PATHS)[1]
+    return gitref.load_module("detect", text)
 
 
 def truth_px(calib, T_world_body, ids):
@@ -100,7 +94,7 @@ def degradations(shape, rng):
             "noise 8": noise,
             "shadow edge": lambda im: u8(np.where(xx + 0.5 * yy > W * 0.5, im * 0.45, im)),
             "all but shadow": lambda im: noise(cv2.filter2D(vign(contrast(im)), -1, np.ones((1, 5)) / 5), 5),
-            # like tests/test_detect.py's mix: the dark side keeps ~20 grey levels of contrast
+            # like tests/flights/test_detect.py's mix: the dark side keeps ~20 grey levels of contrast
             "harsh mix": lambda im: noise(cv2.filter2D(u8(vign(contrast(im)) * (0.5 + 0.5 * xx / W)), -1,
                                                        np.ones((1, 5)) / 5), 5)}
 
@@ -161,7 +155,7 @@ def main():
     ap.add_argument("--step", type=int, default=1, help="use every step-th image of the main flight")
     ap.add_argument("--no-extra", action="store_true", help="skip the four short simulated flights")
     ap.add_argument("--degrade", action="store_true", help="also degraded images of the main and the high flight")
-    ap.add_argument("--ref", default=None, help="old detect.py file (default: git show REV:frontends/detect.py)")
+    ap.add_argument("--ref", default=None, help="old detect.py file (default: the detector at --ref-rev)")
     ap.add_argument("--ref-rev", default="4c21d1b", help="git revision of the old detector (default 4c21d1b)")
     ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads (default 1: one core)")
     a = ap.parse_args()
@@ -170,7 +164,7 @@ def main():
     for mod in (old, new_detect):     # build the cached default detectors outside the timing
         mod.detect_tags(np.zeros((240, 376), np.uint8), Calibration())
     print(f"OpenCV {cv2.__version__}, {cv2.getNumThreads()} thread(s), load average {os.getloadavg()[0]:.2f}; "
-          f"old: {a.ref or a.ref_rev + ':frontends/detect.py'}")
+          f"old: {a.ref or a.ref_rev}")
     if a.flight:
         main_fl, main_name = load_flight(a.flight), Path(a.flight).name
     else:

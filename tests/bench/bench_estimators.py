@@ -1,6 +1,6 @@
 """Estimator speed (a script, not collected by pytest):
 
-    /work/venv/bin/python tests/bench_estimators.py [--long-frames 20000] [--seed 0]
+    python tests/bench/bench_estimators.py [--long-frames 20000] [--seed 0]
 
 For a 60 s, 50 Hz simulated flight with IMU: the online iSAM2 update per frame (median, p99;
 targets <= 3 ms / <= 20 ms, the frame period), the EKF step (median, target <= 0.2 ms), the
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from frontends.sim import trajectory as tr  # noqa: E402
 from frontends.sim.frames import simulate_frames  # noqa: E402

@@ -1,6 +1,6 @@
 """Benchmark of the frontends on a simulated flight (not collected by pytest).
 
-    python tests/bench_frontends.py [--duration 60] [--trajectory figure8] [--noise 0.5]
+    python tests/bench/bench_frontends.py [--duration 60] [--trajectory figure8] [--noise 0.5]
                                     [--detect] [--threads N] [--seed 0] [--json OUT]
 
 Simulates a flight with images (frontends.sim.simulate: corners with --noise px white noise,
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import cv2  # noqa: E402
 

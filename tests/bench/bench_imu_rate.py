@@ -1,6 +1,6 @@
 """An IMU at its own rate beside a 25 Hz camera (a script, not collected by pytest):
 
-    python tests/bench_imu_rate.py [--trajectory lawnmower:duration=15] [--seeds 6]
+    python tests/bench/bench_imu_rate.py [--trajectory lawnmower:duration=15] [--seeds 6]
 
 One sensor model (the same noise densities and bias walk), three ways to log it, each over the
 same seeds, given tag corners (no images, so the IMU is what differs): a 200 Hz stream on its
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from frontends.core.flight import ImuData  # noqa: E402
 from frontends.sim.simulate import SimOptions, simulate  # noqa: E402

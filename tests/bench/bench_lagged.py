@@ -7,7 +7,7 @@
    where a delta changes less) against the exact one (wildfire 0) and against the chain's, and
    what the exact one costs per frame (the two smoothers interleaved frame by frame).
 
-    python tests/bench_lagged.py [--duration 30] [--lag 2]
+    python tests/bench/bench_lagged.py [--duration 30] [--lag 2]
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Sweep speed-up (issue 8): the same ≥ 40 simulated flights in one process, then on a LocalCluster
 of 2 worker processes, timed in the same run. Not collected by pytest (a script):
 
-    python tests/bench_sweep.py [--flights 40] [--duration 10] [--workers 2] [--scenario figure8]
+    python tests/bench/bench_sweep.py [--flights 40] [--duration 10] [--workers 2] [--scenario figure8]
 
 Both sweeps start cold (the serial one imports gtsam in this process at its first run, each
 worker at its own) and write to separate fresh directories, so neither skips anything. Both
@@ -24,7 +24,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def _rows(path):

@@ -2,12 +2,13 @@
 
 Not collected by pytest (no test_ prefix). Run from the repository root:
 
-    /work/venv/bin/python tests/bench_tagpose.py [flight.npz] [--repeats 5] [--ref HEAD]
+    python tests/bench/bench_tagpose.py [flight.npz] [--repeats 5] [--ref HEAD]
 
-The reference is ``git show REF:frontends/tagpose.py`` (--ref, default HEAD; once this tree is
-committed, pass the commit before it) written to a temporary file and imported as a module of
-the package (its relative imports resolve to this tree's frontends), with REF's TagPose (from
-REF's frontends/measurements.py: building the measurement is part of the cost). Both
+The reference is the tag pose module at git revision REF (--ref, default HEAD; once this tree is
+committed, pass the commit before it: ``frontends/tags/pose.py``, or ``frontends/tagpose.py``
+before issue 13) written to a temporary file and imported as a module of the package (its
+imports resolve to this tree's frontends: tests/bench/gitref.py), with REF's TagPose (from
+REF's measurements module: building the measurement is part of the cost). Both
 implementations run on every frame of the flight, interleaved frame by frame (old, new, old, ...
 with the order alternating), so load from other processes hits both alike; the per-frame time of
 each is its best over ``--repeats`` passes. Three more cases run the same way on at most 500
@@ -23,38 +24,30 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from frontends.core.geometry import pose_error  # noqa: E402
 from frontends.tags import pose as new  # noqa: E402
 from graph.config import Config  # noqa: E402
 
+import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
+
 
 def load_reference(rev="HEAD"):
-    """frontends/tagpose.py at git revision rev, imported as frontends._tagpose_ref, with the
-    TagPose of frontends/measurements.py at rev (its validation is part of the cost)."""
+    """The tag pose module at git revision rev, imported as frontends._tagpose_ref, with the
+    TagPose of the measurements module at rev (its validation is part of the cost)."""
     mods = {}
-    for name in ("measurements", "tagpose"):
-        text = subprocess.run(["git", "show", f"{rev}:frontends/{name}.py"], cwd=ROOT, check=True,
-                              capture_output=True, text=True).stdout
-        path = Path(tempfile.gettempdir()) / f"{name}_ref.py"
-        path.write_text(text)
-        spec = importlib.util.spec_from_file_location(f"frontends._{name}_ref", path)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = mod
-        spec.loader.exec_module(mod)
-        mods[name] = mod
+    for name, paths in (("measurements", ("frontends/core/measurements.py", "frontends/measurements.py")),
+                        ("tagpose", ("frontends/tags/pose.py", "frontends/tagpose.py"))):   # since issue 13; before
+        mods[name] = gitref.load_module(name, gitref.source_at(rev, paths)[1])
     mods["tagpose"].TagPose = mods["measurements"].TagPose
     return mods["tagpose"]
 
@@ -73,7 +66,7 @@ def load_frames(path):
 
 
 def with_wrong_ids(frames, calib, rng):
-    """One id per frame with >= 3 tags replaced by an id not in view (tests/test_tagpose.py)."""
+    """One id per frame with >= 3 tags replaced by an id not in view (tests/unit/test_tagpose.py)."""
     out = []
     for t, ids, px in frames:
         if len(ids) < 3:

@@ -6,7 +6,7 @@ on every frame at least the tags OpenCV's default three threshold windows find (
 vignetting and a lighting ramp); blurred small tags are still read; on low-contrast, blurred,
 noisy images the second pass keeps every frame the three windows keep; duplicate and off-mat ids
 are dropped; the diagonal centre equals the intersection of the homogeneous diagonal lines.
-Speed: tests/bench_detect.py (no timing asserts here).
+Speed: tests/bench/bench_detect.py (no timing asserts here).
 """
 import cv2
 import numpy as np

@@ -236,7 +236,7 @@ def test_fixed_lag_survives_a_rough_flight(has_imu):
     """gtsam's incremental fixed-lag smoother has had marginalisation bugs (segfaults, map::at):
     a short lag (many marginalisations), frames lost, tag poses and twists missing for stretches
     and at random, wrong tag ids -- 2,500 frames without a failure, errors bounded.
-    (tests/bench_estimators.py runs 20,000 frames.)"""
+    (tests/bench/bench_estimators.py runs 20,000 frames.)"""
     cfg = Config()
     cfg.smoother.lag_s = 0.3
     sim = simulate_frames(tr.lawnmower(duration=50.0), seed=10, imu=has_imu, drop_frame=0.05, drop_twist=0.2,

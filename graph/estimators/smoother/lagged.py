@@ -4,7 +4,7 @@ amortised O(1) per frame.
 
 Why not read them from gtsam. ``IncrementalFixedLagSmoother`` keeps the window in one iSAM2
 Bayes tree whose ordering eliminates the oldest states first, so the state about to leave is its
-deepest leaf (tests/bench_lagged.py measures both):
+deepest leaf (tests/bench/bench_lagged.py measures both):
 - its marginal needs the shortcut from the root down the whole window, and every update
   invalidates the cached shortcuts below the re-eliminated top: ``jointMarginalCovariance`` of
   the oldest state of a 2 s window (~100 states) costs 2.9 ms, 2.5x the smoother's whole step;

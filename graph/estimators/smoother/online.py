@@ -29,7 +29,7 @@ re-added (``stats['recovered']``). Offline: ``smooth_offline`` (``smoother.offli
 marginals by the O(n) recursion of the chain's block-tridiagonal information matrix, falling back
 on ``gtsam.Marginals``; or iSAM2 run to the end and converged). Fixed-lag: gtsam's ``IncrementalFixedLagSmoother``
 (or ``BatchFixedLagSmoother``) over ``lag_s``; ``trajectory()`` keeps each frame as it was last
-smoothed before it left the window (20,000 frames run without a failure: tests/bench_estimators.py).
+smoothed before it left the window (20,000 frames run without a failure: tests/bench/bench_estimators.py).
 With ``lagged=True`` each of those states also gets its marginal covariance at that moment
 (``graph.estimators.smoother.lagged``): ``lagged_trajectory()``, the ``smoother_lagged`` estimate.
 """
