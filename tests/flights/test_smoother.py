@@ -1,17 +1,16 @@
-"""The gtsam smoother: noiseless flights reproduce the truth, batch LM and iSAM2-to-the-end
-agree, robust to wrong tag ids, gaps and failures, fixed-lag stays bounded."""
+"""The gtsam smoother on simulated flights: noiseless flights reproduce the truth, batch LM and
+iSAM2-to-the-end agree, robust to wrong tag ids, gaps and failures, fixed-lag stays bounded, the
+offline chain marginals are gtsam's (its IMU model: tests/unit/test_smoother_models.py)."""
 from dataclasses import replace
 
-import gtsam
 import numpy as np
 import pytest
 
-from frontends.core.geometry import rotation_angle, so3_left_jacobian
+from frontends.core.geometry import rotation_angle
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
 from graph.config import Config
 from graph.estimators.base import feed
-from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.offline import smooth_offline
 from graph.estimators.smoother.online import Smoother
 
@@ -52,29 +51,6 @@ def test_noiseless_flight_without_imu_reproduces_truth(name):
         dp, dr, _ = _err(est, sim)
         assert dp.max() <= 1e-3 and dr.max() <= 0.05, (est.name, dp.max(), dr.max())
         assert est.bias is None
-
-
-def test_imu_integration_is_exact_for_a_held_sample():
-    """noise.integrate (the J_l correction of gtsam's start-of-sample rotation) against a fine
-    numerical integration of a held body rate and specific force."""
-    cfg = Config()
-    pim = gtsam.PreintegratedCombinedMeasurements(noise.pim_params(cfg, True))
-    w, f, dt = np.array([0.8, -0.5, 1.2]), np.array([0.5, -0.3, 9.9]), 0.04
-    from frontends.core.measurements import ImuSamples
-    noise.integrate(pim, ImuSamples(0.0, dt, [0.0], w[None], f[None]))
-    n = 20000
-    h = dt / n
-    R, v, p = np.eye(3), np.zeros(3), np.zeros(3)
-    dR = gtsam.Rot3.Expmap(w * h).matrix()
-    for _ in range(n):  # midpoint rule on a fine grid
-        Rm = R @ gtsam.Rot3.Expmap(w * h / 2).matrix()
-        a = Rm @ f
-        p = p + v * h + 0.5 * a * h * h
-        v = v + a * h
-        R = R @ dR
-    np.testing.assert_allclose(pim.deltaRij().matrix(), R, atol=1e-10)
-    np.testing.assert_allclose(pim.deltaVij(), v, atol=1e-9)
-    np.testing.assert_allclose(pim.deltaPij(), p, atol=np.linalg.norm(w) * np.linalg.norm(f) * dt**3 / 6)
 
 
 def test_batch_and_isam2_to_the_end_agree():
@@ -254,9 +230,29 @@ def test_fixed_lag_survives_a_rough_flight(has_imu):
     assert fl._backend.calculateEstimate().size() <= 3 * (0.3 * 60 + 5)
 
 
-@pytest.mark.parametrize("scale", [0.0, 1e-8, 1e-3, 0.5, 3.0])
-def test_left_jacobian_applied_without_matrices_equals_the_matrix_product(scale):
-    rng = np.random.default_rng(7)
-    for _ in range(20):
-        phi, f = scale * rng.normal(size=3), rng.normal(size=3) * 9.81
-        assert np.allclose(noise._left_jacobian_times(phi, f), so3_left_jacobian(phi) @ f, rtol=1e-12, atol=1e-12)
+def test_offline_chain_marginals_equal_gtsam_marginals():
+    """The O(n) block-tridiagonal marginals of smooth_offline (the speed-up of issue 6) are the
+    covariances gtsam.Marginals gives on the same graph, at the same linearisation point."""
+    import gtsam
+    import numpy as np
+
+    import graph.estimators.smoother.factors as SF
+    import graph.estimators.smoother.offline as S
+    from frontends.sim import trajectory
+    from frontends.sim.frames import simulate_frames
+    from graph.config import Config
+
+    frames = simulate_frames(trajectory.figure_eight(duration=8.0), seed=3, drop_tagpose=0.2).frames
+    graph, init, _, n = S.batch_graph(frames, Config(), True)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, init, gtsam.LevenbergMarquardtParams()).optimize()
+    fast = S._chain_marginals(graph, result, n)
+    assert fast is not None and fast.shape == (n, 9, 9)
+    marg = gtsam.Marginals(graph, result)
+    for i in sorted({0, 1, n // 3, n // 2, n - 2, n - 1}):
+        ref = SF._joint_cov(marg, i)
+        sd = np.sqrt(np.diag(ref))
+        assert np.max(np.abs(fast[i] - ref) / np.outer(sd, sd)) < 1e-8, i
+    # and smooth_offline hands them out
+    est = S.smooth_offline(frames, Config(), with_cov=True)
+    rows = np.flatnonzero(np.isfinite(est.p_world_body[:, 0]))
+    assert np.isfinite(est.cov[rows]).all()

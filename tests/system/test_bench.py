@@ -65,35 +65,6 @@ def test_bench_quick_writes_all_figures(tmp_path, capsys):
     assert _finite_pos(r["peak_rss_mb"])
 
 
-def test_offline_chain_marginals_equal_gtsam_marginals():
-    """The O(n) block-tridiagonal marginals of smooth_offline (the speed-up of issue 6) are the
-    covariances gtsam.Marginals gives on the same graph, at the same linearisation point.
-    (Belongs with tests/test_smoother.py; kept here with the benchmark that motivated it.)"""
-    import gtsam
-    import numpy as np
-
-    import graph.estimators.smoother.factors as SF
-    import graph.estimators.smoother.offline as S
-    from frontends.sim import trajectory
-    from frontends.sim.frames import simulate_frames
-    from graph.config import Config
-
-    frames = simulate_frames(trajectory.figure_eight(duration=8.0), seed=3, drop_tagpose=0.2).frames
-    graph, init, _, n = S.batch_graph(frames, Config(), True)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, init, gtsam.LevenbergMarquardtParams()).optimize()
-    fast = S._chain_marginals(graph, result, n)
-    assert fast is not None and fast.shape == (n, 9, 9)
-    marg = gtsam.Marginals(graph, result)
-    for i in sorted({0, 1, n // 3, n // 2, n - 2, n - 1}):
-        ref = SF._joint_cov(marg, i)
-        sd = np.sqrt(np.diag(ref))
-        assert np.max(np.abs(fast[i] - ref) / np.outer(sd, sd)) < 1e-8, i
-    # and smooth_offline hands them out
-    est = S.smooth_offline(frames, Config(), with_cov=True)
-    rows = np.flatnonzero(np.isfinite(est.p_world_body[:, 0]))
-    assert np.isfinite(est.cov[rows]).all()
-
-
 def test_bench_lagged_only_quick(tmp_path, capsys):
     """``tagsmooth bench --lagged-only --quick``: the lagged output's figures (issue 18) on a 12 s
     flight, shapes and consistency only; the timing and memory claims are the benchmark's

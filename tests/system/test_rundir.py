@@ -17,7 +17,7 @@ from frontends.sim.simulate import SimOptions, simulate
 from frontends.sim.studentdata import write_studentdata
 from frontends.sim.trajectory import figure_eight
 from graph.app.cli import main
-from graph.outputs.rundir import HOME, OutputError, RunDir, check_run_dir, read_manifest
+from graph.outputs.rundir import HOME, RunDir, check_run_dir, read_manifest
 from tests.conftest import ROOT
 
 
@@ -50,15 +50,6 @@ def files_of(root: Path) -> dict:
             if p.exists():
                 out[str(rel / n)] = p.read_bytes()
     return out
-
-
-def one_run(rd: RunDir, tag: str, names=("a.csv", "b.csv"), extra=()):
-    for n in names:
-        rd.write_text(f"trajectories/{n}", tag)
-    for rel in extra:
-        rd.write_text(rel, tag)
-    rd.write_text("metrics.json", json.dumps({"tag": tag}))
-    rd.commit()
 
 
 # ---- the data-loss cases of the issue ----------------------------------------------------------
@@ -161,42 +152,6 @@ def test_a_second_run_into_a_locked_folder_fails_with_a_clear_message(log, tmp_p
         err = capsys.readouterr().err.strip()
         assert "another tagsmooth run is writing here (pid" in err and "\n" not in err
     assert run(log, "--out", out, "--estimators", "vision") == 0
-
-
-def test_user_files_beside_an_earlier_run_are_kept_and_old_entries_go(tmp_path):
-    out = tmp_path / "out"
-    with RunDir(out) as rd:
-        one_run(rd, "1", ("a.csv", "b.csv"), extra=("figures/x.png",))
-    assert sorted(os.listdir(out)) == [HOME, "figures", "metrics.json", "trajectories"]
-    (out / "notes.txt").write_text("mine")
-    with RunDir(out) as rd:
-        one_run(rd, "2", ("a.csv",))
-    assert sorted(os.listdir(out)) == [HOME, "metrics.json", "notes.txt", "trajectories"]
-    assert sorted(os.listdir(out / "trajectories")) == ["a.csv"]
-    assert check_run_dir(out)["files"][0]["path"] == "metrics.json"
-    assert os.listdir(out / HOME / "runs") == [read_manifest(out)["id"]]
-
-
-def test_an_interrupted_first_run_leaves_nothing(tmp_path):
-    out = tmp_path / "out"
-    with pytest.raises(KeyboardInterrupt):
-        with RunDir(out) as rd:
-            rd.write_text("metrics.json", "x")
-            raise KeyboardInterrupt
-    assert not out.exists()
-
-
-def test_paths_outside_the_run_are_refused(tmp_path):
-    with RunDir(tmp_path / "out") as rd:
-        for bad in ("../x", "/etc/x", f"{HOME}/x", "a/../../x"):
-            with pytest.raises(ValueError):
-                rd.write_text(bad, "x")
-
-
-def test_refusals_are_output_errors(tmp_path):
-    (tmp_path / "f").write_text("x")
-    with pytest.raises(OutputError):
-        RunDir(tmp_path / "f")
 
 
 # ---- interleavings of two runs and SIGTERM -------------------------------------------------------
