@@ -22,8 +22,8 @@ def _errors(est, sim):
 
 
 @pytest.mark.parametrize("name", ["hover", "figure8", "lawnmower", "fast_yaw"])
-def test_noiseless_flight_with_imu_reproduces_truth(name):
-    sim = simulate_frames(tr.make(name, duration=8.0), noiseless=True, seed=1)
+def test_noiseless_flight_with_imu_reproduces_truth(name, sim_frames):
+    sim = sim_frames(name, 8.0, noiseless=True, seed=1)
     ekf = ekf_filter.Ekf(Config())
     for f in sim.frames:
         ekf.add(f)
@@ -32,10 +32,10 @@ def test_noiseless_flight_with_imu_reproduces_truth(name):
     assert ekf.trajectory().valid.all()
 
 
-def test_noiseless_flight_without_imu_stays_close():
+def test_noiseless_flight_without_imu_stays_close(sim_frames):
     """Without IMU the constant-velocity model is not the truth, so a filter lags a little; on
     a hover it is still within the noiseless bounds."""
-    sim = simulate_frames(tr.hover(duration=8.0), noiseless=True, seed=1, imu=False)
+    sim = sim_frames("hover", 8.0, noiseless=True, seed=1, imu=False)
     ekf = ekf_filter.Ekf(Config(), has_imu=False)
     for f in sim.frames:
         ekf.add(f)

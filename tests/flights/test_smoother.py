@@ -31,8 +31,8 @@ def _run(frames, cfg=None, has_imu=True, mode="online"):
 
 
 @pytest.mark.parametrize("name", ["hover", "figure8", "lawnmower", "fast_yaw"])
-def test_noiseless_flight_reproduces_truth(name):
-    sim = simulate_frames(tr.make(name, duration=8.0), noiseless=True, seed=1)
+def test_noiseless_flight_reproduces_truth(name, sim_frames):
+    sim = sim_frames(name, 8.0, noiseless=True, seed=1)
     sm = _run(sim.frames)
     for est in (sm.online_trajectory(), sm.trajectory(with_cov=False),
                 smooth_offline(sim.frames, Config(), with_cov=False)):
@@ -42,10 +42,10 @@ def test_noiseless_flight_reproduces_truth(name):
 
 
 @pytest.mark.parametrize("name", ["figure8", "fast_yaw"])
-def test_noiseless_flight_without_imu_reproduces_truth(name):
+def test_noiseless_flight_without_imu_reproduces_truth(name, sim_frames):
     """Without IMU the twists' relative poses are exact, so the smoothed trajectory is, too (the
     causal estimate is not: the constant-velocity model lags at the newest frame)."""
-    sim = simulate_frames(tr.make(name, duration=8.0), noiseless=True, seed=1, imu=False)
+    sim = sim_frames(name, 8.0, noiseless=True, seed=1, imu=False)
     sm = _run(sim.frames, has_imu=False)
     for est in (sm.trajectory(with_cov=False), smooth_offline(sim.frames, Config(), has_imu=False, with_cov=False)):
         dp, dr, _ = _err(est, sim)

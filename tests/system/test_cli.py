@@ -1,6 +1,7 @@
 """The main job end to end: `tagsmooth run` writes exactly the output contract (on the real course
 flight, with its metrics checked against an independent computation: tests/real/test_cli_real.py)."""
 import json
+import shutil
 import subprocess
 import sys
 
@@ -36,10 +37,18 @@ def _csv(path):
     return a[:, 0], a[:, 1:4], a[:, 4:8], a[:, 8:11]
 
 
-@pytest.mark.parametrize("detect", [False, True], ids=["given-corners", "detected-from-images"])
-def test_simulated_studentdata_log_with_images_through_the_whole_pipeline(tmp_path, detect):
-    log = tmp_path / "sim.mat"
+@pytest.fixture(scope="module")
+def simulated_log(tmp_path_factory):
+    """`tagsmooth simulate`'s 4 s figure-eight log with images, made once for both runs below."""
+    log = tmp_path_factory.mktemp("simulated") / "sim.mat"
     assert cli.main(["-q", "simulate", str(log), "--trajectory", "figure8", "--duration", "4", "--seed", "3"]) == 0
+    return log
+
+
+@pytest.mark.parametrize("detect", [False, True], ids=["given-corners", "detected-from-images"])
+def test_simulated_studentdata_log_with_images_through_the_whole_pipeline(tmp_path, detect, simulated_log):
+    log = tmp_path / "sim.mat"
+    shutil.copyfile(simulated_log, log)
     if detect:
         # the same log with its detections removed: the pipeline must find the tags in the images
         d = scipy.io.loadmat(log, squeeze_me=False)

@@ -12,6 +12,7 @@ import json
 import os
 import queue
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -44,11 +45,12 @@ def no_figures():
 
 
 @pytest.fixture(scope="module")
-def logs(tmp_path_factory):
-    """A 12 s log (the smoother takes seconds: room to interrupt) and a 2 s one, no images."""
+def logs(tmp_path_factory, short_log):
+    """A 12 s log (the smoother takes seconds: room to interrupt) and the session's 2 s one
+    (tests/system/conftest.py), no images."""
     d = tmp_path_factory.mktemp("logs")
-    for name, dur in (("long", 12.0), ("short", 2.0)):
-        write_studentdata(simulate(figure_eight(duration=dur), opts=SimOptions(images=False, seed=9)), d / f"{name}.mat")
+    write_studentdata(simulate(figure_eight(duration=12.0), opts=SimOptions(images=False, seed=9)), d / "long.mat")
+    shutil.copyfile(short_log, d / "short.mat")
     return d
 
 

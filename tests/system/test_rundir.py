@@ -13,19 +13,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from frontends.sim.simulate import SimOptions, simulate
-from frontends.sim.studentdata import write_studentdata
-from frontends.sim.trajectory import figure_eight
 from graph.app.cli import main
 from graph.outputs.rundir import HOME, RunDir, check_run_dir, read_manifest
 from tests.conftest import ROOT
 
 
 @pytest.fixture(scope="module")
-def log(tmp_path_factory):
-    p = tmp_path_factory.mktemp("log") / "flight.mat"
-    write_studentdata(simulate(figure_eight(duration=2.0), opts=SimOptions(images=False, seed=4)), p)
-    return p
+def log(short_log):
+    return short_log
 
 
 @pytest.fixture(autouse=True)

@@ -229,8 +229,8 @@ def test_read_write_read_keeps_the_file_quirks(tmp_path, base):
     np.testing.assert_array_equal(again.imu.gyro, base.imu.gyro)
 
 
-def test_zxy_euler_option(tmp_path):
-    fl = simulate(figure_eight(duration=5.0), opts=SimOptions(images=False, euler="ZXY", seed=3))
+def test_zxy_euler_option(tmp_path, sim_flight):
+    fl = sim_flight("figure8", 5.0, images=False, euler="ZXY", seed=3)
     p = tmp_path / "zxy.mat"
     write_studentdata(fl, p)
     good = read_flight(p, config=Config.from_dict({"euler": "ZXY"}))

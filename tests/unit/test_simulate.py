@@ -249,13 +249,12 @@ QUIRKS = {
 
 
 @pytest.mark.parametrize("quirk", sorted(QUIRKS))
-def test_round_trip_with_file_quirks(tmp_path, quirk, caplog):
+def test_round_trip_with_file_quirks(tmp_path, quirk, caplog, sim_flight):
     kw = dict(images=False, seed=3)
     kw.update(QUIRKS[quirk])
     # images: 1 s hover (rendering costs); otherwise a figure-eight past its start-up, so that
     # roll and pitch are large enough to tell Euler conventions apart
-    traj = hover(duration=1.0) if kw["images"] else figure_eight(duration=5.0)
-    flight = simulate(traj, opts=SimOptions(**kw))
+    flight = sim_flight("hover", 1.0, **kw) if kw["images"] else sim_flight("figure8", 5.0, **kw)
     path = tmp_path / f"{quirk}.mat"
     write_studentdata(flight, path)
     from graph.config import Config
@@ -507,10 +506,9 @@ def test_demo_flight_cache(tmp_path, monkeypatch):
     assert len(calls) == 5 and e is not d
 
 
-def test_demo_flight_content(tmp_path, monkeypatch):
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    monkeypatch.setattr(demo_mod, "_MEMO", {})
-    f = demo_mod.demo_flight()
+def test_demo_flight_content(demo_flight):
+    """The session's demo flight (tests/conftest.py: made by this code into an empty cache)."""
+    f = demo_flight
     assert 20 <= f.duration <= 30
     assert f.has_images and f.has_imu and f.truth is not None
     assert np.mean(f.n_tags > 0) > 0.95
