@@ -228,7 +228,7 @@ def _scaled_twist(w: Twist, s: float) -> Twist:
 def warm_up(calib, config: FrontendConfig | None = None) -> float:
     """Run the frontends' compiled kernels (``frontends.kernels``) once, with the argument types
     of a real flight, on a small synthetic view: four tags seen straight down from 1 m, and the
-    tracks of their corners moving by a pixel (tests/test_pipeline.py checks that a flight then
+    tracks of their corners moving by a pixel (tests/flights/test_pipeline.py checks that a flight then
     compiles nothing more). Their compilation (numba: ~20 s on a machine's first use, a cache
     load of well under a second after) then is not timed as the first frame's processing.
     Returns the seconds it took."""

@@ -43,7 +43,7 @@ def make_detector(refine: str = "subpix", thresh_win_px: int = _THRESH_WIN_PX, f
                                      "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
                                      "none": cv2.aruco.CORNER_REFINE_NONE}[refine]
     # cornerSubPix window: one module (a black border cell) wide, capped at 8 px. On rendered
-    # 36h11 mats (frontends.sim.render, as in tests/test_tagpose.py) OpenCV's default 0.3 module pulls the
+    # 36h11 mats (frontends.sim.render, as in tests/unit/test_tagpose.py) OpenCV's default 0.3 module pulls the
     # corners ~0.23 px inwards (the blurred tip of an L-corner) and lets the inner data-bit edges
     # pull some corners by ~1.4 px; one module gives a median error of ~0.12 px, max ~0.2 px;
     # wider windows reach the data bits again.

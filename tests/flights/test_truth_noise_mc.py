@@ -45,7 +45,7 @@ def monte_carlo():
         T = A.T_truth_est
         out["offset"].append((np.linalg.norm(T[:3, 3] - T_OFFSET[:3, 3]),
                               np.degrees(np.linalg.norm(so3_log(T[:3, :3].T @ T_OFFSET[:3, :3])))))
-        # NEES samples 1 s apart after the first 2 s (nearly independent, as tests/test_consistency.py)
+        # NEES samples 1 s apart after the first 2 s (nearly independent, as tests/flights/test_consistency.py)
         k = np.flatnonzero((s.t >= 2.0) & (np.floor(s.t) != np.floor(np.r_[-1.0, s.t[:-1]])))
         out["aligned"] += list(nees_with_truth_noise(aligned, truth, SIG_R, SIG_P)["nees_pose"][k])
         out["unaligned"] += list(nees_with_truth_noise(est, truth, SIG_R, SIG_P)["nees_pose"][k])

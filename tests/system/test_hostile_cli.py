@@ -215,7 +215,7 @@ def test_sigint_at_the_very_end_prints_no_traceback(logs, tmp_path):
 
 
 def test_the_corpus_reaches_150_cases():
-    """The broken-input corpus as a whole: tests/test_corpus.py, test_hostile_inputs.py and this file."""
+    """The broken-input corpus as a whole: tests/system/test_corpus.py, test_hostile_inputs.py and this file."""
     import importlib
     old = importlib.import_module("tests.test_corpus") if (ROOT / "tests" / "test_corpus.py").exists() else \
         importlib.import_module("tests.system.test_corpus")

@@ -345,6 +345,6 @@ def test_impossible_settings_are_refused_by_name(case, files, tmp_path, capsys):
 
 
 def test_the_corpus_is_big_enough():
-    """Issue 17: >= 150 cases with the older corpus (tests/test_corpus.py) and the CLI part."""
+    """Issue 17: >= 150 cases with the older corpus (tests/system/test_corpus.py) and the CLI part."""
     here = len(NPZ) + len(MAT) + len(SPECIAL) + len(CONFIGS) + 2 + 1 + 1
     assert here >= 60, here

@@ -434,7 +434,7 @@ def test_own_format_refuses_broken_files(tmp_path, base):
 
 def test_flight_error_stays_one_line_whatever_the_file_quotes():
     """A flipped byte can put a newline into a field name that the message quotes (found by
-    tests/test_properties.py): the message escapes what does not print."""
+    tests/unit/test_properties.py): the message escapes what does not print."""
     e = FlightError("broken.mat: data: missing field 'p3' (fields: \n3, acc\x00, id)")
     assert "\n" not in str(e) and "\x00" not in str(e)
     assert str(e) == "broken.mat: data: missing field 'p3' (fields: \\n3, acc\\x00, id)"

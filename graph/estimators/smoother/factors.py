@@ -179,7 +179,7 @@ def _nav_values(i: int, pose, v, gbias) -> gtsam.Values:
 
 def _joint_cov(marg, i: int) -> np.ndarray:
     """9x9 [rot, pos, vel] of X(i), V(i) from an object with jointMarginalCovariance (the
-    JointMarginal's full matrix is in the order of the keys asked for: tests/test_smoother.py),
+    JointMarginal's full matrix is in the order of the keys asked for: tests/flights/test_smoother.py),
     made exactly symmetric."""
     C = marg.jointMarginalCovariance([X(i), V(i)]).fullMatrix()
     C += C.T

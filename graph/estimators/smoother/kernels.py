@@ -6,7 +6,7 @@ velocity 3 (world), bias 6 (gtsam's order: accel, gyro)]`` at their linearisatio
 ``f = (G, Q, c)`` is the backward (Rauch-Tung-Striebel) step from a state's successor to the
 state: mean ``mu -> G mu + c``, covariance ``Sigma -> G Sigma G^T + Q``. numpy's per-call
 overhead on 15x15 matrices (3-30 us a call on this machine, against ~1.5 us for a whole product
-here) is what these replace; the loops write into the caller's arrays. ``tests/test_kernels.py``
+here) is what these replace; the loops write into the caller's arrays. ``tests/unit/test_kernels.py``
 checks each against plain numpy.
 """
 from __future__ import annotations
@@ -287,7 +287,7 @@ def retract(T, v, b, mu):
 def warm_up() -> None:
     """Compile (a machine's first use: ~10-30 s) or load (well under a second) every kernel with
     the argument types ``LaggedChain`` passes, on a small well-conditioned chain, once per
-    process: so that no frame's time includes it (tests/test_kernels.py checks that a flight
+    process: so that no frame's time includes it (tests/unit/test_kernels.py checks that a flight
     then compiles nothing more)."""
     global _WARM
     if _WARM:

@@ -41,7 +41,7 @@ linearisation point, order [rotation, position, velocity, accel bias, gyro bias]
 That is the solution of the window's graph linearised at those points: what iSAM2 gives with a
 wildfire threshold of 0 where it has not relinearised (it relinearises a variable whose delta
 exceeds ``relinearize_threshold``, 0.05 here; the states' deltas from their predicted initial
-values are ~1e-3). tests/test_lagged.py compares both, estimate and covariance.
+values are ~1e-3). tests/flights/test_lagged.py compares both, estimate and covariance.
 """
 from __future__ import annotations
 

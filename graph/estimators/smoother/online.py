@@ -217,7 +217,7 @@ class Smoother:
         if self.online_cov:
             t_cov = time.perf_counter()
             # lagged: the chain holds the newest state's marginal already (what iSAM2's marginal
-            # query costs, ~0.1 ms, is saved; they agree to 1e-6: tests/test_lagged.py)
+            # query costs, ~0.1 ms, is saved; they agree to 1e-6: tests/flights/test_lagged.py)
             nav.cov = self._lag.newest_covariance(i) if self._lag is not None else None
             if nav.cov is None:
                 nav.cov = self._cov(i)
