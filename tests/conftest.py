@@ -4,9 +4,10 @@ from any folder, installed or not), the real-data fixture, and the markers given
 Where tests go (README, Development): tests/unit (pure, fast), tests/flights (simulated flights
 through the frontends and estimators), tests/real (the real course flight, ``rob6213``),
 tests/system (the command line, subprocesses, notebooks); tests/bench holds the bench_*.py
-scripts (run by hand, never collected). Markers (pyproject.toml): ``slow`` (more than ~2 s),
-``real`` (reads ../shared/data), ``system`` (runs the CLI or subprocesses); ``real`` and
-``system`` are given here to every test of their folder, and per test elsewhere.
+scripts (run by hand, never collected). Markers (pyproject.toml): ``slow`` (more than ~0.3 s
+here, or needs a module fixture that is), ``real`` (reads ../shared/data), ``system`` (runs the
+CLI or subprocesses); ``real`` and ``system`` are given here to every test of their folder, and
+per test elsewhere.
 """
 import dataclasses
 import os

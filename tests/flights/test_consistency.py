@@ -12,6 +12,8 @@ from graph.estimators.ekf.filter import Ekf
 from graph.estimators.smoother.offline import smooth_offline
 from graph.estimators.smoother.online import Smoother
 
+pytestmark = pytest.mark.slow      # the Monte Carlo fixture flies its flights through three estimators (~30 s here)
+
 N_FLIGHTS = 20
 DURATION = 8.0
 TRAJECTORIES = ("figure8", "lawnmower", "hover", "fast_yaw")

@@ -18,6 +18,8 @@ from frontends.sim.render import aruco_dictionary
 from frontends.sim.simulate import SimOptions, simulate
 from frontends.tags.detect import detect_tags, make_detector
 
+pytestmark = pytest.mark.slow      # its fixture renders the flights (~2 s here); each test detects on dozens of images
+
 MARGIN_PX = 8.0   # tags this far inside the image must be found
 
 

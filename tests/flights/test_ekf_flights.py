@@ -21,6 +21,7 @@ def _errors(est, sim):
     return dp, dr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["hover", "figure8", "lawnmower", "fast_yaw"])
 def test_noiseless_flight_with_imu_reproduces_truth(name, sim_frames):
     sim = sim_frames(name, 8.0, noiseless=True, seed=1)
@@ -75,6 +76,7 @@ def test_nis_of_consistent_measurements_is_near_its_dof():
     assert np.isfinite(ekf.last_nis) and ekf.last_innovation.shape == (12,) and ekf.last_update == "pose+twist"
 
 
+@pytest.mark.slow
 def test_gate_rejects_wrong_ids_and_never_locks_out():
     cfg = Config()
     cfg.ekf.gate_chi2_p = 0.001

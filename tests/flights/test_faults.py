@@ -23,6 +23,8 @@ from frontends.sim.studentdata import studentdata_dict, write_studentdata
 from graph.config import Config
 from graph.runner import run
 
+pytestmark = pytest.mark.slow      # each scenario runs the estimators over a 10-13 s flight (0.5-3 s each here)
+
 ESTIMATORS = ["ekf", "smoother_online", "smoother"]
 
 

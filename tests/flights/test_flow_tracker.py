@@ -9,6 +9,8 @@ from frontends.config import FlowConfig
 from frontends.core.geometry import make_T, so3_exp, so3_log
 from frontends.flow.tracker import FlowTracker
 
+pytestmark = pytest.mark.slow      # its fixture renders a flight (~0.7 s here); KLT on every image
+
 
 @pytest.fixture(scope="module")
 def sim_flight():

@@ -15,6 +15,8 @@ from graph.config import Config
 from graph.evaluation.errors import errors
 from graph.runner import run
 
+pytestmark = pytest.mark.slow      # three estimators over flights with gaps (3-4 s each here)
+
 EST = ["ekf", "smoother_online", "smoother"]
 
 

@@ -17,6 +17,8 @@ from graph.estimators.smoother.offline import smooth_offline
 from graph.estimators.smoother.online import Smoother
 from graph.evaluation.metrics import metrics
 
+pytestmark = pytest.mark.slow      # the lagged smoother over whole flights, a Monte Carlo fixture (0.3-11 s each here)
+
 
 def _cfg(lag):
     cfg = Config()

@@ -10,6 +10,8 @@ from frontends.core.geometry import adjoint, make_T, pose_error, so3_exp, so3_lo
 from frontends.pipeline import STAGES, FramePipeline
 from graph.config import Config
 
+pytestmark = pytest.mark.slow      # its fixture simulates a flight with images (~0.5 s here); frontends over it
+
 
 @pytest.fixture(scope="module")
 def flight():

@@ -30,6 +30,7 @@ def _run(frames, cfg=None, has_imu=True, mode="online"):
     return sm
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["hover", "figure8", "lawnmower", "fast_yaw"])
 def test_noiseless_flight_reproduces_truth(name, sim_frames):
     sim = sim_frames(name, 8.0, noiseless=True, seed=1)
@@ -41,6 +42,7 @@ def test_noiseless_flight_reproduces_truth(name, sim_frames):
         assert dp.max() <= 1e-3 and dr.max() <= 0.05, (est.name, dp.max(), dr.max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["figure8", "fast_yaw"])
 def test_noiseless_flight_without_imu_reproduces_truth(name, sim_frames):
     """Without IMU the twists' relative poses are exact, so the smoothed trajectory is, too (the
@@ -53,6 +55,7 @@ def test_noiseless_flight_without_imu_reproduces_truth(name, sim_frames):
         assert est.bias is None
 
 
+@pytest.mark.slow
 def test_batch_and_isam2_to_the_end_agree():
     sim = simulate_frames(tr.lawnmower(duration=12.0), seed=2, tagpose_outlier=0.03, drop_tagpose=0.1,
                           drop_twist=0.1, drop_frame=0.02)
@@ -69,6 +72,7 @@ def test_batch_and_isam2_to_the_end_agree():
     np.linalg.cholesky(batch.cov)
 
 
+@pytest.mark.slow
 def test_wrong_tag_ids_do_not_drag_the_trajectory():
     kw = dict(seed=3, duration=10.0)
     clean = simulate_frames(tr.figure_eight(), **kw)
@@ -83,6 +87,7 @@ def test_wrong_tag_ids_do_not_drag_the_trajectory():
     assert sm.stats["downweighted"] >= 0.9 * n_out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("has_imu", [True, False])
 def test_off_the_mat_dropped_frames_and_late_start(has_imu):
     """No tag pose for the first 0.3 s and for 5 s in flight (off the mat), 5 % of the frames
@@ -115,6 +120,7 @@ def test_off_the_mat_dropped_frames_and_late_start(has_imu):
         assert np.all(err < 4 * sig), (est.name, np.max(err / sig))
 
 
+@pytest.mark.slow
 def test_failed_update_is_recovered_and_counted(monkeypatch):
     sim = simulate_frames(tr.figure_eight(duration=8.0), seed=5)
     sm = Smoother(Config())
@@ -155,6 +161,7 @@ def test_duplicate_time_stamp_and_degenerate_covariance_do_not_escape():
     assert np.linalg.norm(est.p_world_body[-1] - sim.truth.p_world_body[-1]) < 0.05
 
 
+@pytest.mark.slow
 def test_fixed_lag_is_bounded_and_close_to_the_full_smoother():
     cfg = Config()
     cfg.smoother.lag_s = 1.0
@@ -172,6 +179,7 @@ def test_fixed_lag_is_bounded_and_close_to_the_full_smoother():
     assert e_lag < 1.3 * e_full        # ... nearly as much as smoothing over everything
 
 
+@pytest.mark.slow
 def test_fixed_lag_batch_backend_runs():
     cfg = Config()
     cfg.smoother.lag_s = 0.5
@@ -207,6 +215,7 @@ def test_state_conventions():
     assert np.all(np.abs(s.bias[:3] - sim.bias[-1, :3]) < 0.005)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("has_imu", [True, False])
 def test_fixed_lag_survives_a_rough_flight(has_imu):
     """gtsam's incremental fixed-lag smoother has had marginalisation bugs (segfaults, map::at):
@@ -230,6 +239,7 @@ def test_fixed_lag_survives_a_rough_flight(has_imu):
     assert fl._backend.calculateEstimate().size() <= 3 * (0.3 * 60 + 5)
 
 
+@pytest.mark.slow
 def test_offline_chain_marginals_equal_gtsam_marginals():
     """The O(n) block-tridiagonal marginals of smooth_offline (the speed-up of issue 6) are the
     covariances gtsam.Marginals gives on the same graph, at the same linearisation point."""

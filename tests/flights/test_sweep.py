@@ -23,6 +23,8 @@ from graph.sweep import execute as sweep_execute  # noqa: E402
 from graph.sweep.execute import monte_carlo, run_sweep  # noqa: E402
 from graph.sweep.spec import FlightSpec, Scenario, SweepSpec  # noqa: E402
 
+pytestmark = pytest.mark.slow      # sweeps of simulated flights, most on a Dask LocalCluster (0.5-10 s each here)
+
 BOTH = ("vision", "ekf", "smoother_online", "smoother")
 SCEN = Scenario("figure8", duration=3.0)
 SHORT = Scenario("figure8", duration=2.0)
@@ -56,6 +58,7 @@ def client():
 
 # --- a real sweep on a LocalCluster ------------------------------------------------------------
 
+@pytest.mark.system
 def test_monte_carlo_on_local_cluster(client, tmp_path):
     """N simulated flights through both estimators on 2 worker processes: every run once, the
     table and summary consistent with the records, the same numbers as in this process."""
@@ -99,6 +102,7 @@ def test_monte_carlo_on_local_cluster(client, tmp_path):
     assert read_csv(out / "results.csv") == rows
 
 
+@pytest.mark.system
 def test_same_work_on_an_existing_scheduler(client, tmp_path):
     """--scheduler tcp://HOST:PORT: the same tasks, the same records, on a cluster we did not start."""
     spec = spec_of(2, [{"smoother.huber_k": 3.0}], estimators=("vision", "ekf", "smoother"), scenario=SHORT, seed0=20)
@@ -114,6 +118,7 @@ def test_same_work_on_an_existing_scheduler(client, tmp_path):
     assert strip(a) == strip(b)      # identical numbers from workers and from this process
 
 
+@pytest.mark.system
 def test_killed_worker_loses_nothing(client, tmp_path):
     """SIGKILL one worker process mid-sweep: its run in progress is redone elsewhere, finished
     runs are neither lost nor redone, and every run is in the table exactly once."""
@@ -205,6 +210,7 @@ def _parser():
     return p
 
 
+@pytest.mark.system
 def test_cli_sweep_grid_serial(tmp_path, capsys):
     out = tmp_path / "cli"
     args = _parser().parse_args(["sweep", "--scenario", "hover", "--seeds", "7", "--duration", "2",
@@ -227,6 +233,7 @@ def test_cli_sweep_grid_serial(tmp_path, capsys):
     assert sweep.cmd_sweep(args) == 0                      # all finished: nothing to do
 
 
+@pytest.mark.system
 def test_cli_rejects_unknown_key_by_name(tmp_path):
     args = _parser().parse_args(["sweep", "--scenario", "hover", "--grid", "smoother.huberk=1,2", "--out", str(tmp_path)])
     with pytest.raises(ConfigError, match="'smoother.huberk'"):

@@ -1,6 +1,7 @@
 """Detection + tag pose (frontends.tags) on the images of a simulated flight: accurate, with a
 covariance that is not overconfident (the tag pose from given corners: tests/unit/test_tagpose.py)."""
 import numpy as np
+import pytest
 from scipy.stats import chi2
 
 from frontends.core.geometry import make_T, pose_error
@@ -8,6 +9,7 @@ from frontends.tags.detect import detect_tags
 from frontends.tags.pose import estimate_tag_pose
 
 
+@pytest.mark.slow
 def test_pose_from_simulated_images_is_accurate_and_its_nees_is_reported():
     """Detection + tag pose on the images `simulate` renders (blur, sensor noise)."""
     from frontends.sim import trajectory

@@ -11,6 +11,7 @@ from graph.app import cli
 from tests.system.test_cli import CONTRACT, _check_contract, _csv
 
 
+@pytest.mark.slow
 @pytest.mark.system
 def test_real_flight_metrics_agree_with_an_independent_computation(rob6213, tmp_path):
     out = tmp_path / "real"

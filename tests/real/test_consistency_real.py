@@ -1,5 +1,6 @@
 """Estimator quality on the real course flight: the vision estimates as measurements, no IMU."""
 import numpy as np
+import pytest
 
 from graph.config import Config
 from frontends.core.geometry import make_T
@@ -47,6 +48,7 @@ def _frames_from_mat(vision, vicon, cfg):
     return frames, g[:3].T, euler_to_R(g[3:6].T), g[6:9].T
 
 
+@pytest.mark.slow
 def test_real_flight_smoother_beats_raw_and_ekf(rob6213):
     cfg = Config()
     frames, p_true, R_true, v_true = _real_frames(rob6213, cfg)

@@ -1,8 +1,11 @@
 """A sweep over a file flight: the real course flight (vision estimates + Vicon)."""
+import pytest
+
 from graph.sweep.execute import run_sweep
 from graph.sweep.spec import FlightSpec, SweepSpec, grid
 
 
+@pytest.mark.slow
 def test_file_flight_sweep_on_the_real_flight(rob6213, tmp_path):
     """A file flight (course vision estimates + Vicon) under two EKF settings: the setting
     reaches the EKF and nothing else (vision identical), and the file is keyed by its content."""

@@ -4,7 +4,11 @@ benchmark itself, on a shared machine the numbers are whatever the load makes th
 import json
 import math
 
+import pytest
+
 from graph.app.cli import main
+
+pytestmark = pytest.mark.slow      # tagsmooth bench --quick and --lagged-only (6-33 s here)
 
 
 def _finite_pos(x):

@@ -45,6 +45,7 @@ def simulated_log(tmp_path_factory):
     return log
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("detect", [False, True], ids=["given-corners", "detected-from-images"])
 def test_simulated_studentdata_log_with_images_through_the_whole_pipeline(tmp_path, detect, simulated_log):
     log = tmp_path / "sim.mat"
@@ -67,6 +68,7 @@ def test_simulated_studentdata_log_with_images_through_the_whole_pipeline(tmp_pa
     assert np.isfinite(E["vision"]["velocity_rmse_mps"])    # the flow twist ran
 
 
+@pytest.mark.slow
 def test_demo_flight_is_the_default(tmp_path):
     out = tmp_path / "demo"
     assert cli.main(["-q", "run", "--t1", "3", "--out", str(out)]) == 0
@@ -86,6 +88,7 @@ def test_usage_errors_exit_2_and_version(capsys):
         assert "usage: tagsmooth " + sub in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_internal_error_is_one_line_with_exit_3(monkeypatch, capsys, tmp_path):
     import graph.runner
 
@@ -100,6 +103,7 @@ def test_internal_error_is_one_line_with_exit_3(monkeypatch, capsys, tmp_path):
     assert not (tmp_path / "o" / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_console_script_is_installed():
     r = subprocess.run([sys.executable, "-m", "graph.app.cli", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.startswith("tagsmooth ")

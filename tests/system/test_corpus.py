@@ -517,6 +517,7 @@ def test_corpus_is_big_enough():
     assert len(CASES) + 1 >= 25                                     # + the process-only case
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["c_not_a_mat", "c_acc_nan", "c_config_unknown_key", "x_array_header_scipy_crashes_on"])
 def test_broken_input_through_the_installed_command(which, tmp_path, base):
     """The same, through a real ``tagsmooth run`` process: no traceback reaches stderr."""
@@ -553,6 +554,7 @@ def _same_rows(a, b, rows_a=None, rows_b=None):
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_unsorted_and_duplicated_packets_give_the_clean_answer(tmp_path, base, clean, capsys):
     d = _sd(base)
     order = np.arange(len(base))
@@ -568,6 +570,7 @@ def test_unsorted_and_duplicated_packets_give_the_clean_answer(tmp_path, base, c
         _same_rows(_csv(tmp_path / "out", name), _csv(clean[1], name))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shift_s", [-1e9, -5.0, 5.0], ids=["reset-clock", "5s-early", "5s-late"])
 def test_a_clock_glitch_is_dropped_and_counted_not_sorted_in(shift_s, tmp_path, base, capsys):
     """One packet's stamp far off (a clock glitch): the packet is dropped and counted ('time stamp
@@ -588,6 +591,7 @@ def test_a_clock_glitch_is_dropped_and_counted_not_sorted_in(shift_s, tmp_path, 
         assert m["estimates"][name]["position_rmse_m"] < 0.05
 
 
+@pytest.mark.slow
 def test_not_ready_packets_are_skipped_and_counted(tmp_path, base, clean, capsys):
     d = _sd(base)
     gone = [0, 9, 10, 40]
@@ -601,6 +605,7 @@ def test_not_ready_packets_are_skipped_and_counted(tmp_path, base, clean, capsys
     assert m["estimates"]["ekf"]["frames"] == len(keep)
 
 
+@pytest.mark.slow
 def test_tags_off_the_mat_or_outside_the_image_are_dropped_and_counted(tmp_path, base, clean, capsys):
     d = _sd(base)
     k_id, k_px = 5, 12
@@ -623,6 +628,7 @@ def test_tags_off_the_mat_or_outside_the_image_are_dropped_and_counted(tmp_path,
     assert np.max(np.abs(got["p"][[k_id, k_px]] - ref["p"][[k_id, k_px]])) < 0.02
 
 
+@pytest.mark.slow
 def test_collinear_corners_leave_frames_without_a_pose_counted(tmp_path, base, clean, capsys):
     d = _sd(base)
     bad = [3, 4, 30]
@@ -643,6 +649,7 @@ def test_collinear_corners_leave_frames_without_a_pose_counted(tmp_path, base, c
     assert m["estimates"]["ekf"]["frames"] == len(base)       # the EKF carries on through them
 
 
+@pytest.mark.slow
 def test_nan_vicon_samples_are_dropped_and_counted(tmp_path, base, clean, capsys):
     d = _sd(base)
     d["vicon"] = d["vicon"].copy()

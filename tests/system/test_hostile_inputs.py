@@ -280,6 +280,7 @@ def _big(t):
     return p
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(SPECIAL))
 def test_only_regular_files_are_read(case, files, tmp_path):
     """In a child process with a timeout: a FIFO must not hang, /dev/zero must not fill memory."""

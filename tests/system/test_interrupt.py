@@ -30,6 +30,8 @@ from frontends.sim.trajectory import figure_eight
 from graph.app.cli import main
 from graph.outputs.rundir import HOME, RunDir, check_run_dir, read_manifest
 
+pytestmark = pytest.mark.slow      # real tagsmooth run processes, interrupted (0.4-16 s each here)
+
 NOTHING = "tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)"
 COMPLETE = re.compile(r"tagsmooth: interrupted: the outputs in (.+) are complete \(this run's\)")
 

@@ -32,6 +32,7 @@ def demo_sweep():
     return lag_sweep(result.frames, flight, lags=LAGS, known=result.estimates)
 
 
+@pytest.mark.slow
 def test_accuracy_against_delay_falls_from_online_to_offline_on_the_demo_flight(demo_sweep):
     """Position and rotation RMSE: lag 0 is the online smoother (to rounding); each longer lag
     no worse than the one before (within 2 %: one flight's noise); a tenth of a second already
@@ -49,6 +50,7 @@ def test_accuracy_against_delay_falls_from_online_to_offline_on_the_demo_flight(
     assert np.all(np.diff(full) < 0) and full[0] == s.rows[0]["frames"] - 1   # longer lags: more of the end
 
 
+@pytest.mark.slow
 def test_lag_sweep_figure_and_dict(demo_sweep):
     from graph.outputs import plots
     d = demo_sweep.to_dict()
@@ -74,6 +76,7 @@ def small_log(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_run_with_smoother_lagged_lag_and_sweep_writes_the_contract(small_log, tmp_path, capsys):
     out = tmp_path / "out"
     rc = cli.main(["run", str(small_log), "--estimators", "vision", "smoother_online", "smoother_lagged", "smoother",
@@ -103,6 +106,7 @@ def test_run_with_smoother_lagged_lag_and_sweep_writes_the_contract(small_log, t
     assert "Accuracy against delay" in html and "lag_sweep.png" in html and "smoother_lagged" in html
 
 
+@pytest.mark.slow
 def test_run_without_a_sweep_has_no_sweep_outputs(small_log, tmp_path):
     out = tmp_path / "plain"
     assert cli.main(["-q", "run", str(small_log), "--mode", "online", "--estimators", "smoother_lagged",

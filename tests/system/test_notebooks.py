@@ -120,6 +120,7 @@ def test_notebook_is_stored_without_outputs(name):
 # ---------------------------------------------------------------------------------------------
 # execution
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs_in_this_interpreter(executed, name):
     nb, exe, prefix = executed(name)
@@ -128,6 +129,8 @@ def test_notebook_runs_in_this_interpreter(executed, name):
     assert os.path.abspath(prefix) == os.path.abspath(sys.prefix)
 
 
+@pytest.mark.real
+@pytest.mark.slow
 def test_tour_shows_the_comparison(executed):
     nb, _, _ = executed("tour.ipynb")
     text = text_of(nb)
@@ -150,6 +153,7 @@ def test_tour_shows_the_comparison(executed):
         assert total == pytest.approx(model * hind, rel=0.02, abs=0.01)
 
 
+@pytest.mark.slow
 def test_tour_skips_the_real_flight_without_data(kernel_env, tmp_path, monkeypatch):
     """Only the setup cell and the real-flight cells, with the data folder pointed elsewhere."""
     monkeypatch.setenv("TAGSMOOTH_ROB6213", str(tmp_path / "absent"))
@@ -165,6 +169,7 @@ def test_tour_skips_the_real_flight_without_data(kernel_env, tmp_path, monkeypat
     assert n_images(nb) == 0
 
 
+@pytest.mark.slow
 def test_frontends_notebook_shows_every_stage(executed):
     nb, _, _ = executed("frontends.ipynb")
     text = text_of(nb)

@@ -65,6 +65,7 @@ def test_out_is_the_inputs_folder_nothing_of_the_user_is_touched(log, tmp_path, 
     assert files_of(proj) == before and not (proj / HOME).exists()
 
 
+@pytest.mark.slow
 def test_input_inside_out_trajectories_is_refused_and_kept(log, tmp_path, capsys):
     out = tmp_path / "out"
     assert run(log, "--out", out, "--estimators", "vision", "ekf") == 0
@@ -87,6 +88,7 @@ def test_a_folder_of_other_files_is_refused(log, tmp_path, capsys):
     assert sorted(os.listdir(out)) == ["notes.txt"]
 
 
+@pytest.mark.slow
 def test_out_trajectories_linked_to_a_user_folder_is_never_followed(log, tmp_path, capsys):
     out, user = tmp_path / "out", tmp_path / "data"
     assert run(log, "--out", out, "--estimators", "vision", "ekf") == 0
@@ -109,6 +111,7 @@ def test_out_that_is_a_file_fails_at_once(log, tmp_path, capsys):
     assert "exists and is not a folder" in capsys.readouterr().err and f.read_text() == "x"
 
 
+@pytest.mark.slow
 def test_contradictory_mode_is_a_usage_error_and_keeps_the_earlier_run(log, tmp_path, capsys):
     out = tmp_path / "out"
     assert run(log, "--out", out, "--estimators", "vision", "ekf") == 0
@@ -120,6 +123,7 @@ def test_contradictory_mode_is_a_usage_error_and_keeps_the_earlier_run(log, tmp_
     assert files_of(out) == before
 
 
+@pytest.mark.slow
 def test_a_failure_halfway_leaves_the_earlier_run_whole(log, tmp_path, monkeypatch, capsys):
     out = tmp_path / "out"
     assert run(log, "--out", out, "--estimators", "vision", "ekf") == 0
@@ -201,6 +205,7 @@ def shown(out: Path):
     return tag, n
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(n=st.tuples(st.integers(1, 6), st.integers(1, 6)), start_b=st.floats(0.0, 0.6),
        pause=st.sampled_from([0.0, 0.01, 0.05]), kill=st.sampled_from(["none", "a", "b"]),

@@ -223,6 +223,7 @@ def test_moving_trajectories_start_from_rest(name):
     assert np.abs(s.accel_body[0, 2] - 9.81) < 0.2
 
 
+@pytest.mark.slow
 def test_replay_recovers_a_recorded_trajectory(tmp_path):
     src = trj.figure_eight(duration=12.0)
     t = np.arange(0, 12.0, 0.02)

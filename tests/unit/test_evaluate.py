@@ -45,6 +45,7 @@ def test_known_offsets_give_known_rmse_and_nan_rows_are_excluded():
     assert m["velocity_rmse_mps"] == pytest.approx(0.1, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_nees_of_consistent_estimate_is_inside_chi2_interval():
     rng = np.random.default_rng(3)
     tr = _truth(n=2000)

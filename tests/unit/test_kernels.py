@@ -290,6 +290,7 @@ def test_lagged_warm_up_compiles_every_kernel_a_flight_uses():
     assert signatures() == before
 
 
+@pytest.mark.slow
 def test_lagged_retract_is_gtsams():
     import gtsam
 

@@ -40,6 +40,7 @@ def _dense(sys0, frames, n):
     return (Sig @ eta).reshape(n + 1, D), np.array([Sig[D * k:D * k + 9, D * k:D * k + 9] for k in range(n + 1)])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("capacity", [128, 3])
 def test_chain_equals_the_dense_solution_of_its_window(capacity):
     """Windows that grow, shrink, empty (lag 0) and lose several states at once; a small

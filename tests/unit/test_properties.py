@@ -122,6 +122,7 @@ def _same_flight(a: Flight, b: Flight, accel_rtol=0.0):
     assert a.skipped == b.skipped
 
 
+@pytest.mark.slow
 @FAST
 @given(flights())
 def test_own_format_round_trips_exactly(fl):
@@ -141,6 +142,7 @@ def test_own_format_round_trips_exactly(fl):
                 np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 @FAST
 @given(flights(), st.sampled_from(["omg", "drpy"]), st.booleans(), st.booleans())
 def test_course_format_round_trips(fl, gyro_field, acc_in_g, rgb):
@@ -209,6 +211,7 @@ def valid_files(tmp_path_factory):
     return {k: v.read_bytes() for k, v in out.items()}
 
 
+@pytest.mark.slow
 @settings(max_examples=50, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(kind=st.sampled_from(["mat", "matz", "npz"]), data=st.data())
 def test_flipped_bytes_and_truncations_are_rejected_cleanly(valid_files, kind, data):
@@ -234,6 +237,7 @@ ODD_VALUES = [
 ]
 
 
+@pytest.mark.slow
 @settings(max_examples=50, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_studentdata_dict_mutations_are_rejected_cleanly(small_log, data):
@@ -311,6 +315,7 @@ def test_tag_pose_from_exact_corners_is_the_pose(view):
     np.linalg.cholesky(pose.cov)                                 # a real covariance
 
 
+@pytest.mark.slow
 @FAST
 @given(st.integers(0, 12).flatmap(lambda n: st.tuples(
     st.lists(st.one_of(st.integers(-5, 200), st.floats(allow_nan=True, allow_infinity=True)), min_size=n, max_size=n),
@@ -326,6 +331,7 @@ def test_tag_pose_on_garbage_gives_a_pose_or_a_reason(det):
         assert np.all(np.isfinite(pose.T_world_body)) and np.all(np.isfinite(pose.cov))
 
 
+@pytest.mark.slow
 @FAST
 @given(st.integers(1, 30).flatmap(lambda n: st.tuples(
     st.lists(st.one_of(st.floats(-1.0, 3.0), st.just(np.nan)), min_size=n, max_size=n),

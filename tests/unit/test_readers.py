@@ -88,6 +88,7 @@ def test_drpy_instead_of_omg(tmp_path, base, caplog):
     assert f.meta["gyro_field"] == "drpy" and "drpy" in caplog.text
 
 
+@pytest.mark.slow
 def test_acc_in_g_detected_converted_and_logged(tmp_path, base, caplog):
     p = tmp_path / "g.mat"
     write_studentdata(base, p, acc_in_g=True)
@@ -190,6 +191,7 @@ def test_ids_outside_the_mat_are_dropped(tmp_path, base):
     assert f.meta["dropped_tags"] == [[4, 108], [4, -3]]
 
 
+@pytest.mark.slow
 def test_vicon_variants(tmp_path, base):
     d = studentdata_dict(base)
     V, t = d["vicon"], d["time"]
@@ -229,6 +231,7 @@ def test_read_write_read_keeps_the_file_quirks(tmp_path, base):
     np.testing.assert_array_equal(again.imu.gyro, base.imu.gyro)
 
 
+@pytest.mark.slow
 def test_zxy_euler_option(tmp_path, sim_flight):
     fl = sim_flight("figure8", 5.0, images=False, euler="ZXY", seed=3)
     p = tmp_path / "zxy.mat"
@@ -286,6 +289,7 @@ def test_broken_truncated_file(tmp_path, base):
     assert "truncated or corrupt" in msg and "'data'" in msg
 
 
+@pytest.mark.slow
 def test_broken_missing_data_and_fields(tmp_path, base):
     msg = _one_line_error(_save(tmp_path, {"x": np.ones(3)}, "nodata.mat"))
     assert "no 'data'" in msg and "x" in msg

@@ -44,6 +44,7 @@ def _check_round_trip(fl, sim, velocity):
     assert "CameraInfo + /tf_static" in dict(fl.calib.sources)["T_body_cam"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 def test_ros2_round_trip(sim, tmp_path, storage):
     p = tmp_path / f"flight_{storage}"
@@ -59,6 +60,7 @@ def test_ros2_round_trip(sim, tmp_path, storage):
     assert len(read_flight(store)) == 100                # the storage file is sniffed by its magic
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("truth_type, encoding", [("PoseStamped", "mono8"), ("TransformStamped", "bgr8"),
                                                   ("Odometry", "mono8")])
 def test_ros1_round_trip(sim, tmp_path, truth_type, encoding):
@@ -169,6 +171,7 @@ def _estimate(sim):
     return est, tr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["out", "out.bag"])
 def test_odometry_output_round_trip(sim, tmp_path, name):
     est, tr = _estimate(sim)

@@ -160,6 +160,7 @@ def test_detected_corner_order_is_p4_p3_p2_p1():
         assert errs[0] < 0.5 and min(errs[1:]) > 20
 
 
+@pytest.mark.slow
 def test_render_distorted_camera():
     calib = Calibration(camera=DISTORTED)
     r = MatRenderer(calib)
@@ -248,6 +249,7 @@ QUIRKS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quirk", sorted(QUIRKS))
 def test_round_trip_with_file_quirks(tmp_path, quirk, caplog, sim_flight):
     kw = dict(images=False, seed=3)
@@ -337,6 +339,7 @@ def test_pixel_noise_and_attitude_noise():
     assert np.std(e) == pytest.approx(0.005, rel=0.15)
 
 
+@pytest.mark.slow
 def test_imu_noiseless_is_exact_and_noise_has_the_discrete_sigmas():
     traj = figure_eight(duration=20.0)
     exact = simulate(traj, opts=SimOptions(images=False, imu_noise=NOISELESS_IMU, seed=4))
@@ -388,6 +391,7 @@ def test_off_mat_interval_has_no_tags_but_images():
     assert _n_detected(f.images[0]) > 0
 
 
+@pytest.mark.slow
 def test_simulate_is_deterministic():
     a = simulate(hover(duration=1.0), opts=SimOptions(seed=7))
     b = simulate(hover(duration=1.0), opts=SimOptions(seed=7))
@@ -427,6 +431,7 @@ def test_subset_keeps_sim_meta_aligned():
 
 
 # ---- trajectories from the command line --------------------------------------------------------
+@pytest.mark.slow
 def test_parse_trajectory(tmp_path):
     tr = parse_trajectory("figure8")
     assert tr.name == "figure8" and tr.duration == 25.0
@@ -457,6 +462,7 @@ def test_parse_trajectory(tmp_path):
 
 
 # ---- the demo flight ---------------------------------------------------------------------------
+@pytest.mark.slow
 def test_demo_flight_cache(tmp_path, monkeypatch):
     calls = []
 
@@ -506,6 +512,7 @@ def test_demo_flight_cache(tmp_path, monkeypatch):
     assert len(calls) == 5 and e is not d
 
 
+@pytest.mark.slow
 def test_demo_flight_content(demo_flight):
     """The session's demo flight (tests/conftest.py: made by this code into an empty cache)."""
     f = demo_flight

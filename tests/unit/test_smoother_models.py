@@ -9,6 +9,7 @@ from graph.config import Config
 from graph.estimators.smoother import models as noise
 
 
+@pytest.mark.slow
 def test_imu_integration_is_exact_for_a_held_sample():
     """noise.integrate (the J_l correction of gtsam's start-of-sample rotation) against a fine
     numerical integration of a held body rate and specific force."""

@@ -155,6 +155,7 @@ def _mean_nees_interval(n, dof=6, p=0.95):
     return lo, hi
 
 
+@pytest.mark.slow
 def test_nees_with_pixel_noise_is_inside_chi2_bounds():
     """0.5 px white noise on every corner (the configured pixel_sigma_px): the covariance must
     describe the error, frame by frame: mean NEES over 400 frames inside the 95 % interval."""
@@ -190,6 +191,7 @@ def test_refinement_lowers_the_reprojection_error():
         assert b.reproj_rmse_px <= a.reproj_rmse_px + 1e-12
 
 
+@pytest.mark.slow
 def test_wrong_id_is_caught_and_removed():
     rng = np.random.default_rng(8)
     caught = 0

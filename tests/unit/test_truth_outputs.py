@@ -80,6 +80,7 @@ def test_tum_is_what_evo_reads(run):
     assert tum_text(est.t[:3], est.p_world_body[:3], est.R_world_body[:3]) == ""
 
 
+@pytest.mark.slow
 def test_export_files_of_a_run(run):
     est, truth = run["est"], run["truth"]
     files = export_files({"smoother": est, "vision": TrajectoryEstimate.empty("vision", est.t)}, truth)
@@ -95,6 +96,7 @@ def test_export_files_of_a_run(run):
     np.testing.assert_allclose(back["v"], truth.v_world, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_ov_eval_layout_and_frames(run):
     est, exact = run["est"], run["exact"]
     lines = ov_eval_text(est.t, est.p_world_body, est.R_world_body, est.cov).splitlines()
@@ -123,6 +125,7 @@ def test_ov_eval_layout_and_frames(run):
     np.testing.assert_allclose(xi[:3], -so3_log(exact.R_world_body[5].T @ est.R_world_body[5]), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_covariance_npz(run):
     est = run["est"]
     z = np.load(io.BytesIO(export_files({"smoother": est}, None)["trajectories/smoother.cov.npz"]), allow_pickle=False)
@@ -151,6 +154,7 @@ def test_umeyama_exact_scaled_and_degenerate():
         umeyama(np.outer(np.arange(5.0), [1, 2, 3]), np.outer(np.arange(5.0), [1, 2, 3]))
 
 
+@pytest.mark.slow
 def test_the_evaluation_recovers_the_offset_and_judges_the_nees(run):
     """metrics.json's additions on the synthetic run: the alignment is the known mat-to-truth
     offset (<= 1 mm, <= 0.02 deg); the NEES with the truth's noise after alignment lies inside its
@@ -171,6 +175,7 @@ def test_the_evaluation_recovers_the_offset_and_judges_the_nees(run):
     assert top["time_offset"]["signal"] == "velocity of smoother"
 
 
+@pytest.mark.slow
 def test_nees_with_truth_noise_is_consistent_and_without_it_is_not():
     """A smoother-sized P (~0.3-0.5 mm, ~0.03 deg) against a truth with 0.5 mm / 0.1 deg noise (the
     issue: NEES ~200 against a noisy truth, 7.5 against the exact one)."""
@@ -208,6 +213,7 @@ def test_truth_offset_from_the_gyro(d, omega):
     assert r.peak > 0.95 and r.signal == "gyro |omega|"
 
 
+@pytest.mark.slow
 def test_truth_offset_from_an_estimates_velocity():
     traj = make("figure8", duration=20.0)
     d = 0.031
