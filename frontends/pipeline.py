@@ -30,7 +30,7 @@ import numpy as np
 from frontends.config import FrontendConfig
 from frontends.core.geometry import adjoint, inv_T, so3_exp
 from frontends.core.measurements import Frame, ImuSamples, Skip, TagPose, Twist
-from frontends.flow import kernels
+from frontends.core.backend import flow as kernels
 from frontends.flow.tracker import FlowTracker
 from frontends.flow.twist import twist_from_tracks
 from frontends.imu import ImuStream
@@ -226,12 +226,12 @@ def _scaled_twist(w: Twist, s: float) -> Twist:
 
 
 def warm_up(calib, config: FrontendConfig | None = None) -> float:
-    """Run the frontends' compiled kernels (``frontends.kernels``) once, with the argument types
-    of a real flight, on a small synthetic view: four tags seen straight down from 1 m, and the
-    tracks of their corners moving by a pixel (tests/test_pipeline.py checks that a flight then
-    compiles nothing more). Their compilation (numba: ~20 s on a machine's first use, a cache
-    load of well under a second after) then is not timed as the first frame's processing.
-    Returns the seconds it took."""
+    """Run the frontends' kernels once, with the argument types of a real flight, on a small
+    synthetic view: four tags seen straight down from 1 m, and the tracks of their corners moving
+    by a pixel (tests/test_pipeline.py checks that a flight then compiles nothing more). With the
+    compiled kernels (``frontends.core.backend``: numba) their compilation (20-45 s on a
+    machine's first use, a cache load of well under a second after) then is not timed as the
+    first frame's processing; with numpy's there is nothing to do. Returns the seconds it took."""
     t0 = time.perf_counter()
     cfg = config or FrontendConfig()
     ids = np.arange(calib.tagmap.first_id, calib.tagmap.first_id + min(4, calib.tagmap.n_tags))

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from frontends.core import backend
 from frontends.core.flight import Flight
 from graph.config import Config
 from graph.estimators.base import State, TrajectoryEstimate, step
@@ -67,11 +68,13 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     vision = []
     frames = []
     warm_s = 0.0
-    if given is None and flight.vision is None:    # tag pose and flow to run: their kernels
+    if given is None and flight.vision is None and backend.active() == "numba":
+        # the compiled kernels (TAGSMOOTH_KERNELS=numba, or the bench): compiled on a machine's
+        # first use (20-45 s), loaded from numba's cache after; not timed as frames
         from frontends.pipeline import warm_up
-        if progress is not None:        # compiled on a machine's first run (~20 s), loaded after
-            progress("kernels", 0, 1)
-        warm_s = warm_up(flight.calib, config)   # not timed as frames
+        if progress is not None:
+            progress("kernels", 0, 0)
+        warm_s = warm_up(flight.calib, config)
         if progress is not None:
             progress("kernels", 1, 1)
     t_start = time.perf_counter()
@@ -105,18 +108,16 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         estimates["vision"] = TrajectoryEstimate.from_states("vision", t, vision)
     for n in online:
         estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
-    timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s}
+    timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s,
+              "kernels": backend.active()}
     if "smoother" in names:
         from graph.estimators.smoother.offline import smooth_offline
 
-        if progress is not None:
-            progress("offline", 0, 1)
         t0 = time.perf_counter()
-        estimates["smoother"] = smooth_offline(frames, config, calib=flight.calib, has_imu=flight.has_imu)
+        estimates["smoother"] = smooth_offline(frames, config, calib=flight.calib, has_imu=flight.has_imu,
+                                               progress=progress)
         estimates["smoother"].name = "smoother"
         timing["offline_s"] = time.perf_counter() - t0
-        if progress is not None:
-            progress("offline", 1, 1)
     for n, v in lat.items():
         timing[f"{n}_step_median_ms"] = 1e3 * float(np.median(v)) if v else float("nan")
         timing[f"{n}_step_p99_ms"] = 1e3 * float(np.percentile(v, 99)) if v else float("nan")

@@ -1,10 +1,30 @@
-"""The compiled kernels (frontends.kernels) against plain numpy on the same problems."""
+"""Both implementations of the frontends' kernels (frontends/*/kernels.py: numpy, the default;
+frontends/*/kernels_numba.py: compiled, the [fast] extra) against plain numpy/LAPACK references on
+the same problems, and against each other (tests/flights/test_kernel_backends.py: whole flights)."""
+import importlib
+
 import numpy as np
 import pytest
 
-from frontends.core import kernels as core_kernels
-from frontends.flow import kernels as K
+from frontends.core.backend import numba_available
 from frontends.flow.twist import motion_field_matrix
+
+IMPLS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not numba_available(), reason="numba not installed"))]
+
+
+def _kernels(pkg, impl):
+    return importlib.import_module(f"frontends.{pkg}.kernels" + ("_numba" if impl == "numba" else ""))
+
+
+@pytest.fixture(params=IMPLS)
+def K(request):
+    """The flow kernels of one implementation."""
+    return _kernels("flow", request.param)
+
+
+@pytest.fixture(params=IMPLS)
+def core_kernels(request):
+    return _kernels("core", request.param)
 
 
 def _system(rng, n=60, outliers=0.2, noise=1e-3):
@@ -18,7 +38,9 @@ def _system(rng, n=60, outliers=0.2, noise=1e-3):
     return A, b, xi, ~bad
 
 
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
 def test_lu_solve6_matches_numpy_and_flags_singular():
+    K = _kernels("flow", "numba")
     rng = np.random.default_rng(0)
     for _ in range(50):
         H = rng.normal(size=(6, 6))
@@ -32,7 +54,7 @@ def test_lu_solve6_matches_numpy_and_flags_singular():
     assert K._lu_solve6(H.copy(), g.copy(), x) <= K.DET_MIN
 
 
-def test_lstsq_masked_matches_numpy_and_detects_rank_deficiency():
+def test_lstsq_masked_matches_numpy_and_detects_rank_deficiency(K):
     rng = np.random.default_rng(1)
     A, b, _, _ = _system(rng)
     mask = rng.random(len(A) // 2) < 0.5
@@ -46,7 +68,7 @@ def test_lstsq_masked_matches_numpy_and_detects_rank_deficiency():
     assert not K.lstsq_masked(A, b, two, x)
 
 
-def test_ransac_batch_keeps_the_first_best_msac_hypothesis():
+def test_ransac_batch_keeps_the_first_best_msac_hypothesis(K):
     rng = np.random.default_rng(2)
     A, b, _, _ = _system(rng)
     n = len(A) // 2
@@ -78,7 +100,7 @@ def test_ransac_batch_keeps_the_first_best_msac_hypothesis():
     assert not improved2 and cost2 == cost and (best_x == kept).all()
 
 
-def test_refit_twist_matches_a_numpy_loop():
+def test_refit_twist_matches_a_numpy_loop(K):
     rng = np.random.default_rng(3)
     A, b, xi_true, good = _system(rng, n=80, noise=2e-3)
     n = len(A) // 2
@@ -111,7 +133,7 @@ def test_refit_twist_matches_a_numpy_loop():
     assert np.abs(x - xi_true).max() < 0.05
 
 
-def test_predict_pixels_matches_the_numpy_motion_field():
+def test_predict_pixels_matches_the_numpy_motion_field(K):
     from frontends.core.calib import Calibration
     from frontends.core.geometry import euler_to_R, make_T
     from frontends.flow.twist import inverse_depth
@@ -136,7 +158,7 @@ def test_predict_pixels_matches_the_numpy_motion_field():
     np.testing.assert_array_equal(K.predict_pixels(p0[:3], cam.K_inv, cam.K, T_wc, bad, 0.02, 0.02), p0[:3])
 
 
-def test_klt_found_is_status_inside_and_the_median_of_their_errors():
+def test_klt_found_is_status_inside_and_the_median_of_their_errors(K):
     rng = np.random.default_rng(5)
     p1 = rng.uniform(-20, 400, (40, 2)).astype(np.float32)
     p1[3] = np.nan
@@ -150,7 +172,7 @@ def test_klt_found_is_status_inside_and_the_median_of_their_errors():
     assert not ok.any() and med == np.inf
 
 
-def test_covariance_status_agrees_with_numpy_and_lapack():
+def test_covariance_status_agrees_with_numpy_and_lapack(core_kernels):
     from scipy.linalg.lapack import dpotrf
     rng = np.random.default_rng(6)
     for _ in range(200):
@@ -166,9 +188,89 @@ def test_covariance_status_agrees_with_numpy_and_lapack():
         elif kind == 4:
             C[rng.integers(6), rng.integers(6)] = rng.choice([np.nan, np.inf])
         finite = np.isfinite(C).all()
-        sym = finite and (np.abs(C - C.T) <= 1e-12 + 1e-6 * np.abs(C.T)).all()
+        sym = finite and not np.tril(np.abs(C - C.T) > 1e-12 + 1e-6 * np.abs(C.T), -1).any()
         pd = sym and dpotrf(C, lower=1)[1] == 0
         expect = 1 if not finite else 2 if not sym else 3 if not pd else 0
         assert core_kernels.covariance_status(C) == expect, (kind, C)
     assert core_kernels.covariance_status(np.diag([1.0, 1, 1, 1, 1, 0])) == 3
     assert core_kernels.all_finite(np.eye(4)[:3, 3]) and not core_kernels.all_finite(np.array([0.0, np.nan]))
+
+
+# --- the tag pose's kernels: numpy's against the compiled ones, and both against the truth ------
+
+def _tag_problem(rng, n_tags=4, noise_px=0.5):
+    """World points of n_tags tags (corners and centres) seen from ~1 m, their normalised image
+    points with noise, the true body pose, and the camera as tags.pose keeps it."""
+    from frontends.core.calib import Calibration
+    from frontends.core.geometry import euler_to_R, inv_T, make_T
+    from frontends.tags.pose import _cam_body
+    calib = Calibration()
+    ids = rng.choice(np.arange(calib.tagmap.first_id, calib.tagmap.first_id + 30), n_tags, replace=False)
+    X = calib.tagmap.corners_world(ids).reshape(-1, 3)
+    c = X[:, :2].mean(axis=0)
+    T_wc = make_T(euler_to_R([np.pi + rng.normal(0, 0.1), rng.normal(0, 0.1), rng.uniform(-3, 3)]),
+                  [c[0], c[1], rng.uniform(0.6, 1.5)])
+    T_wb = T_wc @ inv_T(calib.T_body_cam)
+    p_cam = (inv_T(T_wc) @ np.c_[X, np.ones(len(X))].T).T[:, :3]
+    K = calib.camera.K
+    xy = p_cam[:, :2] / p_cam[:, 2:] + rng.normal(0, noise_px / K[0, 0], (len(X), 2))
+    R_cb, t_cb = _cam_body(calib.T_body_cam)
+    return X, xy, T_wb, R_cb, t_cb, float(K[0, 0]), float(K[1, 1])
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_tag_kernels_numpy_and_numba_agree():
+    from frontends.core.geometry import pose_error
+    P, N = _kernels("tags", "numpy"), _kernels("tags", "numba")
+    rng = np.random.default_rng(8)
+    for trial in range(40):
+        X, xy, T_true, R_cb, t_cb, fx, fy = _tag_problem(rng, n_tags=int(rng.integers(1, 7)))
+        for refine in (True, False):
+            a, b = P.tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, 10, 1e-5), N.tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, 10, 1e-5)
+            assert a[0] == b[0] == 0
+            assert np.abs(pose_error(a[1], b[1])).max() < 1e-11
+            if len(X) >= 15:                           # three tags or more fix the pose well
+                assert np.abs(pose_error(a[1], T_true)).max() < 0.05
+            np.testing.assert_allclose(a[2], b[2], atol=1e-8)
+            np.testing.assert_allclose(a[3], b[3], rtol=1e-9, atol=1e-9 * np.abs(b[3]).max())
+            assert a[4] == pytest.approx(b[4], rel=1e-8, abs=1e-12)
+        src, dst = X[:, :2].copy(), xy.copy()
+        (Ha, qa), (Hb, qb) = P.dlt(src, dst), N.dlt(src, dst)
+        np.testing.assert_allclose(Ha / Ha[2, 2], Hb / Hb[2, 2], rtol=1e-9, atol=1e-12)
+        assert qa == pytest.approx(qb, rel=1e-8)
+        Ra, pa, oka = P.pose_from_h(Hb, src)
+        Rb, pb, okb = N.pose_from_h(Hb, src)
+        assert oka == okb
+        np.testing.assert_allclose(Ra, Rb, atol=1e-12)
+        np.testing.assert_allclose(pa, pb, atol=1e-12)
+        R, p = T_true[:3, :3].copy(), T_true[:3, 3].copy()
+        outs = []
+        for k in (P, N):
+            r, J, z = np.empty(2 * len(X)), np.empty((2 * len(X), 6)), np.empty(len(X))
+            zmin = k.reproject(R, p, X, xy, R_cb, t_cb, fx, fy, r, J, z, True)
+            r2 = np.empty_like(r)
+            k.reproject(R, p, X, xy, R_cb, t_cb, fx, fy, r2, J.copy(), z.copy(), False)
+            np.testing.assert_allclose(r2, r, atol=1e-9)
+            Rn, pn = k.gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, 10, 1e-5, r.copy(), J.copy())
+            outs.append((zmin, r, J, z, Rn, pn))
+        (za, ra, Ja, zza, Rna, pna), (zb, rb, Jb, zzb, Rnb, pnb) = outs
+        assert za == pytest.approx(zb, rel=1e-12)
+        np.testing.assert_allclose(ra, rb, atol=1e-9)
+        np.testing.assert_allclose(Ja, Jb, rtol=1e-9, atol=1e-9 * np.abs(Jb).max())
+        np.testing.assert_allclose(Rna, Rnb, atol=1e-11)
+        np.testing.assert_allclose(pna, pnb, atol=1e-11)
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_tag_fit_says_why_it_cannot(impl):
+    """Degenerate points (collinear) and points on both sides of the camera: the status codes
+    tags.pose turns into reasons, in both implementations."""
+    T = _kernels("tags", impl)
+    rng = np.random.default_rng(9)
+    X, xy, _, R_cb, t_cb, fx, fy = _tag_problem(rng, n_tags=3)
+    line = X.copy()
+    line[:, 1] = 0.0                                   # every point on one line of the mat
+    assert T.tag_fit(line, xy, R_cb, t_cb, fx, fy, True, 10, 1e-5)[0] == 1
+    split = xy.copy()
+    split[::2] *= -50.0                                # half the points flipped through the centre
+    assert T.tag_fit(X, split, R_cb, t_cb, fx, fy, True, 10, 1e-5)[0] in (1, 2)

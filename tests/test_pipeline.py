@@ -77,21 +77,29 @@ def test_detection_from_images_when_the_log_has_none(flight):
 
 
 def test_warm_up_compiles_every_kernel_a_flight_uses(flight):
-    """After warm_up, a flight through the frontends compiles nothing more: the one-time numba
-    compilation (~20 s on a machine's first run) is never timed as a frame's processing."""
-    from frontends.core import kernels as core_kernels
-    from frontends.flow import kernels as flow_kernels
+    """After warm_up, a flight through the compiled frontends compiles nothing more: the
+    one-time numba compilation (20-45 s on a machine's first run) is never timed as a frame's
+    processing."""
+    from frontends.core import backend
+    if not backend.numba_available():
+        pytest.skip("numba not installed")
+    from frontends.core import kernels_numba as core_kernels
+    from frontends.flow import kernels_numba as flow_kernels
     from frontends.pipeline import warm_up
-    from frontends.tags import kernels as tag_kernels
-
-    def signatures():
-        return {n: len(getattr(k, n).signatures) for k in (core_kernels, flow_kernels, tag_kernels) for n in k.__all__
-                if hasattr(getattr(k, n), "signatures")}
-    assert warm_up(flight.calib, Config()) >= 0.0
-    before = signatures()
-    assert before["tag_fit"] and before["refit_twist"] and before["covariance_status"]
-    list(FramePipeline(flight).frames())
-    assert signatures() == before
+    from frontends.tags import kernels_numba as tag_kernels
+    previous = backend.active()
+    backend.select("numba")
+    try:
+        def signatures():
+            return {n: len(getattr(k, n).signatures) for k in (core_kernels, flow_kernels, tag_kernels)
+                    for n in k.__all__ if hasattr(getattr(k, n), "signatures")}
+        assert warm_up(flight.calib, Config()) >= 0.0
+        before = signatures()
+        assert before["tag_fit"] and before["refit_twist"] and before["covariance_status"]
+        list(FramePipeline(flight).frames())
+        assert signatures() == before
+    finally:
+        backend.select(previous)
 
 
 def test_covariance_scaling(flight):

@@ -369,13 +369,20 @@ def test_alternating_calibrations_use_their_own_constants():
 
 
 def test_gauss_newton_step_is_the_right_perturbation_of_the_jacobian():
-    """The compiled Gauss-Newton steps by R' = R Exp(dtheta), p' = p + R drho (kernels.so3_exp),
-    the retraction the reprojection Jacobian is defined for (geometry.so3_exp); a step that is
-    below tol is applied without a new evaluation, its residual moved by J delta."""
+    """The Gauss-Newton steps (both kernel implementations) by R' = R Exp(dtheta), p' = p + R
+    drho (kernels.so3_exp), the retraction the reprojection Jacobian is defined for
+    (geometry.so3_exp); a step that is below tol is applied without a new evaluation, its
+    residual moved by J delta."""
+    from frontends.core.backend import numba_available
     from frontends.tags import kernels
+    impls = [kernels]
+    if numba_available():
+        from frontends.tags import kernels_numba
+        impls.append(kernels_numba)
     rng = np.random.default_rng(20)
     for d in (rng.normal(0, 0.3, 3), rng.normal(0, 1e-9, 3), np.r_[0, 0, 1e-20], np.zeros(3)):
-        np.testing.assert_allclose(kernels.so3_exp(*d), so3_exp(d), atol=1e-15)
+        for k in impls:
+            np.testing.assert_allclose(k.so3_exp(*d), so3_exp(d), atol=1e-15)
     # one GN call from the exact pose with a 1 px bias: the single step is tiny, so it is the last
     T, ids, px = frames_with_tags(rng, 1, min_tags=3)[0]
     X = CALIB.tagmap.corners_world(ids).reshape(-1, 3)

@@ -1,100 +1,41 @@
-"""Compiled (numba) checks and small linear algebra shared by the frontends' kernels:
-the measurement checks (finite, symmetric, positive definite) and a Cholesky
-solve of normal equations. Compiled on first use and cached on disk.
+"""The measurement checks (finite, symmetric, positive definite) in numpy, OpenCV and LAPACK:
+the default implementation (``frontends.core.backend``; the compiled one is
+``frontends.core.kernels_numba``, with the same functions and results).
+
+Every measurement is checked when it is built, on matrices of 3 to 9 rows, where the wrappers
+around the arithmetic are the cost: OpenCV's ``checkRange`` tells finiteness in one C loop (a
+third of ``np.isfinite(a).all()``), the bytes of a matrix against those of its transpose tell
+exact symmetry (the usual case) at a fifth of ``(a == a.T).all()``, and LAPACK's dpotrf, the
+routine behind ``numpy.linalg.cholesky``, is called without numpy's wrapper.
 """
 from __future__ import annotations
 
-import numba as nb
+import cv2
 import numpy as np
+from scipy.linalg.lapack import dpotrf
 
 __all__ = ["all_finite", "covariance_status"]
 
 
-@nb.njit(cache=True, nogil=True)
-def _normal(A, b, mask, N, r):
-    """N = A_m^T A_m, r = A_m^T b_m over the points with mask[i] (rows 2i, 2i + 1: the tracks of
-    the twist, the points of the tag pose); returns their count."""
-    N[:, :] = 0.0
-    r[:] = 0.0
-    m = 0
-    for i in range(A.shape[0] // 2):
-        if not mask[i]:
-            continue
-        m += 1
-        for row in range(2 * i, 2 * i + 2):
-            bi = b[row]
-            for p in range(6):
-                ap = A[row, p]
-                r[p] += ap * bi
-                for q in range(p, 6):
-                    N[p, q] += ap * A[row, q]
-    for p in range(6):
-        for q in range(p):
-            N[p, q] = N[q, p]
-    return m
+def all_finite(a: np.ndarray) -> bool:
+    """True when every entry of the float array a is finite."""
+    if a.size == 0:
+        return True
+    if a.ndim <= 2 and a.flags.c_contiguous:
+        # checkRange returns (ok, position): the tuple itself is always truthy
+        return bool(cv2.checkRange(a)[0])
+    return bool(np.isfinite(a).all())
 
 
-@nb.njit(cache=True, nogil=True)
-def _cholesky(N, L):
-    """Lower Cholesky factor of the square N (its lower triangle) into L; False when N is not
-    positive definite (a pivot not above 0, NaN included, as LAPACK's dpotrf)."""
-    n = N.shape[0]
-    for j in range(n):
-        s = N[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:
-            return False
-        d = np.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            t = N[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-        for i in range(j):
-            L[i, j] = 0.0
-    return True
+def covariance_status(a: np.ndarray) -> int:
+    """Of a square float matrix: 0 a covariance, 1 not finite, 2 not symmetric (some
+    ``|a_ij - a_ji| > 1e-12 + 1e-6 |a_ji|``), 3 not positive definite (the Cholesky factor of
+    its lower triangle does not exist: LAPACK's dpotrf fails).
 
-
-@nb.njit(cache=True, nogil=True)
-def _chol_solve(L, r, x):
-    y = np.empty(6)
-    for i in range(6):
-        s = r[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(5, -1, -1):
-        s = y[i]
-        for k in range(i + 1, 6):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-
-
-@nb.njit(cache=True, nogil=True)
-def all_finite(a):
-    """True when every entry of the array a is finite."""
-    for x in a.flat:
-        if not np.isfinite(x):
-            return False
-    return True
-
-
-@nb.njit(cache=True, nogil=True)
-def covariance_status(a):
-    """Of a square matrix: 0 a covariance, 1 not finite, 2 not symmetric (some
-    ``|a_ij - a_ji| > 1e-12 + 1e-6 |a_ji|``), 3 not positive definite (Cholesky of its lower
-    triangle fails, as LAPACK's dpotrf would)."""
-    n = a.shape[0]
-    for i in range(n):
-        for j in range(n):
-            if not np.isfinite(a[i, j]):
-                return 1
-    for i in range(n):
-        for j in range(i):
-            if abs(a[i, j] - a[j, i]) > 1e-12 + 1e-6 * abs(a[j, i]):
-                return 2
-    if not _cholesky(a, np.empty((n, n))):
-        return 3
-    return 0
+    Not OpenCV's Cholesky for the last test: it refuses pivots below DBL_EPSILON in absolute
+    terms, which would call a covariance of 1e-9 m sigmas not positive definite."""
+    if not all_finite(a):
+        return 1
+    if a.tobytes() != a.T.tobytes() and np.tril(np.abs(a - a.T) > 1e-12 + 1e-6 * np.abs(a.T), -1).any():
+        return 2     # (i > j: the lower entry against the upper one, as the compiled check)
+    return 3 if dpotrf(a, lower=1)[1] != 0 else 0

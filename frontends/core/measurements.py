@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from frontends.core import kernels
+from frontends.core.backend import core as kernels
 
 _COV_PROBLEM = {1: "not finite", 2: "covariance is not symmetric", 3: "covariance is not positive definite"}
 
@@ -22,8 +22,8 @@ _COV_PROBLEM = {1: "not finite", 2: "covariance is not symmetric", 3: "covarianc
 def _check(name: str, value, shape, *, spd: bool = False) -> np.ndarray:
     """value as a read-only float array of the given shape, finite; with spd, a covariance:
     symmetric (to 1e-6 relative, 1e-12 absolute) and positive definite (its Cholesky factor
-    exists). Compiled checks (``kernels``): numpy's and LAPACK's wrappers cost several times the
-    arithmetic at these sizes, and every measurement is checked when it is built."""
+    exists). The checks are kernels (``frontends.core.backend.core``): every measurement is checked
+    when it is built, and at these sizes numpy's wrappers cost several times the arithmetic."""
     a = np.asarray(value, dtype=float)
     if a.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")

@@ -11,7 +11,7 @@ import numpy as np
 from frontends.config import FlowConfig
 from frontends.core.geometry import adjoint
 from frontends.core.measurements import Twist
-from frontends.flow import kernels
+from frontends.core.backend import flow as kernels
 from frontends.flow.twist import (
     inverse_depth,
     motion_field_matrix,

@@ -9,7 +9,7 @@ import numpy as np
 
 from frontends.config import FlowConfig
 from frontends.core.geometry import make_T, so3_exp
-from frontends.flow import kernels
+from frontends.core.backend import flow as kernels
 
 __all__ = ["motion_field_matrix", "ransac_iterations", "ransac", "inverse_depth", "twist_from_tracks"]
 
@@ -46,7 +46,7 @@ def ransac(A, b, th2, rng, p_success, eps, max_iters, batch_min=RANSAC_BATCH_MIN
     the flow, th2 the squared inlier radius in the units of the flow): every hypothesis is the
     exact solve of the 6x6 system of three tracks, drawn here in batches whose size follows the
     adaptive count ``k = log(1 - p) / log(1 - eps^3)`` (eps updated from the best inlier ratio so
-    far), solved and scored compiled (``kernels.ransac_batch``: MSAC, truncated squared
+    far), solved and scored by the flow kernels (``ransac_batch``: MSAC, truncated squared
     residuals, a better ranking than the inlier count at the same cost). Returns ``(best xi (6,)
     | None, its squared residuals (N,), hypotheses drawn)``."""
     n = len(A) // 2

@@ -1,299 +1,356 @@
-"""Compiled inner loops (numba) of the tag pose: DLT, pose from homography, reprojection
-with its Jacobian, Gauss-Newton refinement (see frontends.tags.pose).
+"""The one-frame path of the tag pose in numpy, OpenCV and LAPACK: DLT, pose from homography,
+reprojection with its Jacobian, Gauss-Newton refinement (see frontends.tags.pose). The default
+implementation (``frontends.core.backend``); ``frontends.tags.kernels_numba`` has the same
+functions compiled, with the same results (to ~1e-13: sums run in another order).
+
+At tens of points numpy's per-call overhead, not arithmetic, is the cost, so the path makes few
+calls: a Gauss-Newton evaluation is five array operations (``_evaluate``: residual, Jacobian
+and normal equations at once, from one constant (14, 14) map ``_jacobian_map``); 3x3 and 4x4
+algebra (DLT denormalisation, pose from H, rigid transforms and Exp in the loop) is on Python
+floats, where each numpy call on a 4x4 would cost as much as the arithmetic; 6x6 solves and
+3x3 SVDs go through OpenCV and the 9x9 eigenproblem straight to LAPACK (scipy), whose per-call
+overheads are a fraction of numpy.linalg's at these sizes.
 """
 from __future__ import annotations
 
-import numba as nb
-import numpy as np
+import math
 
-from frontends.core.kernels import _chol_solve, _cholesky, _normal
+import cv2
+import numpy as np
+from scipy.linalg import lapack
 
 __all__ = ["dlt", "pose_from_h", "so3_exp", "reproject", "gauss_newton", "tag_fit"]
 
-
-_SQRT2 = np.sqrt(2.0)
-
-
-@nb.njit(cache=True, nogil=True)
-def _hartley(P, out):
-    """Centre the points P (N, 2) and scale them to a mean distance of sqrt(2) into out;
-    returns (centroid x, centroid y, scale)."""
-    n = P.shape[0]
-    cx = 0.0
-    cy = 0.0
-    for i in range(n):
-        cx += P[i, 0]
-        cy += P[i, 1]
-    cx /= n
-    cy /= n
-    dsum = 0.0
-    for i in range(n):
-        dsum += np.hypot(P[i, 0] - cx, P[i, 1] - cy)
-    k = _SQRT2 * n / max(dsum, 1e-300)
-    for i in range(n):
-        out[i, 0] = (P[i, 0] - cx) * k
-        out[i, 1] = (P[i, 1] - cy) * k
-    return cx, cy, k
+_SQRT2 = math.sqrt(2.0)
 
 
-@nb.njit(cache=True, nogil=True)
-def _flatness(P):
-    """Smallest over largest eigenvalue of the 2x2 scatter of centred points P (N, 2)."""
-    sxx = 0.0
-    sxy = 0.0
-    syy = 0.0
-    for i in range(P.shape[0]):
-        sxx += P[i, 0] * P[i, 0]
-        sxy += P[i, 0] * P[i, 1]
-        syy += P[i, 1] * P[i, 1]
+# ----------------------------------------------------------------------------------------------
+# DLT and pose from H
+
+_DLT_TEMPLATES: dict = {}
+
+
+def _dlt_buffers(n: int):
+    """Per point count n: a fresh (9, n) buffer with the constant rows of ``_dlt`` filled in,
+    ``1 / n`` as an (n, 1) column and ones (n,) (sums as products: no reduction wrappers)."""
+    entry = _DLT_TEMPLATES.get(n)
+    if entry is None:
+        if len(_DLT_TEMPLATES) > 64:
+            _DLT_TEMPLATES.clear()
+        R = np.zeros((9, n))
+        R[0] = R[3] = R[8] = 1.0
+        entry = _DLT_TEMPLATES[n] = (R, np.full((n, 1), 1.0 / n), np.ones(n))
+    return entry[0].copy(), entry[1], entry[2]
+
+
+def _flatness2(sxx: float, sxy: float, syy: float) -> float:
+    """Smallest over largest eigenvalue of one 2x2 scatter [[sxx, sxy], [sxy, syy]]."""
     half_tr = 0.5 * (sxx + syy)
-    disc = np.sqrt(max(half_tr * half_tr - (sxx * syy - sxy * sxy), 0.0))
+    disc = math.sqrt(max(half_tr * half_tr - (sxx * syy - sxy * sxy), 0.0))
     return (half_tr - disc) / max(half_tr + disc, 1e-300)
 
 
-@nb.njit(cache=True, nogil=True)
-def _mm3(A, B):
-    """A @ B of 3x3 matrices (by hand: numba's matmul goes through BLAS, with seconds of compile
-    time and call overhead, for 27 multiplications)."""
-    C = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-    return C
+def _dlt(srcT: np.ndarray, neg_dstT: np.ndarray):
+    """``dlt`` of the points as rows: srcT (2, N), neg_dstT (2, N) the NEGATED destination
+    points (the layout of ``_evaluate``'s buffer). Returns ``(H as nested lists (3 x 3), or None
+    if LAPACK failed, quality)``. One buffer holds ``L = [[1, 0], [0, 1], [-dx, -dy]]`` and
+    ``s~ = [sx, sy, 1]`` of every point (normalised in place), so the transposed 2N x 9 system,
+    rows ``L[a, r] s~[b]``, is one broadcast product (x rows of all points, then y rows)."""
+    n = srcT.shape[1]
+    R, mean_w, ones = _dlt_buffers(n)                      # rows [1, 0, 0, 1, -dx, -dy, sx, sy, 1]
+    R[4:6] = neg_dstT
+    R[6:8] = srcT
+    P = R[4:8]
+    c = P @ mean_w                                          # centroids (-d, s), (4, 1)
+    P -= c
+    rd, rs = (np.hypot(P[0::2], P[1::2]) @ ones).tolist()  # sums of distances to them
+    ks = _SQRT2 * n / max(rs, 1e-300)
+    kd = _SQRT2 * n / max(rd, 1e-300)
+    P *= np.array(((kd,), (kd,), (ks,), (ks,)))
+    At = (R[:6].reshape(3, 1, 2, n) * R[6:].reshape(1, 3, 1, n)).reshape(9, 2 * n)
+    AtA = At @ At.T
+    w, V, info = lapack.dsyevd(AtA.T, lower=0, overwrite_a=1)   # F-order view: in place
+    if info != 0:
+        return None, 0.0
+    h00, h01, h02, h10, h11, h12, h20, h21, h22 = V[:, 0].tolist()   # Hn, row-major
+    (ncd0,), (ncd1,), (cs0,), (cs1,) = c.tolist()
+    # H = Td^-1 Hn Ts, Ts = [ks I, -ks c_s; 0 1], Td^-1 = [I / kd, c_d; 0 1] (c: centroids)
+    t0, t1 = -ks * cs0, -ks * cs1
+    g20, g21, g22 = h20 * ks, h21 * ks, h20 * t0 + h21 * t1 + h22       # rows of Hn Ts
+    g00, g01, g02 = h00 * ks, h01 * ks, h00 * t0 + h01 * t1 + h02
+    g10, g11, g12 = h10 * ks, h11 * ks, h10 * t0 + h11 * t1 + h12
+    ikd, cd0, cd1 = 1.0 / kd, -ncd0, -ncd1
+    H = [[ikd * g00 + cd0 * g20, ikd * g01 + cd0 * g21, ikd * g02 + cd0 * g22],
+         [ikd * g10 + cd1 * g20, ikd * g11 + cd1 * g21, ikd * g12 + cd1 * g22],
+         [g20, g21, g22]]
+    (dxx, dxy, _, _), (_, dyy, _, _), (_, _, sxx, sxy), (_, _, _, syy) = (P @ P.T).tolist()
+    cond = float(w[1]) / max(float(w[-1]), 1e-300)
+    return H, min(cond, _flatness2(sxx, sxy, syy), _flatness2(dxx, dxy, dyy))
 
 
-@nb.njit(cache=True, nogil=True)
-def _mv3(A, v):
-    """A @ v of a 3x3 matrix and a 3-vector."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2]
-    return out
-
-
-@nb.njit(cache=True, nogil=True)
 def dlt(src, dst):
     """DLT homography ``dst ~ H src`` of one point set (N, 2), N >= 4, with Hartley
     normalisation; h is the eigenvector of the smallest eigenvalue of the 9x9 ``A^T A``
-    (LAPACK's syevd). Returns ``(H (3, 3), quality)``, quality as ``tagpose.homography_dlt``:
+    (LAPACK's syevd). Returns ``(H (3, 3), quality)``, quality as ``tags.pose.homography_dlt``:
     the smaller of the eigenvalue ratio w_2 / w_9 and the flatness of either point set."""
-    n = src.shape[0]
-    s = np.empty((n, 2))
-    d = np.empty((n, 2))
-    cs0, cs1, ks = _hartley(src, s)
-    cd0, cd1, kd = _hartley(dst, d)
-    AtA = np.zeros((9, 9))
-    ax = np.zeros(9)
-    ay = np.zeros(9)
-    for i in range(n):
-        sx, sy, dx, dy = s[i, 0], s[i, 1], d[i, 0], d[i, 1]
-        ax[0], ax[1], ax[2] = sx, sy, 1.0
-        ax[6], ax[7], ax[8] = -dx * sx, -dx * sy, -dx
-        ay[3], ay[4], ay[5] = sx, sy, 1.0
-        ay[6], ay[7], ay[8] = -dy * sx, -dy * sy, -dy
-        for p in range(9):
-            for q in range(p, 9):
-                AtA[p, q] += ax[p] * ax[q] + ay[p] * ay[q]
-    for p in range(9):
-        for q in range(p):
-            AtA[p, q] = AtA[q, p]
-    w, V = np.linalg.eigh(AtA)
-    Hn = np.empty((3, 3))
-    for p in range(3):
-        for q in range(3):
-            Hn[p, q] = V[3 * p + q, 0]
-    # H = Td^-1 Hn Ts, Ts = [ks I, -ks c_s; 0 1], Td^-1 = [I / kd, c_d; 0 1] (c: centroids)
-    Ts = np.zeros((3, 3))
-    Ts[0, 0] = ks
-    Ts[1, 1] = ks
-    Ts[0, 2] = -ks * cs0
-    Ts[1, 2] = -ks * cs1
-    Ts[2, 2] = 1.0
-    Tdi = np.zeros((3, 3))
-    Tdi[0, 0] = 1.0 / kd
-    Tdi[1, 1] = 1.0 / kd
-    Tdi[0, 2] = cd0
-    Tdi[1, 2] = cd1
-    Tdi[2, 2] = 1.0
-    H = _mm3(Tdi, _mm3(Hn, Ts))
-    cond = w[1] / max(w[8], 1e-300)
-    return H, min(cond, _flatness(s), _flatness(d))
+    H, quality = _dlt(np.asarray(src, dtype=float).T, -np.asarray(dst, dtype=float).T)
+    return (np.full((3, 3), np.nan) if H is None else np.array(H)), quality
 
 
-@nb.njit(cache=True, nogil=True)
+def _pose(H, Xh: np.ndarray):
+    """``pose_from_h`` of one homography (nested lists) fitted on the plane points Xh (N, 4) =
+    [X, Y, 0, 1], on Python floats, the 3x3 SVD through OpenCV. Returns ``(R_cam_world (3, 3),
+    R as nested lists, p_cam_world as a list, ok)``."""
+    (a0, b0, t0), (a1, b1, t1), (a2, b2, t2) = H
+    depth = Xh @ np.array((a2, b2, 0.0, t2))                # (N,), up to the scale of H
+    if np.minimum.reduce(depth) > 0:        # the usual cases: one or two calls (ufunc methods,
+        sign, ok = 1.0, True                # not ndarray.min/max and their Python wrappers)
+    elif np.maximum.reduce(depth) < 0:
+        sign, ok = -1.0, True
+    else:
+        n = len(depth)
+        n_front = np.count_nonzero(depth > 0)
+        if n_front * 2 < n:
+            sign, ok = -1.0, np.count_nonzero(depth < 0) == n
+        else:
+            sign, ok = 1.0, n_front == n
+    scale = sign / math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)   # T = T_hat / ||R1_hat||
+    a0, a1, a2, b0, b1, b2 = a0 * scale, a1 * scale, a2 * scale, b0 * scale, b1 * scale, b2 * scale
+    M = np.array((a0, b0, a1 * b2 - a2 * b1,                 # [R1 R2 R1 x R2]
+                  a1, b1, a2 * b0 - a0 * b2,
+                  a2, b2, a0 * b1 - a1 * b0)).reshape(3, 3)
+    _, U, Vt = cv2.SVDecomp(M)
+    R = U @ Vt
+    Rl = R.tolist()
+    (u00, u01, u02), (u10, u11, u12), (u20, u21, u22) = Rl
+    det = (u00 * (u11 * u22 - u12 * u21) - u01 * (u10 * u22 - u12 * u20)
+           + u02 * (u10 * u21 - u11 * u20))
+    if not det > 0:   # R = UV - (1 - sign(det)) u3 v3^T
+        R = R - (1.0 - float(np.sign(det))) * (U[:, 2:3] * Vt[2:3, :])
+        Rl = R.tolist()
+    return R, Rl, [t0 * scale, t1 * scale, t2 * scale], bool(ok)
+
+
+def _homogeneous(X: np.ndarray) -> np.ndarray:
+    """Points (N, 3) -> (N, 4) with a last coordinate 1."""
+    Xh = np.ones((len(X), 4))
+    Xh[:, :3] = X
+    return Xh
+
+
 def pose_from_h(H, src):
     """One homography (3, 3) from the mat plane to normalised image coordinates, fitted on the
     plane points src (N, 2) -> ``(R_cam_world, p_cam_world, ok)``: the sign of H puts the
     majority of the points in front of the camera (ok when all are), ``T = T_hat / ||R1_hat||``,
-    R from the SVD of ``[R1 R2 R1 x R2]`` with the determinant fix (``tagpose.pose_from_homography``)."""
-    n = src.shape[0]
-    n_front = 0
-    n_back = 0
-    for i in range(n):
-        depth = H[2, 0] * src[i, 0] + H[2, 1] * src[i, 1] + H[2, 2]
-        if depth > 0:
-            n_front += 1
-        elif depth < 0:
-            n_back += 1
-    if n_front * 2 < n:
-        sign, ok = -1.0, n_back == n
-    else:
-        sign, ok = 1.0, n_front == n
-    scale = sign / np.sqrt(H[0, 0] ** 2 + H[1, 0] ** 2 + H[2, 0] ** 2)
-    a0, a1, a2 = H[0, 0] * scale, H[1, 0] * scale, H[2, 0] * scale
-    b0, b1, b2 = H[0, 1] * scale, H[1, 1] * scale, H[2, 1] * scale
-    M = np.empty((3, 3))
-    M[0, 0], M[0, 1], M[0, 2] = a0, b0, a1 * b2 - a2 * b1
-    M[1, 0], M[1, 1], M[1, 2] = a1, b1, a2 * b0 - a0 * b2
-    M[2, 0], M[2, 1], M[2, 2] = a2, b2, a0 * b1 - a1 * b0
-    U, _, Vt = np.linalg.svd(M)
-    R = _mm3(U, Vt)
-    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
-           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
-    if not det > 0:    # R = UV - (1 - sign(det)) u3 v3^T
-        c = 1.0 - np.sign(det)
-        for p in range(3):
-            for q in range(3):
-                R[p, q] -= c * U[p, 2] * Vt[2, q]
-    p = np.empty(3)
-    for k in range(3):
-        p[k] = H[k, 2] * scale
-    return R, p, ok
+    R from the SVD of ``[R1 R2 R1 x R2]`` with the determinant fix."""
+    src = np.asarray(src, dtype=float)
+    Xh = np.zeros((len(src), 4))
+    Xh[:, :2] = src
+    Xh[:, 3] = 1.0
+    R, _, p, ok = _pose(np.asarray(H, dtype=float).tolist(), Xh)
+    return R, np.array(p), ok
 
 
-@nb.njit(cache=True, nogil=True)
-def so3_exp(d0, d1, d2):
-    """Exp of a rotation vector (Rodrigues' formula; the identity below DBL_EPSILON)."""
-    R = np.eye(3)
-    theta = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+# ----------------------------------------------------------------------------------------------
+# Rigid transforms in the Gauss-Newton loop are 12-tuples of Python floats (R row-major, then p)
+
+def _rigid(R, p) -> tuple:
+    return tuple(np.asarray(R, dtype=float).ravel().tolist() + np.asarray(p, dtype=float).ravel().tolist())
+
+
+def _rigid_array(T: tuple) -> np.ndarray:
+    """12-tuple -> 4x4 array."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22, p0, p1, p2 = T
+    return np.array((r00, r01, r02, p0, r10, r11, r12, p1, r20, r21, r22, p2,
+                     0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+
+
+def _compose(A: tuple, B: tuple) -> tuple:
+    """A @ B of 12-tuples."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22, a0, a1, a2 = A
+    b00, b01, b02, b10, b11, b12, b20, b21, b22, b0, b1, b2 = B
+    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21,
+            a00 * b02 + a01 * b12 + a02 * b22,
+            a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21,
+            a10 * b02 + a11 * b12 + a12 * b22,
+            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21,
+            a20 * b02 + a21 * b12 + a22 * b22,
+            a00 * b0 + a01 * b1 + a02 * b2 + a0, a10 * b0 + a11 * b1 + a12 * b2 + a1,
+            a20 * b0 + a21 * b1 + a22 * b2 + a2)
+
+
+def _inverse(T: tuple) -> tuple:
+    """inv(T) of a rigid 12-tuple: [R^T, -R^T p]."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22, p0, p1, p2 = T
+    return (r00, r10, r20, r01, r11, r21, r02, r12, r22,
+            -(r00 * p0 + r10 * p1 + r20 * p2), -(r01 * p0 + r11 * p1 + r21 * p2),
+            -(r02 * p0 + r12 * p1 + r22 * p2))
+
+
+def _increment(d0, d1, d2, d3, d4, d5) -> tuple:
+    """[Exp(dtheta), drho] as a 12-tuple: right-multiplied, R' = R Exp(dtheta), p' = p + R drho.
+    Exp is Rodrigues' formula (the identity below DBL_EPSILON)."""
+    theta = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
     if theta < 2.220446049250313e-16:
-        return R
-    c, s = np.cos(theta), np.sin(theta)
+        return (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, d3, d4, d5)
+    c, s = math.cos(theta), math.sin(theta)
     c1, it = 1.0 - c, 1.0 / theta
     x, y, z = d0 * it, d1 * it, d2 * it
-    R[0, 0], R[0, 1], R[0, 2] = c + c1 * x * x, c1 * x * y - s * z, c1 * x * z + s * y
-    R[1, 0], R[1, 1], R[1, 2] = c1 * x * y + s * z, c + c1 * y * y, c1 * y * z - s * x
-    R[2, 0], R[2, 1], R[2, 2] = c1 * x * z - s * y, c1 * y * z + s * x, c + c1 * z * z
-    return R
+    return (c + c1 * x * x, c1 * x * y - s * z, c1 * x * z + s * y,
+            c1 * x * y + s * z, c + c1 * y * y, c1 * y * z - s * x,
+            c1 * x * z - s * y, c1 * y * z + s * x, c + c1 * z * z, d3, d4, d5)
 
 
-@nb.njit(cache=True, nogil=True)
+def so3_exp(d0, d1, d2):
+    """Exp of a rotation vector (Rodrigues' formula; the identity below DBL_EPSILON)."""
+    return np.array(_increment(d0, d1, d2, 0.0, 0.0, 0.0)[:9]).reshape(3, 3)
+
+
+# ----------------------------------------------------------------------------------------------
+# Residual, Jacobian and normal equations in one pass
+
+_W_CACHE: dict = {}
+
+
+def _jacobian_map(R_cb, t_cb, fx: float, fy: float) -> np.ndarray:
+    """The constant (14, 14) matrix W of ``_evaluate``: ``[J_x, -r_x, J_y, -r_y] = m @ W``
+    for the camera at T_cam_body = (R_cb, t_cb), cached (one per calibration in practice).
+
+    m holds the buffer rows of ``_frame_buffer`` for one point: ``-x_meas, -y_meas``, then
+    ``v = [x, y, 1, 1/z]`` (x, y = p_cam / z), then ``[x, y] (x) v``. Every entry of
+    ``(1/z) [[1, 0, -x], [0, 1, -y]] [[q]x | -I]`` (``reproject``'s derivation with
+    ``dp_cam/dtheta = R_cb [p_body]x = [q]x R_cb``, q = p_cam + c, c = -t_cb) is linear in m:
+
+      row x: [xy + c1 x/z,  -1 - c2/z - x^2 - c0 x/z,  y + c1/z |  -1/z, 0, x/z]
+      row y: [1 + c2/z + y^2 + c1 y/z,  -xy - c0 y/z,  -x - c0/z |  0, -1/z, y/z]
+
+    and so is the negated residual ``-f (x - x_meas)``. The right factor ``blockdiag(R_cb,
+    R_cb)`` and the focal lengths are folded into W. (-r rather than r: then ``E^T E`` holds
+    ``-J^T r``, the right-hand side of the normal equations, as it is.)
+    """
+    key = (R_cb.tobytes(), t_cb.tobytes(), fx, fy)
+    W = _W_CACHE.get(key)
+    if W is not None:
+        return W
+    c0, c1, c2 = (-np.asarray(t_cb, dtype=float)).tolist()
+    MX, MY, X, Y, ONE, IZ, XX, XY, _, XZ, _, YY, _, YZ = range(14)
+    Wg = np.zeros((14, 14))
+    for col, terms in enumerate((
+            {XY: 1.0, XZ: c1}, {ONE: -1.0, IZ: -c2, XX: -1.0, XZ: -c0}, {Y: 1.0, IZ: c1},
+            {IZ: -1.0}, {}, {XZ: 1.0}, {X: -1.0, MX: -1.0},
+            {ONE: 1.0, IZ: c2, YY: 1.0, YZ: c1}, {XY: -1.0, YZ: -c0}, {X: -1.0, IZ: -c0},
+            {}, {IZ: -1.0}, {YZ: 1.0}, {Y: -1.0, MY: -1.0})):
+        for row, value in terms.items():
+            Wg[row, col] = value
+    right = np.zeros((14, 14))
+    for k, f in ((0, fx), (3, fx), (7, fy), (10, fy)):
+        right[k:k + 3, k:k + 3] = f * R_cb
+    right[6, 6], right[13, 13] = fx, fy
+    if len(_W_CACHE) >= 16:
+        _W_CACHE.clear()
+    W = _W_CACHE[key] = Wg @ right
+    return W
+
+
+def _frame(X, xy):
+    """What ``_evaluate`` needs of one point set: the homogeneous world points as columns
+    (4, N), the (14, N) buffer -- rows ``[-x_meas, -y_meas | x, y, 1, 1/z | x x, x y, x, x/z,
+    y x, y y, y, y/z]``, the first two written here, the others by every evaluation -- and the
+    views of it each evaluation writes or reads (made once: a view costs about a third of a
+    small array operation)."""
+    n = len(X)
+    XhT = np.ones((4, n))
+    XhT[:3] = X.T
+    B = np.empty((14, n))
+    B[:2] = xy.T
+    np.negative(B[:2], out=B[:2])
+    return XhT, B[2:6], B[2:4, None], B[None, 2:6], B[6:].reshape(2, 4, -1), B.T
+
+
+def _evaluate(T_cam_world, F, W):
+    """Residual, Jacobian and normal equations at the pose ``T_cam_world`` (4x4) in one pass.
+    Returns ``(E (2N, 7) = [J | -r], G = E^T E (7, 7), z (N,))``: rows of E alternate x and y
+    of each point; ``G[:6, :6] = J^T J``, ``G[:6, 6] = -J^T r``, ``G[6, 6] = r^T r``."""
+    XhT, xy1z, xy, v, products, BT = F
+    Pt = T_cam_world @ XhT                                  # [p_cam; 1]
+    z = Pt[2]
+    np.divide(Pt, z, out=xy1z)                              # x, y, 1, 1/z
+    np.multiply(xy, v, out=products)                        # [x, y] (x) [x, y, 1, 1/z]
+    E = (BT @ W).reshape(-1, 7)
+    return E, E.T @ E, z
+
+
+def _residual_of(E, delta):
+    """The residual (2N,) that ``_gauss_newton`` leaves: ``r`` of E, moved by ``J delta``."""
+    return -E[:, 6] if delta is None else E[:, :6] @ delta[:, 0] - E[:, 6]
+
+
+def _gauss_newton(T, Tbc, F, W, max_iters, tol):
+    """Gauss-Newton on ``_evaluate`` from the body pose T (12-tuple), the camera at Tbc
+    (T_body_cam, 12-tuple). A step that would raise the cost (or put a point behind the camera)
+    is halved, up to 6 times, else the loop ends; a step below tol (rad, m) is the last:
+    applied without a new evaluation (the residual is then moved by its linear prediction).
+    Returns ``(T, E, G, delta)``: E and G as evaluated last (J there is the covariance's), the
+    residual at T ``_residual_of(E, delta)``."""
+    E, G, _ = _evaluate(_rigid_array(_inverse(_compose(T, Tbc))), F, W)
+    cost = G[6, 6]
+    tol2 = tol * tol
+    for _ in range(max_iters):
+        ok, delta = cv2.solve(G[:6, :6], G[:6, 6:7], flags=cv2.DECOMP_CHOLESKY)
+        if not ok:
+            break
+        d = delta.ravel().tolist()
+        d0, d1, d2, d3, d4, d5 = d
+        last = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5 < tol2
+        for _ in range(6):
+            Tn = _compose(T, _increment(*d))
+            if last:
+                return Tn, E, G, delta
+            En, Gn, zn = _evaluate(_rigid_array(_inverse(_compose(Tn, Tbc))), F, W)
+            cn = Gn[6, 6]
+            if cn <= cost * (1 + 1e-12) + 1e-300 and np.minimum.reduce(zn) > 0:   # NaN: False
+                break
+            delta = 0.5 * delta
+            d = [0.5 * v for v in d]
+        else:
+            break
+        T, E, G, cost = Tn, En, Gn, cn
+    return T, E, G, None
+
+
 def reproject(R_wb, p_wb, X, xy, R_cb, t_cb, fx, fy, r, J, z, want_J):
     """Residuals ``r = f (pi(p_cam) - xy)`` (2N,: x, y of each point) of the world points X (N, 3)
     under the body pose (R_wb, p_wb), the camera at T_cam_body = (R_cb, t_cb), and with want_J
-    the Jacobian J (2N, 6) for the right perturbation ``R_wb Exp(dtheta), p_wb + R_wb drho``:
-    ``dp_body = [p_body]x dtheta - drho``, ``dp_cam = R_cb dp_body``,
-    ``dpi = (1/z) [[1, 0, -x], [0, 1, -y]] dp_cam``. z (N,) receives the depths; returns their
-    minimum."""
-    zmin = np.inf
-    for i in range(X.shape[0]):
-        e0, e1, e2 = X[i, 0] - p_wb[0], X[i, 1] - p_wb[1], X[i, 2] - p_wb[2]
-        b0 = R_wb[0, 0] * e0 + R_wb[1, 0] * e1 + R_wb[2, 0] * e2        # p_body = R_wb^T (X - p)
-        b1 = R_wb[0, 1] * e0 + R_wb[1, 1] * e1 + R_wb[2, 1] * e2
-        b2 = R_wb[0, 2] * e0 + R_wb[1, 2] * e1 + R_wb[2, 2] * e2
-        c0 = R_cb[0, 0] * b0 + R_cb[0, 1] * b1 + R_cb[0, 2] * b2 + t_cb[0]
-        c1 = R_cb[1, 0] * b0 + R_cb[1, 1] * b1 + R_cb[1, 2] * b2 + t_cb[1]
-        c2 = R_cb[2, 0] * b0 + R_cb[2, 1] * b1 + R_cb[2, 2] * b2 + t_cb[2]
-        z[i] = c2
-        zmin = min(zmin, c2)
-        iz = 1.0 / c2
-        x, y = c0 * iz, c1 * iz
-        r[2 * i] = fx * (x - xy[i, 0])
-        r[2 * i + 1] = fy * (y - xy[i, 1])
-        if want_J:
-            for row in range(2):
-                f = fx if row == 0 else fy
-                u = x if row == 0 else y
-                # D R_cb with D = f/z [e_row - u e_z]: one row of dpi/dp_cam times R_cb
-                d0 = f * iz * (R_cb[row, 0] - u * R_cb[2, 0])
-                d1 = f * iz * (R_cb[row, 1] - u * R_cb[2, 1])
-                d2 = f * iz * (R_cb[row, 2] - u * R_cb[2, 2])
-                k = 2 * i + row
-                J[k, 0] = d1 * b2 - d2 * b1               # (D R_cb) [p_body]x
-                J[k, 1] = d2 * b0 - d0 * b2
-                J[k, 2] = d0 * b1 - d1 * b0
-                J[k, 3] = -d0
-                J[k, 4] = -d1
-                J[k, 5] = -d2
-    return zmin
+    the Jacobian J (2N, 6) for the right perturbation ``R_wb Exp(dtheta), p_wb + R_wb drho``.
+    z (N,) receives the depths; returns their minimum."""
+    T_cam_world = _rigid_array(_inverse(_compose(_rigid(R_wb, p_wb), _inverse(_rigid(R_cb, t_cb)))))
+    if not want_J:
+        Pt = T_cam_world[:3] @ _homogeneous(X).T
+        z[:] = Pt[2]
+        res = (Pt[:2] / Pt[2]).T - xy
+        res *= (fx, fy)
+        r[:] = res.ravel()
+    else:
+        E, _, zz = _evaluate(T_cam_world, _frame(X, xy), _jacobian_map(R_cb, t_cb, float(fx), float(fy)))
+        z[:] = zz
+        r[:] = -E[:, 6]
+        J[:] = E[:, :6]
+    return float(np.min(z)) if len(z) else np.inf
 
 
-@nb.njit(cache=True, nogil=True)
-def _normal_eq(J, r, all_rows, G, g):
-    """G = J^T J (6, 6) and g = -J^T r (``_normal`` over every point: all_rows is all True);
-    returns r^T r."""
-    _normal(J, r, all_rows, G, g)
-    cost = 0.0
-    for k in range(r.shape[0]):
-        cost += r[k] * r[k]
-    for p in range(6):
-        g[p] = -g[p]
-    return cost
-
-
-@nb.njit(cache=True, nogil=True)
 def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
     """Gauss-Newton on the reprojection error over the right perturbation of the body pose
-    (R, p), from the residual r and Jacobian J (2N,), (2N, 6) already evaluated there. A step
-    that would raise the cost (or put a point behind the camera) is halved, up to 6 times, else
-    the loop ends; a step below tol (rad, m) is the last: applied, with r moved by its linear
-    prediction ``r + J delta`` (second-order error ~tol^2), which saves one evaluation.
-    Returns (R, p) at the solution; r and J are left as they are there (J: of the last
-    evaluation, the covariance's)."""
-    n = X.shape[0]
-    rn = np.empty(2 * n)
-    Jn = np.empty((2 * n, 6))
-    z = np.empty(n)
-    G = np.empty((6, 6))
-    g = np.empty(6)
-    L = np.empty((6, 6))
-    delta = np.empty(6)
-    all_rows = np.ones(n, np.bool_)
-    cost = _normal_eq(J, r, all_rows, G, g)
-    tol2 = tol * tol
-    for _ in range(max_iters):
-        if not _cholesky(G, L):
-            break
-        _chol_solve(L, g, delta)
-        d2 = 0.0
-        for q in range(6):
-            d2 += delta[q] * delta[q]
-        last = d2 < tol2
-        accepted = False
-        for _h in range(6):
-            dR = so3_exp(delta[0], delta[1], delta[2])
-            Rn = _mm3(R, dR)
-            pn = np.empty(3)
-            for k in range(3):
-                pn[k] = p[k] + R[k, 0] * delta[3] + R[k, 1] * delta[4] + R[k, 2] * delta[5]
-            if last:
-                for k in range(2 * n):
-                    s = 0.0
-                    for q in range(6):
-                        s += J[k, q] * delta[q]
-                    r[k] += s
-                return Rn, pn
-            zmin = reproject(Rn, pn, X, xy, R_cb, t_cb, fx, fy, rn, Jn, z, True)
-            cn = 0.0
-            for k in range(2 * n):
-                cn += rn[k] * rn[k]
-            if cn <= cost * (1 + 1e-12) + 1e-300 and zmin > 0:      # NaN: False
-                accepted = True
-                break
-            for q in range(6):
-                delta[q] *= 0.5
-        if not accepted:
-            break
-        R, p = Rn, pn
-        for k in range(2 * n):
-            r[k] = rn[k]
-            for q in range(6):
-                J[k, q] = Jn[k, q]
-        cost = _normal_eq(J, r, all_rows, G, g)
-    return R, p
+    (R, p) (``_gauss_newton``). r and J (2N,), (2N, 6) receive the residual and the Jacobian at
+    the solution (J: of the last evaluation, the covariance's). Returns (R, p)."""
+    Tcb = _rigid(R_cb, t_cb)
+    T, E, _, delta = _gauss_newton(_rigid(R, p), _inverse(Tcb), _frame(X, xy),
+                                   _jacobian_map(R_cb, t_cb, float(fx), float(fy)), max_iters, tol)
+    r[:] = _residual_of(E, delta)
+    J[:] = E[:, :6]
+    Tn = _rigid_array(T)
+    return Tn[:3, :3].copy(), Tn[:3, 3].copy()
 
 
-@nb.njit(cache=True, nogil=True)
 def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
     """Body pose from the world points X (N, 3) on the mat plane and their normalised image
     points xy (N, 2): DLT homography -> camera pose -> body pose (through T_cam_body =
@@ -304,30 +361,25 @@ def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
     points lie on both sides of the camera, 3 the refinement failed (residual not finite).
     r is the residual at the solution (pixels), JtJ the normal matrix of its Jacobian.
     """
-    n = X.shape[0]
-    T = np.eye(4)
-    r = np.empty(2 * n)
-    J = np.empty((2 * n, 6))
-    G = np.zeros((6, 6))
-    src = np.ascontiguousarray(X[:, :2])
-    H, quality = dlt(src, xy)
-    if not (quality > 1e-9 and np.isfinite(H).all()):
-        return 1, T, r, G, np.nan
-    R_cw, p_cw, ok = pose_from_h(H, src)
+    n = len(X)
+    F = _frame(X, xy)
+    XhT, B = F[0], F[5].T
+    H, quality = _dlt(XhT[:2], B[:2])
+    if not (quality > 1e-9 and H is not None and all(map(math.isfinite, H[0] + H[1] + H[2]))):
+        return 1, np.eye(4), np.empty(2 * n), np.zeros((6, 6)), np.nan
+    _, Rl, p, ok = _pose(H, XhT.T)
     if not ok:
-        return 2, T, r, G, np.nan
-    R_wc = R_cw.T.copy()
-    # T_world_body = inv(T_cam_world) T_cam_body: R = R_wc R_cb, p = R_wc (t_cb - p_cw)
-    R = _mm3(R_wc, R_cb)
-    p = _mv3(R_wc, t_cb - p_cw)
-    z = np.empty(n)
-    reproject(R, p, X, xy, R_cb, t_cb, fx, fy, r, J, z, True)
+        return 2, np.eye(4), np.empty(2 * n), np.zeros((6, 6)), np.nan
+    Tcb = _rigid(R_cb, t_cb)
+    T_cam_world = tuple(Rl[0] + Rl[1] + Rl[2] + p)
+    T = _compose(_inverse(T_cam_world), Tcb)                # T_world_body
+    W = _jacobian_map(R_cb, t_cb, float(fx), float(fy))
     if refine:
-        R, p = gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J)
-    ssr = (r * r).sum()
-    if not np.isfinite(ssr):
-        return 3, T, r, G, ssr
-    _normal(J, r, np.ones(n, np.bool_), G, np.empty(6))
-    T[:3, :3] = R
-    T[:3, 3] = p
-    return 0, T, r, G, ssr
+        T, E, G, delta = _gauss_newton(T, _inverse(Tcb), F, W, max_iters, tol)
+    else:
+        (E, G, _), delta = _evaluate(_rigid_array(T_cam_world), F, W), None
+    r = _residual_of(E, delta)
+    ssr = float(r @ r)
+    if not math.isfinite(ssr):
+        return 3, np.eye(4), r, np.zeros((6, 6)), ssr
+    return 0, _rigid_array(T), r, np.ascontiguousarray(G[:6, :6]), ssr

@@ -23,13 +23,11 @@ Pixel residuals are ``f * (projection - measurement)`` in the undistorted normal
 for the rectified course camera; with distortion the noise is stretched by the local distortion
 Jacobian, a second-order effect for small distortion).
 
-Cost (tests/bench_tagpose.py, 60 s simulated figure eight, ~5 tags per frame, one core of the
-2-core project machine): 0.06 ms median per frame against 0.16 ms for the numpy implementation
-it replaced (itself 2.5x faster than the first, straightforward one), timed interleaved in the
-same run, with the same poses and covariances (5e-15 rad / m, 5e-12 relative). At tens of points
-the per-call overhead of numpy, not the arithmetic, was the cost, so the one-frame path -- DLT,
-pose from H, the reprojection residual with its Jacobian and the Gauss-Newton loop -- runs
-compiled (``frontends.kernels``: numba, the same formulas, LAPACK's syevd and SVD underneath);
+Cost: at tens of points the per-call overhead of numpy, not the arithmetic, is the cost, so the
+one-frame path -- DLT, pose from H, the reprojection residual with its Jacobian and the
+Gauss-Newton loop -- is the tag kernels' (``frontends.core.backend.tags``): numpy in few calls
+per frame by default (``frontends.tags.kernels``), or compiled (``kernels_numba``, the [fast]
+extra: ~2.5x less time a frame, tests/bench_tagpose.py), the same formulas and results to ~1e-13;
 the consensus over pairs of tags for wrong ids stays batched numpy (~0.9 ms on such a frame).
 The Gauss-Newton schedule (steps, tolerance, halving) is the original one: the result it stops at
 differs from the fully converged optimum by ~1e-8 (up to ~5e-7), so fewer or other steps would
@@ -45,7 +43,7 @@ import numpy as np
 from frontends.config import TagPoseConfig
 from frontends.core.geometry import inv_T
 from frontends.core.measurements import Skip, TagPose
-from frontends.tags import kernels
+from frontends.core.backend import tags as kernels
 
 __all__ = ["estimate_tag_pose", "homography_dlt", "pose_from_homography", "reprojection",
            "refine_pose"]
@@ -69,7 +67,7 @@ def homography_dlt(src: np.ndarray, dst: np.ndarray):
     Returns ``(H (..., 3, 3), quality (...,))``: quality is the smaller of ``(s_8 / s_1)^2`` of
     the normalised system (near 0: the homography is not unique) and the flatness of either point
     set (smallest / largest eigenvalue of its 2x2 scatter; 0 when the points are collinear).
-    One point set (N, 2) goes through the compiled ``kernels.dlt`` (the same algebra).
+    One point set (N, 2) goes through the tag kernels' ``dlt`` (the same algebra).
     """
     if src.ndim == 2:
         return kernels.dlt(np.ascontiguousarray(src, dtype=float), np.ascontiguousarray(dst, dtype=float))
@@ -124,7 +122,7 @@ def pose_from_homography(H: np.ndarray, src: np.ndarray):
     ``(R_cam_world, p_cam_world, ok)``. ``src`` (..., N, 2) are the plane points the homography
     was fitted on; the sign of H is chosen so that they lie in front of the camera (the course's
     ``sign(V(9,9))`` only checks the mat origin, which need not be in view)."""
-    if H.ndim == 2:   # one frame: compiled (``kernels.pose_from_h``), the same formulas
+    if H.ndim == 2:   # one frame: the tag kernels' ``pose_from_h``, the same formulas
         return kernels.pose_from_h(np.ascontiguousarray(H, dtype=float), np.ascontiguousarray(src, dtype=float))
     depth = src @ H[..., 2, :2, None]                     # (..., N, 1), up to the scale of H
     depth = depth[..., 0] + H[..., 2, 2, None]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from frontends.core.progress import stage
 from graph.config import Config
 from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.smoother.factors import _Builder, _state_at, _try_joint_cov
@@ -88,10 +89,11 @@ def _inv_spd(S: np.ndarray):
     return True, Li.T @ Li
 
 
-def batch_graph(frames, config: Config, has_imu: bool = True):
+def batch_graph(frames, config: Config, has_imu: bool = True, progress=None):
     """The whole flight's factor graph and initial values, as the online smoother would build
     it frame by frame: ``(graph, initial, key, n)`` with ``key[row]`` the state index of each
-    frame (-1 before the first tag pose) and n states."""
+    frame (-1 before the first tag pose) and n states. progress: ``progress(stage, done,
+    total)`` every 64 frames (``graph.app.progress``)."""
     b = _Builder(config, has_imu)
     graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
     key = np.full(len(frames), -1)
@@ -104,14 +106,20 @@ def batch_graph(frames, config: Config, has_imu: bool = True):
         graph.push_back(g)
         init.insert(vals)
         key[row], t_prev, n = n, f.t, n + 1
+        if progress is not None and row % 64 == 63:
+            progress("offline graph", row + 1, len(frames))
+    if progress is not None:
+        progress("offline graph", len(frames), len(frames))
     return graph, init, key, n
 
 
 def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bool = True,
-                   method: str = "batch", with_cov: bool = True) -> TrajectoryEstimate:
+                   method: str = "batch", with_cov: bool = True, progress=None) -> TrajectoryEstimate:
     """Smooth a whole recorded flight: ``method='batch'`` (Levenberg-Marquardt on the full graph,
     marginals from ``gtsam.Marginals``) or ``'isam2'`` (the online smoother run to the end, then
-    iterated to convergence). Both build the same graph and agree to well under 1 mm / 0.05 deg."""
+    iterated to convergence). Both build the same graph and agree to well under 1 mm / 0.05 deg.
+    progress: optional ``progress(stage, done, total)`` of its stages (graph, optimize,
+    covariances)."""
     config = config or Config()
     frames = list(frames)
     if method == "isam2":
@@ -122,7 +130,7 @@ def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bo
         return sm.trajectory(with_cov=with_cov)
     if method != "batch":
         raise ValueError(f"smooth_offline: method must be 'batch' or 'isam2', got {method!r}")
-    graph, init, key, n = batch_graph(frames, config, has_imu)
+    graph, init, key, n = batch_graph(frames, config, has_imu, progress)
     t = np.array([f.t for f in frames], float)
     out = TrajectoryEstimate.empty("smoother", t, with_cov=with_cov, with_bias=has_imu)
     if n == 0:
@@ -132,12 +140,15 @@ def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bo
     params.setRelativeErrorTol(1e-12)
     params.setAbsoluteErrorTol(1e-12)
     try:
-        result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+        with stage(progress, "offline optimize"):     # one gtsam call: its length is unknown
+            result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
     except RuntimeError:
         # An ill-conditioned flight: fall back on the incremental smoother, which recovers.
         return smooth_offline(frames, config, calib, has_imu, "isam2", with_cov)
     marg = chain = None
     if with_cov:
+        if progress is not None:
+            progress("offline covariances", 0, 0)
         try:
             chain = _chain_marginals(graph, result, n)
         except RuntimeError:
@@ -151,4 +162,6 @@ def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bo
         i = int(key[row])
         cov = chain[i] if chain is not None else _try_joint_cov(marg, i) if marg is not None else None
         out.set(row, _state_at(result, i, t[row], has_imu, cov))
+    if with_cov and progress is not None:
+        progress("offline covariances", 1, 1)
     return out
