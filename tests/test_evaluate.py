@@ -71,6 +71,52 @@ def test_nees_of_consistent_estimate_is_inside_chi2_interval():
     assert np.nanmean(errors(est, tr).nees) > hi
 
 
+def test_nees_of_a_stack_is_each_frames_own_and_nan_where_it_cannot_be():
+    """The NEES of every frame (computed for all frames at once) equals e^T C^-1 e of that frame
+    alone; a frame whose covariance is not positive definite, or not finite, or whose error does
+    not exist, gets NaN, and the others keep their values."""
+    rng = np.random.default_rng(4)
+    tr = _truth(n=60)
+    n = len(tr)
+    covs = []
+    for k in range(n):
+        A = rng.standard_normal((9, 9)) * 0.02
+        covs.append(A @ A.T + 1e-4 * np.eye(9))
+    covs = np.array(covs)
+    covs[5] = -covs[5]                                  # not positive definite
+    covs[7, 6:, 6:] = np.nan                            # velocity part missing: the pose NEES still exists
+    covs[9, 0, 0] = np.inf
+    R = tr.R_world_body @ so3_exp([0.01, -0.02, 0.005])
+    est = TrajectoryEstimate("x", tr.t, tr.p_world_body + 0.01, R, tr.v_world + 0.02, cov=covs)
+    est.p_world_body[11] = np.nan                       # no estimate there
+    err = errors(est, tr)
+    for k in range(n):
+        e9 = np.r_[err.xi[k], -err.dv[k]]
+        for val, C, e in ((err.nees_pose[k], covs[k, :6, :6], e9[:6]), (err.nees[k], covs[k], e9)):
+            if k in (5, 9, 11) or (k == 7 and len(e) == 9):
+                assert np.isnan(val), k
+            else:
+                assert val == pytest.approx(float(e @ np.linalg.solve(C, e)), rel=1e-9), k
+
+
+def test_chi2_quantiles_are_scipy_stats_without_importing_it():
+    """chi2_ppf (scipy.special's inverse incomplete gamma) is scipy.stats.chi2.ppf to the bit;
+    the report's modules do not import scipy.stats (a second of every run)."""
+    import subprocess
+    import sys
+
+    from scipy.stats import chi2
+
+    from graph.evaluation.stats import chi2_ppf
+    q = np.array([1e-6, 0.001, 0.025, 0.5, 0.975, 0.999])
+    for dof in (1, 2, 3, 6, 9, 600, 60000):
+        assert (chi2_ppf(q, dof) == chi2.ppf(q, dof)).all(), dof
+    code = ("import sys, graph.outputs.report, graph.estimators.ekf.filter, graph.evaluation.stats; "
+            "print([m for m in sys.modules if m.startswith('scipy.stats')])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
 def test_csv_round_trip_and_header(tmp_path):
     tr = _truth(n=50)
     est = TrajectoryEstimate("x", tr.t, tr.p_world_body, tr.R_world_body, tr.v_world)
@@ -86,3 +132,21 @@ def test_csv_round_trip_and_header(tmp_path):
     assert np.all(q[:, 0] >= 0)
     R = Rotation.from_quat(q, scalar_first=True).as_matrix()
     np.testing.assert_allclose(R, tr.R_world_body, atol=1e-12)
+
+
+def test_csv_values_are_exact_and_non_finite_ones_nan():
+    """Every value is written as its shortest exact decimal (it reads back to the bit), inf and
+    NaN both as ``nan``, -0.0 as itself."""
+    tr = _truth(n=40)
+    est = TrajectoryEstimate("x", tr.t, tr.p_world_body.copy(), tr.R_world_body, tr.v_world.copy())
+    est.v_world[3, 0] = np.inf
+    est.v_world[4, 1] = -np.inf
+    est.p_world_body[6] = np.nan
+    est.v_world[7, 2] = -0.0
+    lines = trajectory_csv(est).splitlines()
+    assert len(lines) == 41
+    rows = [line.split(",") for line in lines[1:]]
+    assert rows[3][8] == "nan" and rows[4][9] == "nan" and rows[6][1:4] == ["nan"] * 3
+    assert rows[7][10] == "-0.0"
+    assert [float(x) for x in rows[0][1:4]] == tr.p_world_body[0].tolist()
+    assert float(rows[10][0]) == tr.t[10]

@@ -219,6 +219,8 @@ class Flight:
             "dt_min_ms": round(1e3 * float(dt.min()), 2) if dt.size else 0.0,
             "dt_max_ms": round(1e3 * float(dt.max()), 2) if dt.size else 0.0,
             "frames_with_tags": int(np.sum(self.n_tags > 0)) if self.vision is None else n,
+            "frames_with_vision_pose": (int(np.sum(np.isfinite(self.vision.T_world_body).all(axis=(1, 2))))
+                                        if self.vision is not None else 0),
             "tags_per_frame_mean": round(float(self.n_tags.mean()), 2) if n and self.vision is None else 0.0,
             "longest_gap_without_tags_s": round(self.longest_gap_without_tags(), 3),
             "has_images": self.has_images,
@@ -238,11 +240,16 @@ class Flight:
     def summary_text(self) -> str:
         s = self.summary()
         imu = f"{s['imu_rate_hz']:.0f} Hz" if s["has_imu"] else "no"
+        if s["measurement_level"]:      # a vision-estimate log: poses and twists, no tag detections
+            seen = (f"  frames with a vision pose {s['frames_with_vision_pose']}/{s['packets']} (the log's own "
+                    f"estimates, no tag detections), longest gap without one {s['longest_gap_without_tags_s']:.2f} s")
+        else:
+            seen = (f"  frames with tags {s['frames_with_tags']}/{s['packets']} ({s['tags_per_frame_mean']:.1f} "
+                    f"tags/frame), longest gap without tags {s['longest_gap_without_tags_s']:.2f} s")
         lines = [
             f"flight {s['name']} ({s['format']}): {s['packets']} packets over {s['duration_s']:.2f} s "
             f"({s['rate_hz']:.1f} Hz, gaps {s['dt_min_ms']:.0f}-{s['dt_max_ms']:.0f} ms)",
-            f"  frames with tags {s['frames_with_tags']}/{s['packets']} ({s['tags_per_frame_mean']:.1f} tags/frame), "
-            f"longest gap without tags {s['longest_gap_without_tags_s']:.2f} s",
+            seen,
             f"  images {'yes' if s['has_images'] else 'no'}, IMU {imu}, "
             f"truth {'yes' if s['has_truth'] else 'no'}",
         ]

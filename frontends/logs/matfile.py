@@ -1,5 +1,6 @@
 """MAT v5 files: loading with the course options, and a walk over the array headers that
-refuses what scipy's reader cannot read safely, before it reads anything.
+refuses what scipy's reader cannot read safely, before it reads anything (and inflates the
+compressed variables it walks, once, for scipy to read).
 """
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import scipy.io
 
 from frontends.core.errors import FlightError
 from frontends.core.files import check_regular
+from frontends.core.progress import tick
 
 MAX_LOAD_BYTES = 16 * 2**30   # refuse own-format files whose arrays claim more than this
 
@@ -52,13 +54,16 @@ def _magic(path: Path, head: bytes | None) -> bytes:
 
 def _loadmat(path: Path, head: bytes | None = None, variables=None) -> dict:
     """scipy.io.loadmat with the course options, or a one-line FlightError. ``variables``: the
-    ones to load (None: all); only they are checked and decompressed."""
+    ones to load (None: all); only they are checked and decompressed, each once (``_walk_file``).
+    Progress (``frontends.core.progress.tick``): bytes of the file walked."""
     head = _magic(path, head)
-    names = _check_mat_sizes(path, "<" if head[126:128] == b"IM" else ">", wanted=variables)
+    names, image = _walk_file(path, "<" if head[126:128] == b"IM" else ">", wanted=variables, keep=True,
+                              progress=tick)
     if variables is not None:
         variables = [v for v in variables if v in names]
     try:
-        return scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False, variable_names=variables)
+        return scipy.io.loadmat(path if image is None else image, squeeze_me=True, struct_as_record=False,
+                                variable_names=variables)
     except Exception as e:  # scipy raises many types on corrupt input; all mean the same here
         key = _broken_variable(path)
         where = f"variable {key!r}" if key else "file"
@@ -78,52 +83,75 @@ _MI_TEXT = {16, 17, 18}                                                     # mi
 _MX_CELL, _MX_STRUCT, _MX_OBJECT, _MX_CHAR, _MX_SPARSE = 1, 2, 3, 4, 5      # 6..15: numeric classes
 
 
-class _MatStream:
-    """Sequential reader over a MAT element stream (raw or zlib-inflated), that can skip
-    without keeping the bytes: the structure check below never holds more than one chunk."""
-
-    def __init__(self, f, nbytes: int, compressed: bool):
-        import zlib
-        self.f, self.left, self.pos, self.buf = f, nbytes, 0, bytearray()
-        self.z = zlib.decompressobj() if compressed else None
-
-    def _fill(self, n: int) -> None:
-        while len(self.buf) < n:
-            if self.z is not None and self.z.unconsumed_tail:
-                chunk = self.z.unconsumed_tail
-            else:
-                if self.left <= 0:
-                    raise EOFError("element ends early")
-                chunk = self.f.read(min(self.left, 1 << 16))
-                if not chunk:
-                    raise EOFError("file ends early")
-                self.left -= len(chunk)
-            self.buf += self.z.decompress(chunk, 1 << 20) if self.z is not None else chunk
-
-    def read(self, n: int) -> bytes:
-        self._fill(n)
-        out = bytes(self.buf[:n])
-        del self.buf[:n]
-        self.pos += n
-        return out
-
-    def skip(self, n: int) -> None:
-        while n > 0:
-            k = min(n, 1 << 20)
-            self._fill(k)
-            del self.buf[:k]
-            self.pos += k
-            n -= k
-
-
 MAX_NESTING = 32            # cells / structs nested deeper than this: refused before scipy recurses into them
+_FIRST_LOOK = (4096, 1 << 20)   # bytes of a compressed variable inflated to read its header (a long one: more)
 
 
 class _Skip(Exception):
     """A top-level variable the reader does not use: not walked (nor decompressed) further."""
 
 
-def _check_mat_sizes(path: Path, bo: str, wanted=None) -> list:
+class _Header(Exception):
+    """The header of a compressed top-level variable has been checked (its first look)."""
+
+
+class _Inflater:
+    """One compressed element's payload (a view of the mapped file) inflated in steps, the bytes
+    appended to ``out`` (a BytesIO, the image scipy reads) or kept in ``buf``."""
+
+    # compressed bytes in and inflated bytes out per call: what a corrupt stream loses of its
+    # last call (zlib raises, the output of that call is gone) is what the walk cannot check
+    STEP, OUT = 1 << 16, 1 << 20
+
+    def __init__(self, payload, out=None, report=None):
+        import zlib
+        self.payload, self.out, self.report = payload, out, report
+        self.d, self.used, self.got = zlib.decompressobj(), 0, 0
+        self.buf = bytearray()
+
+    def until(self, n: int) -> bool:
+        """Inflate until n bytes are out. False when the stream ends first, or is corrupt: then
+        what inflates before the error is kept (the failing call is repeated in small steps),
+        for the walk to check as far as it goes."""
+        import zlib
+        d = self.d
+        while self.got < n:
+            if d.unconsumed_tail:
+                piece = d.unconsumed_tail
+            elif self.used < len(self.payload) and not d.eof:
+                piece = self.payload[self.used:self.used + self.STEP]
+                self.used = min(self.used + self.STEP, len(self.payload))
+                if self.report is not None:
+                    self.report(self.used)
+            else:
+                return False
+            saved = d.copy()
+            try:
+                self._put(d.decompress(piece, self.OUT))
+            except zlib.error:
+                self._salvage(saved, piece)
+                return False
+        return True
+
+    def _put(self, chunk: bytes) -> None:
+        self.got += len(chunk)
+        if self.out is None:
+            self.buf += chunk
+        else:
+            self.out.write(chunk)
+
+    def _salvage(self, d, piece) -> None:
+        """The output of ``piece`` up to the point where the stream breaks (a wrong checksum
+        comes after all of the data)."""
+        import zlib
+        for i in range(0, len(piece), 256):
+            try:
+                self._put(d.decompress(piece[i:i + 256]))
+            except zlib.error:
+                return
+
+
+def _walk_file(path: Path, bo: str, wanted=None, keep: bool = False, progress=None):
     """Walk the array headers of a MAT v5 file (nested structs and cells included) before scipy
     reads it, and refuse what scipy cannot read safely:
 
@@ -133,148 +161,234 @@ def _check_mat_sizes(path: Path, bo: str, wanted=None) -> list:
       cell/struct element needs at least an 8-byte tag, each numeric element its bytes;
     - numeric data of a wrong element type, size or count, a complex flag without its
       imaginary part, unknown array classes: scipy 1.17 reads past the element and crashes the
-      process (a segmentation fault, found by the byte-flip property test).
-
+      process (a segmentation fault, found by the byte-flip property test);
     - cells and structs nested deeper than MAX_NESTING: scipy's reader recurses once per level
-      and crashes the process at ~30,000 (a 1.4 MB file).
+      and crashes the process at ~30,000 (a 1.4 MB file);
+    - a top-level variable that claims more than MAX_LOAD_BYTES, or more than the file holds.
 
     Only the top-level variables named in ``wanted`` are walked (None: all); the others are
-    skipped without decompressing them (an unused 3 GiB compressed variable costs nothing).
-    Returns the names of all top-level variables seen. Short or truncated files are left to
-    scipy, which reports them."""
+    skipped without decompressing them (an unused 3 GiB compressed variable costs nothing: its
+    first few KiB are inflated to read its name). Short or truncated files are left to scipy,
+    which reports them.
+
+    One pass: the file is read through a memory map (headers unpacked in place; the data the
+    walk steps over is never read, nor copied), and a compressed variable is inflated once,
+    here. Returns ``(names, image)``: the names of the top-level variables seen, and -- with
+    ``keep``, when a wanted variable is compressed -- a BytesIO of the file as scipy should read
+    it: the wanted variables only, the compressed ones inflated (it then holds the inflated
+    data until scipy has read it). Else image is None: scipy reads the path (all uncompressed,
+    or the walk could not follow the file and scipy reports why). progress: ``progress(done,
+    total)`` in bytes of the file (``frontends.core.progress.tick``).
+    """
+    import io
+    import mmap
     import struct as st
+
+    II, I1, i1 = st.Struct(bo + "II"), st.Struct(bo + "I"), st.Struct(bo + "i")
+    dims_fmt: dict = {}
+    names: list = []        # top-level variable names, as the walk meets them
+    top = {"claimed": 0, "held": 0, "named": False, "first_look": False}   # the current top-level element
 
     def bad(name, what):
         raise FlightError(f"{path}: {name}: {what}: corrupt file, refused before reading it")
 
-    def head(s, end, name):
-        """(type, nbytes, inline bytes or None) of the next element, checked to end by ``end``."""
-        tag = s.read(8)
-        typ, nb = st.unpack(bo + "II", tag)
+    def head(buf, pos, end, name):
+        """(position after the element and its padding, type, nbytes, its bytes, inline) of the
+        element at pos, checked to end by ``end``; EOFError where the bytes end first."""
+        if pos + 8 > len(buf):
+            raise EOFError("element ends early")
+        typ, nb = II.unpack_from(buf, pos)
         if typ >> 16:                              # small data element: its bytes in the tag
-            typ, nb, inline = typ & 0xFFFF, typ >> 16, tag[4:4 + (typ >> 16)]
+            nb = typ >> 16
             if nb > 4:
                 bad(name, "small data element longer than 4 bytes")
-        else:
-            inline = None
-            if s.pos + nb > end:
-                bad(name, f"a data element of {nb} bytes runs past its array")
-        return typ, nb, inline
+            return pos + 8, typ & 0xFFFF, nb, buf[pos + 4:pos + 4 + nb], True
+        pos += 8
+        if pos + nb > end:
+            bad(name, f"a data element of {nb} bytes runs past its array")
+        nxt = pos + nb + (-nb % 8)
+        if nxt > len(buf):
+            raise EOFError("element ends early")
+        return nxt, typ, nb, buf[pos:pos + nb], False
 
-    def payload(s, nb, inline):
-        if inline is not None:
-            return inline
-        data = s.read(nb)
-        s.skip(-nb % 8)
-        return data
-
-    def matrix(s, nbytes, name, depth=0):
+    def matrix(buf, pos, nbytes, name, depth=0):
+        """Check the miMATRIX element of nbytes at pos (after its tag) in buf; returns the
+        position after it."""
         if nbytes == 0:
-            return                                 # an empty cell / struct-field element
+            return pos                             # an empty cell / struct-field element
         if depth > MAX_NESTING:
             raise FlightError(f"{path}: {name}: cells or structs nested more than {MAX_NESTING} levels deep: "
                               "corrupt file, refused before reading it")
-        end = s.pos + nbytes
-        typ, nb, inl = head(s, end, name)
-        flags = payload(s, nb, inl)
-        if typ != _MI_UINT32 or len(flags) != 8:
+        end = pos + nbytes
+        pos, typ, nb, flags, _ = head(buf, pos, end, name)
+        if typ != _MI_UINT32 or nb != 8:
             bad(name, "array flags missing")
-        word = st.unpack(bo + "I", flags[:4])[0]
+        word = I1.unpack_from(flags)[0]
         cls, is_complex = word & 0xFF, bool(word & 0x800)
-        typ, nb, inl = head(s, end, name)
-        dims_raw = payload(s, nb, inl)
-        if typ != _MI_INT32 or len(dims_raw) < 8 or len(dims_raw) % 4:
+        pos, typ, nb, dims_raw, _ = head(buf, pos, end, name)
+        if typ != _MI_INT32 or nb < 8 or nb % 4:
             bad(name, "array dimensions missing")
-        dims = st.unpack(bo + f"{len(dims_raw) // 4}i", dims_raw)
-        typ, nb, inl = head(s, end, name)
-        vname = payload(s, nb, inl)
+        fmt = dims_fmt.get(nb) or dims_fmt.setdefault(nb, st.Struct(bo + f"{nb // 4}i"))
+        dims = fmt.unpack_from(dims_raw)
+        pos, typ, nb, vname, _ = head(buf, pos, end, name)
         if typ != _MI_INT8:
             bad(name, "array name missing")
+        vname = bytes(vname).decode("latin-1", "replace")
         if depth == 0:
-            names.append(vname.decode("latin-1", "replace"))
-            if wanted is not None and names[-1] not in wanted:
+            if not top["named"]:
+                names.append(vname)
+                top["named"] = True
+            if wanted is not None and vname not in wanted:
                 raise _Skip
             if nbytes > MAX_LOAD_BYTES:
-                raise FlightError(f"{path}: {names[-1]}: claims {nbytes} bytes (more than "
+                raise FlightError(f"{path}: {vname}: claims {nbytes} bytes (more than "
                                   f"{MAX_LOAD_BYTES / 2**30:.0f} GiB): refused before reading it")
             if top["claimed"] > top["held"]:
-                raise FlightError(f"{path}: variable {names[-1]!r}: cannot read (truncated or corrupt file?): it "
+                raise FlightError(f"{path}: variable {vname!r}: cannot read (truncated or corrupt file?): it "
                                   f"claims {top['claimed']} bytes, the file holds {top['held']} after its header")
-        name = name or vname.decode("latin-1", "replace") or "?"
+            if top["first_look"]:
+                raise _Header
+        name = name or vname or "?"
         n = 1
         for d in dims:
             n *= d
-        shape = "x".join(map(str, dims))
-        if any(d < 0 for d in dims) or (cls != _MX_SPARSE and n > end - s.pos):
+        if any(d < 0 for d in dims) or (cls != _MX_SPARSE and n > end - pos):
+            shape = "x".join(map(str, dims))
             raise FlightError(f"{path}: {name}: header claims a {shape} array ({n} elements) in {nbytes} "
                               "bytes: corrupt file, refused before allocating it")
         if cls == _MX_CHAR or 6 <= cls <= 15:
             for part in ("real", "imaginary")[: 1 + is_complex]:
-                typ, nb, inl = head(s, end, name)
+                pos, typ, nb, _, _ = head(buf, pos, end, name)
                 if typ in _MI_SIZE:
                     if nb != n * _MI_SIZE[typ]:
+                        shape = "x".join(map(str, dims))
                         bad(name, f"{part} part of a {shape} array holds {nb} bytes of {_MI_SIZE[typ]}-byte values")
                 elif not (cls == _MX_CHAR and typ in _MI_TEXT):
                     bad(name, f"{part} part of element type {typ}")
-                if inl is None:
-                    s.skip(nb + (-nb % 8))
         elif cls in (_MX_CELL, _MX_STRUCT, _MX_OBJECT):
             nfields = 1
             if cls != _MX_CELL:
                 if cls == _MX_OBJECT:
-                    payload(s, *head(s, end, name)[1:])        # class name
-                typ, nb, inl = head(s, end, name)
-                fl = payload(s, nb, inl)
-                typ2, nb2, inl2 = head(s, end, name)
-                fnames = payload(s, nb2, inl2)
-                if typ != _MI_INT32 or len(fl) != 4 or typ2 != _MI_INT8:
+                    pos = head(buf, pos, end, name)[0]          # class name
+                pos, typ, nb, fl, _ = head(buf, pos, end, name)
+                pos, typ2, nb2, _, _ = head(buf, pos, end, name)
+                if typ != _MI_INT32 or nb != 4 or typ2 != _MI_INT8:
                     bad(name, "struct field names missing")
-                flen = st.unpack(bo + "i", fl)[0]
-                if flen <= 0 or len(fnames) % flen:
-                    bad(name, f"struct field names of length {flen} in {len(fnames)} bytes")
-                nfields = len(fnames) // flen
-            if n * nfields * 8 > end - s.pos:
+                flen = i1.unpack_from(fl)[0]
+                if flen <= 0 or nb2 % flen:
+                    bad(name, f"struct field names of length {flen} in {nb2} bytes")
+                nfields = nb2 // flen
+            if n * nfields * 8 > end - pos:
                 raise FlightError(f"{path}: {name}: header claims {n} x {nfields} cell/struct elements in "
-                                  f"{end - s.pos} bytes: corrupt file, refused before allocating it")
+                                  f"{end - pos} bytes: corrupt file, refused before allocating it")
             for _ in range(n * nfields):
-                typ, nb, inl = head(s, end, name)
-                if typ != _MI_MATRIX or inl is not None:
+                _, typ, nb, _, inline = head(buf, pos, end, name)
+                if typ != _MI_MATRIX or inline:
                     bad(name, f"cell or struct element of type {typ}")
-                matrix(s, nb, name, depth + 1)
+                pos = matrix(buf, pos + 8, nb, name, depth + 1)
         elif cls != _MX_SPARSE:
             bad(name, f"array class {cls} is not supported")
-        if s.pos < end:
-            s.skip(end - s.pos)
+        if pos < end:
+            if end > len(buf):
+                raise EOFError("element ends early")
+            pos = end
+        return pos
 
-    names: list = []        # top-level variable names, as the walk meets them
-    top = {"claimed": 0, "held": 0}   # bytes the current top-level element claims, and the file holds
+    def compressed(payload, off):
+        """Walk one compressed top-level element (its payload at file offset off): its header
+        from a first look, then -- when wanted -- all of it, inflated once (into the image with
+        keep). False when the stream is not a matrix or ends early (scipy reports it); a stream
+        that ends early or is corrupt is walked as far as it goes first, as scipy would read it."""
+        nonlocal image
+        report = None if progress is None else (lambda used: progress(off + used, size))
+        z = _Inflater(payload, report=report)
+        z.until(8)
+        if z.got < 8:
+            return False
+        ityp, inb = II.unpack_from(z.buf)
+        if ityp != _MI_MATRIX:
+            return False
+        top.update(claimed=0, held=0, named=False, first_look=True)   # inflated sizes: checked by the walk
+        for look in _FIRST_LOOK:
+            z.until(min(inb, look) + 8)
+            try:
+                matrix(z.buf, 8, inb, None)
+            except _Header:
+                break
+            except EOFError:
+                if look == _FIRST_LOOK[-1] or z.got >= inb + 8:
+                    return False
+        top["first_look"] = False
+        if keep:
+            if image is None:
+                image = io.BytesIO()
+                image.write(data[:128])
+                for a, b in raw:
+                    image.write(data[a:b])
+            start = image.tell()
+            image.write(z.buf)
+            z.out, z.buf = image, bytearray()
+            complete = z.until(inb + 8)
+            view = image.getbuffer()
+            try:
+                matrix(view[start:], 8, inb, None)
+            finally:
+                view.release()
+        else:
+            complete = z.until(inb + 8)
+            matrix(z.buf, 8, inb, None)
+        # scipy reads the image only if the stream is whole: it ends where the element says,
+        # and nothing of the element is left after it (else scipy reads the file, and says why)
+        return complete and not z.until(inb + 9) and z.d.eof and not z.d.unused_data and z.used == len(payload)
+
     try:
-        size = path.stat().st_size
         with open(path, "rb") as f:
-            f.seek(128)
-            while f.tell() + 8 <= size:
-                typ, nb = st.unpack(bo + "II", f.read(8))
-                nxt = f.tell() + nb
-                if typ in (_MI_MATRIX, _MI_COMPRESSED):
-                    top["claimed"], top["held"] = nb, size - f.tell()
-                    s = _MatStream(f, min(nb, size - f.tell()), typ == _MI_COMPRESSED)
-                    try:
-                        if typ == _MI_COMPRESSED:
-                            ityp, inb = st.unpack(bo + "II", s.read(8))
-                            if ityp != _MI_MATRIX:
-                                return names
-                            top["claimed"] = top["held"] = 0       # inflated sizes: checked by the walk
-                            matrix(s, inb, None)
+            # unmapped when the last view of it goes (views may live on in a traceback)
+            data = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+    except (OSError, ValueError):     # an empty file cannot be mapped: scipy reports it
+        return names, None
+    size = len(data)
+    raw: list = []             # (start, stop) of the wanted uncompressed elements, for the image
+    image = None               # the image (a BytesIO) once a wanted variable was compressed
+    try:
+        off = 128
+        while off + 8 <= size:
+            typ, nb = II.unpack_from(data, off)
+            nxt = off + 8 + nb
+            try:
+                if typ == _MI_MATRIX:
+                    top.update(claimed=nb, held=size - off - 8, named=False, first_look=False)
+                    matrix(data[off + 8:min(nxt, size)], 0, nb, None)
+                    if keep:
+                        if image is None:
+                            raw.append((off, nxt))
                         else:
-                            matrix(s, nb, None)
-                    except _Skip:
-                        pass
-                f.seek(nxt)
+                            image.write(data[off:nxt])
+                elif typ == _MI_COMPRESSED:
+                    if not compressed(data[off + 8:min(nxt, size)], off + 8):
+                        return names, None
+                elif keep:              # not a variable: scipy decides what it is
+                    if image is None:
+                        raw.append((off, nxt))
+                    else:
+                        image.write(data[off:nxt])
+            except _Skip:
+                pass
+            if progress is not None:
+                progress(min(nxt, size), size)
+            off = nxt
     except FlightError:
         raise
     except Exception:        # short, truncated or odd files: scipy gives the reading error
-        return names
-    return names
+        return names, None
+    if image is not None:
+        image.seek(0)
+    return names, image
+
+
+def _check_mat_sizes(path: Path, bo: str, wanted=None) -> list:
+    """The checks of ``_walk_file``; returns the names of the top-level variables."""
+    return _walk_file(path, bo, wanted)[0]
 
 
 def _broken_variable(path: Path):

@@ -1,27 +1,18 @@
 """``tagsmooth sweep``: its arguments and the command.
+
+The parser is built for every command (``tagsmooth run`` too): the sweep's machinery (Dask,
+its execution, the report) is imported by the command itself, not here.
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import sys
 from pathlib import Path
 
 from frontends.core.errors import UsageError
-from frontends.core.settings import load_toml
-from graph.outputs.sweep_report import _fmt
-from graph.sweep.execute import run_sweep
-from graph.sweep.spec import (
-    LEVELS,
-    FlightSpec,
-    Scenario,
-    SweepSpec,
-    _merge,
-    check_setting,
-    dotted_to_nested,
-    grid,
-    random_settings,
-)
+from graph.sweep.spec import LEVELS
 
 log = logging.getLogger("tagsmooth")
 
@@ -148,7 +139,11 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def spec_from_args(args) -> SweepSpec:
+def spec_from_args(args):
+    """The ``graph.sweep.spec.SweepSpec`` of the command's arguments."""
+    from frontends.core.settings import load_toml
+    from graph.sweep.spec import FlightSpec, Scenario, SweepSpec, _merge, check_setting, dotted_to_nested, grid, random_settings
+
     base = load_toml(args.config) if args.config else {}
     for it in args.set:
         k, v = _key_value(it, "--set")
@@ -186,8 +181,23 @@ def spec_from_args(args) -> SweepSpec:
     return SweepSpec(flights, settings, estimators=args.estimators, mode=args.mode, base_config=base, name=name)
 
 
+def dask_available() -> bool:
+    """dask.distributed is installed (the [sweep] extra); not imported by asking."""
+    return importlib.util.find_spec("dask") is not None and importlib.util.find_spec("distributed") is not None
+
+
 def cmd_sweep(args) -> int:
+    from graph.outputs.sweep_report import _fmt
+    from graph.sweep.execute import run_sweep
+
     spec = spec_from_args(args)
+    if not args.serial and not dask_available():
+        if args.scheduler:
+            raise UsageError(f"--scheduler {args.scheduler}: needs Dask, which is not installed: "
+                             "pip install -e '.[sweep]' (or run with --serial)")
+        log.warning("Dask is not installed (pip install -e '.[sweep]' for %d worker processes): the sweep runs "
+                    "serially in this process", args.workers)
+        args.serial = True
     progress = None
     if not getattr(args, "quiet", False):
         from graph.app.progress import Progress

@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
+
+
+def chi2_ppf(q, dof):
+    """Quantile q of the chi-square distribution with dof degrees of freedom:
+    ``2 P^-1(dof / 2, q)``, P the regularised lower incomplete gamma function -- the formula of
+    ``scipy.stats.chi2.ppf``, to the bit, without importing scipy.stats (~1 s of every run)."""
+    return 2.0 * gammaincinv(0.5 * np.asarray(dof, dtype=float), q)
 
 
 def chi2_interval(dof: int, n: int, p: float = 0.95) -> tuple[float, float]:
     """Two-sided interval of the mean of n independent chi2(dof) NEES values (per-dof mean)."""
-    lo, hi = chi2.ppf([(1 - p) / 2, (1 + p) / 2], dof * n)
+    lo, hi = chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof * n)
     return float(lo / n), float(hi / n)
 
 

@@ -18,9 +18,9 @@ CSV_HEADER = "t,x,y,z,qw,qx,qy,qz,vx,vy,vz"
 def trajectory_csv(est: TrajectoryEstimate) -> str:
     q = est.quat_wxyz()
     rows = np.column_stack([est.t, est.p_world_body, q, est.v_world])
+    rows = np.where(np.isfinite(rows), rows, np.nan)        # inf is written as nan too
     lines = [CSV_HEADER]
-    for r in rows:
-        lines.append(",".join("nan" if not np.isfinite(v) else repr(float(v)) for v in r))
+    lines.extend(",".join(map(repr, r)) for r in rows.tolist())   # repr: the shortest round trip
     return "\n".join(lines) + "\n"
 
 

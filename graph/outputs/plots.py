@@ -3,6 +3,12 @@
 Every function takes plain arrays/containers, draws one figure and returns it; ``png_bytes``
 renders one as PNG (``graph.outputs.report`` stages them with the run). No plotting happens inside
 estimation loops.
+
+Cost (issue 16): the report's figures are laid out with fixed margins (``_margins``) instead of
+``tight_layout``, which draws every figure once more to measure its texts (a third of the
+figures' time), and their legends sit in a fixed corner (``loc="best"`` tests every data point
+against every candidate place). Long flights are thinned to at most ``MAX_POINTS`` samples per
+line (``_thin``): a 20-minute flight has 60,000 frames, far more than a figure has pixels.
 """
 from __future__ import annotations
 
@@ -14,14 +20,25 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
-from scipy.stats import chi2  # noqa: E402
 
 from frontends.core.geometry import R_to_euler  # noqa: E402
 from graph.evaluation.metrics import rmse_windows  # noqa: E402
+from graph.evaluation.stats import chi2_ppf  # noqa: E402
 
 COLORS = {"truth": "k", "vision": "#999999", "ekf": "#d62728", "ekf_twist": "#ff9896",
           "smoother_online": "#1f77b4", "smoother_fixed_lag": "#17becf", "smoother": "#2ca02c"}
 STYLE = {"vision": dict(marker=".", ms=2, lw=0, alpha=0.6)}
+MAX_POINTS = 4000        # samples per line at most in the report's time-series figures
+
+
+def _margins(fig, left=0.06, right=0.99, bottom=0.08, top=0.92, wspace=0.25, hspace=0.15):
+    """Fixed margins (fractions of the figure) instead of ``tight_layout``'s measured ones."""
+    fig.subplots_adjust(left=left, right=right, bottom=bottom, top=top, wspace=wspace, hspace=hspace)
+
+
+def _thin(n: int) -> slice:
+    """Every k-th of n samples, k chosen so that at most MAX_POINTS remain."""
+    return slice(None, None, max(1, -(-n // MAX_POINTS)))
 
 
 def _color(name):
@@ -48,36 +65,39 @@ def states(estimates: dict, truth, title: str = ""):
     for name, t, p, eul, v in series:
         kw = dict(color=_color(name), label=name, lw=1.0 if name != "truth" else 1.6)
         kw.update(STYLE.get(name, {}))
+        k = _thin(len(t))
         for i in range(3):
-            axes[0, i].plot(t, p[:, i], **kw)
-            axes[1, i].plot(t, np.degrees(eul[:, i]), **kw)
+            axes[0, i].plot(t[k], p[k, i], **kw)
+            axes[1, i].plot(t[k], np.degrees(eul[k, i]), **kw)
             if v is not None:
-                axes[2, i].plot(t, v[:, i], **kw)
+                axes[2, i].plot(t[k], v[k, i], **kw)
     for r in range(3):
         for c in range(3):
             axes[r, c].set_ylabel(labels[r][c])
             axes[r, c].grid(alpha=0.3)
     for c in range(3):
         axes[2, c].set_xlabel("t [s]")
-    axes[0, 0].legend(fontsize=8, loc="best")
+    axes[0, 0].legend(fontsize=8, loc="upper right")
     fig.suptitle(title or "states against truth")
-    fig.tight_layout()
+    _margins(fig, left=0.06, bottom=0.06, top=0.94, wspace=0.22, hspace=0.08)
     return fig
 
 
 def angular_rates(t, omega_meas, truth, title: str = "angular rates"):
     """Body angular rates of the vision twist against the truth's (when it has them)."""
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.2), sharex=True)
+    k = _thin(len(t))
+    kt = None if truth is None else _thin(len(truth.t))
     for i, ax in enumerate(axes):
         if truth is not None and truth.omega is not None:
-            ax.plot(truth.t, truth.omega[:, i], "k", lw=1.4, label="truth")
-        ax.plot(t, omega_meas[:, i], ".", ms=2, color=COLORS["vision"], label="flow twist")
+            ax.plot(truth.t[kt], truth.omega[kt, i], "k", lw=1.4, label="truth")
+        ax.plot(t[k], omega_meas[k, i], ".", ms=2, color=COLORS["vision"], label="flow twist")
         ax.set_ylabel(f"w{'xyz'[i]} [rad/s]")
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=8, loc="upper right")
     fig.suptitle(title)
-    fig.tight_layout()
+    _margins(fig, bottom=0.16, top=0.86, wspace=0.25)
     return fig
 
 
@@ -89,18 +109,20 @@ def top_view(estimates: dict, truth, tagmap):
         x0, y0 = c[4, 0], c[4, 1]
         ax.add_patch(Rectangle((y0, x0), tagmap.tag_size, tagmap.tag_size, color="0.85", lw=0))
     if truth is not None:
-        ax.plot(truth.p_world_body[:, 1], truth.p_world_body[:, 0], "k", lw=1.6, label="truth")
+        kt = _thin(len(truth.t))
+        ax.plot(truth.p_world_body[kt, 1], truth.p_world_body[kt, 0], "k", lw=1.6, label="truth")
     for name, e in estimates.items():
         kw = dict(color=_color(name), label=name, lw=1.0)
         kw.update(STYLE.get(name, {}))
-        ax.plot(e.p_world_body[:, 1], e.p_world_body[:, 0], **kw)
+        k = _thin(len(e.t))
+        ax.plot(e.p_world_body[k, 1], e.p_world_body[k, 0], **kw)
     ax.set_xlabel("y [m]")
     ax.set_ylabel("x [m] (down the mat)")
     ax.invert_yaxis()
     ax.set_aspect("equal")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper right")
     ax.set_title("trajectory over the mat")
-    fig.tight_layout()
+    _margins(fig, left=0.12, right=0.97, bottom=0.07, top=0.95)
     return fig
 
 
@@ -112,31 +134,35 @@ def errors_3sigma(errs: dict, estimates: dict):
     fig, axes = plt.subplots(len(names), 2, figsize=(14, 2.6 * len(names)), squeeze=False, sharex=True)
     for r, n in enumerate(names):
         e, est = errs[n], estimates[n]
+        k = _thin(len(e.t))
+        t = e.t[k]
         for c, (sl, unit, scale) in enumerate([(slice(3, 6), "m", 1.0), (slice(0, 3), "deg", np.degrees(1.0))]):
             ax = axes[r, c]
             for i, comp in enumerate("xyz"):
-                ax.plot(e.t, scale * e.xi[:, sl][:, i], lw=0.9, label=f"{comp}")
+                ax.plot(t, scale * e.xi[k, sl][:, i], lw=0.9, label=f"{comp}")
                 if est.cov is not None:
-                    sig = np.sqrt(np.abs(np.diagonal(est.cov[:, sl, sl], axis1=1, axis2=2)[:, i]))
-                    ax.fill_between(e.t, -3 * scale * sig, 3 * scale * sig, alpha=0.12, color=f"C{i}")
+                    sig = np.sqrt(np.abs(np.diagonal(est.cov[k, sl, sl], axis1=1, axis2=2)[:, i]))
+                    ax.fill_between(t, -3 * scale * sig, 3 * scale * sig, alpha=0.12, color=f"C{i}")
             ax.set_ylabel(f"{n}\n{'position' if c == 0 else 'rotation'} err [{unit}]", fontsize=8)
             ax.grid(alpha=0.3)
         axes[r, 0].legend(fontsize=7, ncol=3, loc="upper right")
     for c in range(2):
         axes[-1, c].set_xlabel("t [s]")
     fig.suptitle("errors (body frame) with ±3σ from the estimators' covariances")
-    fig.tight_layout()
+    h = 2.6 * len(names)        # inches: the margins below are fixed in inches
+    _margins(fig, left=0.07, bottom=0.5 / h, top=1 - 0.45 / h, wspace=0.18, hspace=0.08)
     return fig
 
 
 def nees(errs: dict, dof: int = 6, p: float = 0.95):
     """Pose NEES against time with the per-frame chi-square bounds."""
     fig, ax = plt.subplots(figsize=(14, 3.5))
-    lo, hi = chi2.ppf([(1 - p) / 2, (1 + p) / 2], dof)
+    lo, hi = chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof)
     any_line = False
     for n, e in errs.items():
         if np.any(np.isfinite(e.nees_pose)):
-            ax.semilogy(e.t, e.nees_pose, lw=0.8, color=_color(n), label=f"{n} (mean {np.nanmean(e.nees_pose):.1f})")
+            k = _thin(len(e.t))
+            ax.semilogy(e.t[k], e.nees_pose[k], lw=0.8, color=_color(n), label=f"{n} (mean {np.nanmean(e.nees_pose):.1f})")
             any_line = True
     ax.axhline(lo, color="k", ls="--", lw=0.8)
     ax.axhline(hi, color="k", ls="--", lw=0.8, label=f"{int(p * 100)}% χ²({dof}) bounds")
@@ -144,9 +170,9 @@ def nees(errs: dict, dof: int = 6, p: float = 0.95):
     ax.set_xlabel("t [s]")
     ax.set_ylabel(f"pose NEES ({dof} dof)")
     if any_line:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _margins(fig, bottom=0.14, top=0.96)
     return fig
 
 
@@ -162,9 +188,9 @@ def latency_hist(latencies: dict, period_s: float | None = None):
     ax.set_xscale("log")
     ax.set_xlabel("per-frame update [ms]")
     ax.set_ylabel("frames")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper right")
     ax.set_title("online latency per frame")
-    fig.tight_layout()
+    _margins(fig, left=0.1, right=0.97, bottom=0.14, top=0.91)
     return fig
 
 

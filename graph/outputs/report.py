@@ -10,6 +10,7 @@ from collections import Counter
 
 import numpy as np
 
+from frontends.core.progress import stage, tick
 from frontends.core.version import versions
 from graph.evaluation.errors import errors
 from graph.evaluation.metrics import metrics
@@ -53,9 +54,8 @@ def measurement_skips(frames) -> dict:
 
 
 def figures(result, errs: dict, truth) -> dict:
-    """name -> PNG bytes."""
+    """name -> PNG bytes (``tick``: one step a figure)."""
     est = result.estimates
-    figs = {}
     truth_full = result.flight.truth
     if truth_full is not None:
         t0, t1 = result.flight.t[0], result.flight.t[-1]
@@ -63,19 +63,23 @@ def figures(result, errs: dict, truth) -> dict:
         truth_plot = truth_full.at(truth_full.t[keep])
     else:
         truth_plot = None
-    figs["states.png"] = plots.png_bytes(plots.states(est, truth_plot, f"{result.flight.name}: estimates against truth"))
+    jobs = [("states.png", lambda: plots.states(est, truth_plot, f"{result.flight.name}: estimates against truth"))]
     tw = [f.twist for f in result.frames]
     if any(x is not None for x in tw):
         om = np.array([x.omega_body if x is not None else [np.nan] * 3 for x in tw])
         tt = np.array([f.t for f in result.frames])
-        figs["angular_rates.png"] = plots.png_bytes(plots.angular_rates(tt, om, truth_plot))
-    figs["top_view.png"] = plots.png_bytes(plots.top_view(est, truth_plot, result.flight.calib.tagmap))
+        jobs.append(("angular_rates.png", lambda: plots.angular_rates(tt, om, truth_plot)))
+    jobs.append(("top_view.png", lambda: plots.top_view(est, truth_plot, result.flight.calib.tagmap)))
     if errs:
-        figs["errors_3sigma.png"] = plots.png_bytes(plots.errors_3sigma(errs, est))
-        figs["nees.png"] = plots.png_bytes(plots.nees(errs))
+        jobs.append(("errors_3sigma.png", lambda: plots.errors_3sigma(errs, est)))
+        jobs.append(("nees.png", lambda: plots.nees(errs)))
     if result.latencies:
         period = float(np.median(np.diff(result.flight.t))) if len(result.flight) > 1 else None
-        figs["latency.png"] = plots.png_bytes(plots.latency_hist(result.latencies, period))
+        jobs.append(("latency.png", lambda: plots.latency_hist(result.latencies, period)))
+    figs = {}
+    for i, (name, draw) in enumerate(jobs):
+        tick(i, len(jobs))
+        figs[name] = plots.png_bytes(draw())
     return figs
 
 
@@ -141,13 +145,18 @@ estimator gives about 6).</p>
     return page(f"tagsmooth — {m['flight']}", body)
 
 
-def write_run(result, out, config) -> dict:
+def write_run(result, out, config, progress=None) -> dict:
     """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
-    and locked before the run: it stays open); return the metrics dict."""
-    m, errs, truth = compute_metrics(result)
-    figs = figures(result, errs, truth)
+    and locked before the run: it stays open); return the metrics dict. progress: its stages
+    "metrics", "figures" (a step per figure) and "report" (the files written)."""
+    with stage(progress, "metrics"):
+        m, errs, truth = compute_metrics(result)
+    with stage(progress, "figures"):
+        figs = figures(result, errs, truth)
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
+    if progress is not None:
+        progress("report", 0, 0)
     try:
         for name, est in result.estimates.items():
             rd.write_text(f"trajectories/{name}.csv", trajectory_csv(est))
@@ -160,4 +169,6 @@ def write_run(result, out, config) -> dict:
     finally:
         if own:
             rd.__exit__(None, None, None)
+    if progress is not None:
+        progress("report", 1, 1)
     return m

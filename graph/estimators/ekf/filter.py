@@ -86,8 +86,8 @@ from graph.estimators.settings import (
 
 
 def _chi2_ppf(p_tail: float, dof: int) -> float:
-    from scipy.stats import chi2
-    return float(chi2.ppf(1.0 - p_tail, dof))
+    from graph.evaluation.stats import chi2_ppf
+    return float(chi2_ppf(1.0 - p_tail, dof))
 
 
 class Ekf:
