@@ -58,10 +58,13 @@ def errors(est: TrajectoryEstimate, truth: Truth) -> Errors:
     return Errors(est.t, xi, dp, dtheta, dv, nees_pose, nees, both)
 
 
-def _mahalanobis(e: np.ndarray, C: np.ndarray) -> np.ndarray:
+def _mahalanobis(e: np.ndarray, C: np.ndarray):
     """``e_k^T C_k^-1 e_k`` of the stacks e (n, d), C (n, d, d) through the Cholesky factors, all
     at once (the loop over frames in LAPACK, not Python: 9x faster on a flight); NaN where C_k is
-    not positive definite (then one at a time, to find them)."""
+    not positive definite (then one at a time, to find them). One e (d,) and C (d, d): a float."""
+    e, C = np.asarray(e, dtype=float), np.asarray(C, dtype=float)
+    if e.ndim == 1:
+        return float(_mahalanobis(e[None], C[None])[0])
     if len(e) == 0:
         return np.zeros(0)
     try:
