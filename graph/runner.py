@@ -108,8 +108,8 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         estimates["vision"] = TrajectoryEstimate.from_states("vision", t, vision)
     for n in online:
         estimates[n] = TrajectoryEstimate.from_states(n, t, states[n])
-    timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s,
-              "kernels": backend.active()}
+    # numbers only (tools read them as such); which kernels ran is in metrics.json's "versions"
+    timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s}
     if "smoother" in names:
         from graph.estimators.smoother.offline import smooth_offline
 

@@ -15,7 +15,9 @@ def test_bench_quick_writes_all_figures(tmp_path, capsys):
     assert main(["bench", "--quick", "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
     r = json.loads((tmp_path / "bench.json").read_text())
-    assert json.loads(printed) == r            # stdout is the same JSON
+    # stdout: the short summary table, not the JSON (that goes to --out)
+    assert "real-time factor" in printed and str(tmp_path / "bench.json") in printed
+    assert len(printed.splitlines()) < 60 and not printed.lstrip().startswith("{")
     assert r["quick"] is True
     assert len(r["machine"]["load_before"]) == 3 and len(r["machine"]["load_after"]) == 3
 

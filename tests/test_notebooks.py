@@ -139,9 +139,10 @@ def test_notebook_runs_in_this_interpreter(executed, name):
 def test_tour_shows_the_comparison(executed):
     nb, _, _ = executed("tour.ipynb")
     text = text_of(nb)
-    # the metrics table: a row with four finite numbers for every estimate of the contract
+    # the metrics table: a row with three RMSEs and the NEES with its interval and verdict for every estimate
     for name in ("vision", "ekf", "smoother_online", "smoother"):
-        rows = re.findall(rf"^{name}\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+)\s+(\d+)/(\d+)$", text, re.M)
+        rows = re.findall(rf"^{name}\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+) \[[\d.]+, [\d.]+\] "
+                          rf"(?:consistent|overconfident|conservative)\s+(\d+)/(\d+)$", text, re.M)
         assert rows, f"no metrics row for {name}"
         assert all(np.isfinite(float(v)) for v in rows[0][:4])
     real = (ROOT.parent / "shared" / "data" / "rob6213" / "dataset1_vision.mat").is_file() \
@@ -247,4 +248,4 @@ def test_comparison_reads_the_ratios_off_the_metrics():
     assert f"{c['ratio']['velocity']:.2f}x" in text
     table = plots.metrics_table(m)
     assert all(re.search(rf"^{k}\s", table, re.M) for k in ests)
-    assert f"{100 * m['estimates']['smoother']['position_rmse_m']:.3f}" in table
+    assert f"{1e3 * m['estimates']['smoother']['position_rmse_m']:.2f}" in table       # mm, the README's unit

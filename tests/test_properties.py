@@ -62,7 +62,9 @@ finite = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 def flights(draw, images=True):
     n = draw(st.integers(1, 6))
     t0 = draw(finite(-50.0, 5000.0))
-    gaps = draw(st.lists(finite(1e-3, 0.5), min_size=n - 1, max_size=n - 1))
+    # packet periods of one log (10-100 Hz with jitter): wilder gaps are time glitches, which the
+    # readers drop on purpose (frontends.logs.checks.packet_order, tested on its own)
+    gaps = draw(st.lists(finite(0.01, 0.06), min_size=n - 1, max_size=n - 1))
     t = t0 + np.concatenate([[0.0], np.cumsum(gaps)])
     assume(np.all(np.diff(t) > 0))
     tags = []

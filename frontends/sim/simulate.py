@@ -48,6 +48,7 @@ from frontends.core.calib import Calibration
 from frontends.core.errors import ConfigError, FlightError
 from frontends.core.flight import Flight, ImuData, Tags
 from frontends.core.geometry import R_to_euler, inv_T, make_T
+from frontends.core.progress import tick
 from frontends.core.settings import check_section, section_from_dict, setting
 from frontends.logs.vicon import truth_from_vicon
 from frontends.sim.trajectory import Trajectory
@@ -243,6 +244,8 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
         on = np.ones(n_all, bool) if opts.off_mat is None else ~((t_all >= opts.off_mat[0]) & (t_all <= opts.off_mat[1]))
         images = []
         for k in range(n_all):
+            if k % 50 == 0:
+                tick(k, n_all)             # the progress of an open stage (frontends.core.progress)
             if dropped[k]:
                 images.append(None)
                 continue

@@ -26,7 +26,11 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
 
 ``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
 and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
-numbers then mean little).
+numbers then mean little). ``--kernels`` picks the frontends' kernels it times
+(``frontends.core.backend``): the compiled ones when numba is installed (the [fast] extra;
+compiled once per machine, behind the "kernels" stage), else numpy's; ``both`` times the
+pipeline with each, interleaved in the same run. Every part is a progress stage; stdout gets a
+summary table (``graph.app.bench_summary``), ``--out DIR`` the whole result as DIR/bench.json.
 The scripts tests/bench_frontends.py and tests/bench_estimators.py give more detail per module.
 """
 from __future__ import annotations
@@ -41,6 +45,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from frontends.core.progress import stage, tick
 
 
 def _stats(v) -> dict:
@@ -96,19 +102,30 @@ def opencv_floor(flight, flow_cfg) -> list:
     return out
 
 
-def pipeline_bench(flight, config, label: str, use_detection="auto", repeat: int = 1) -> dict:
+def pipeline_bench(flight, config, label: str, use_detection="auto", repeat: int = 1, progress=None,
+                   kernels: str | None = None) -> dict:
     """The online path of ``tagsmooth run`` (graph.runner.run): frontends frame by frame, each
     Frame fed to the EKF and online iSAM2; every part timed on its own, per frame.
 
     repeat: run the flight this many times and keep the run with the least total time (the
     machine's own speed swings by up to 2x within seconds on a shared VM; the least is the
     run the neighbours disturbed least, the usual estimator of a cost, as timeit's min);
-    ``runs_total_s`` lists every run's total."""
+    ``runs_total_s`` lists every run's total. kernels: the implementation of the frontends'
+    kernels to run with (``frontends.core.backend``; None: the one selected). progress: a stage
+    per run, "LABEL i/N"."""
+    from frontends.core import backend
     from graph.runner import run
 
+    if kernels is not None:
+        backend.select(kernels)
     best, totals = None, []
-    for _ in range(max(1, int(repeat))):
-        r = run(flight, config, estimators=("ekf", "smoother_online"), mode="online", use_detection=use_detection)
+    n_runs = max(1, int(repeat))
+    for i in range(n_runs):
+        name = f"{label} {i + 1}/{n_runs}"
+        stage_progress = None if progress is None else (
+            lambda s, done, total, name=name: progress(name if s == "online" else s, done, total))
+        r = run(flight, config, estimators=("ekf", "smoother_online"), mode="online", use_detection=use_detection,
+                progress=stage_progress)
         tot = float(np.sum(r.frontend_frame_s) + np.sum(r.latencies["ekf"]) + np.sum(r.latencies["smoother_online"]))
         totals.append(tot)
         if best is None or tot < best[0]:
@@ -126,7 +143,7 @@ def pipeline_bench(flight, config, label: str, use_detection="auto", repeat: int
     stages["smoother_update"] = _stats(sm_stats["latency_s"])
     stages["smoother_cov"] = _stats(sm_stats["cov_s"])
     return {"label": label, "frames": n, "duration_s": dur, "use_detection": result.use_detection,
-            "runs_total_s": totals,
+            "kernels": backend.active(), "runs_total_s": totals,
             "frontends_s": tf, "ekf_s": te, "smoother_online_s": ts,
             # the online pipeline a vehicle runs: frontends + iSAM2; the EKF (the comparison's
             # baseline) on top of it, and in place of it
@@ -150,7 +167,8 @@ def _frames(minutes: float, seed: int = 0, rate_hz: float = 50.0):
 
 def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:
     """iSAM2 per-frame cost (update + estimate + marginal covariance; median of the 100 frames
-    before frame N) vs a batch re-solve (LM, no marginals) of the first N frames."""
+    before frame N) vs a batch re-solve (LM, no marginals) of the first N frames. Progress:
+    ``tick`` per 100 frames of the open stage."""
     from graph.estimators.base import step
     from graph.estimators.smoother.offline import smooth_offline
     from graph.estimators.smoother.online import Smoother
@@ -161,6 +179,8 @@ def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:
     lat, snap = [], {}
     for k, f in enumerate(frames, 1):
         lat.append(step(sm, f)[1])
+        if k % 100 == 0:
+            tick(k, N + len(sizes))
         if k in sizes:
             snap[k] = sm.trajectory(with_cov=False).p_world_body.copy()
     out = {}
@@ -176,13 +196,17 @@ def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:
 
 
 def _online_scaling(config, frames, mode: str) -> dict:
-    from graph.estimators.base import feed
+    from graph.estimators.base import step
     from graph.estimators.smoother.online import Smoother
 
     sm = Smoother(config, has_imu=True, mode=mode)
     rss0 = peak_rss_mb()
     t0 = time.perf_counter()
-    _, lat = feed(sm, frames)
+    lat = []
+    for k, f in enumerate(frames):
+        lat.append(step(sm, f)[1])
+        if k % 500 == 0:
+            tick(k, len(frames))
     total = time.perf_counter() - t0
     n, w = len(lat), min(1000, len(lat) // 2)
     first, last = _stats(lat[:w]), _stats(lat[n - w:])
@@ -210,12 +234,18 @@ def _offline_in_child(minutes: float) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def smoother_scaling(config, minutes=(1, 5, 20), online_max=5, offline=(1, 5, 10)) -> dict:
+def smoother_scaling(config, minutes=(1, 5, 20), online_max=5, offline=(1, 5, 10), progress=None) -> dict:
     out = {}
     for m in minutes:
-        frames = _frames(m)
-        row = {"frames": len(frames), "fixed_lag": _online_scaling(config, frames, "fixed_lag")}
-        row["online_isam2"] = _online_scaling(config, frames, "online") if m <= online_max else "skipped"
+        with stage(progress, f"flight {m:g} min"):
+            frames = _frames(m)
+        with stage(progress, f"fixed-lag {m:g} min"):
+            row = {"frames": len(frames), "fixed_lag": _online_scaling(config, frames, "fixed_lag")}
+        if m <= online_max:
+            with stage(progress, f"iSAM2 {m:g} min"):
+                row["online_isam2"] = _online_scaling(config, frames, "online")
+        else:
+            row["online_isam2"] = "skipped"
         out[f"{m}min"] = row
         del frames
     if len(minutes) > 1:
@@ -224,62 +254,40 @@ def smoother_scaling(config, minutes=(1, 5, 20), online_max=5, offline=(1, 5, 10
             "last_frames_median": b["last_frames"]["median_ms"] / a["last_frames"]["median_ms"],
             "mean_per_frame": (b["total_s"] / out[f"{minutes[-1]}min"]["frames"])
             / (a["total_s"] / out[f"{minutes[0]}min"]["frames"])}
-    out["offline"] = {f"{m}min": _offline_in_child(m) for m in offline}
+    out["offline"] = {}
+    for m in offline:
+        with stage(progress, f"offline {m:g} min"):
+            out["offline"][f"{m}min"] = _offline_in_child(m)
     return out
 
 
 # ----------------------------------------------------------------------------------------------
 
-def _print_summary(r: dict) -> None:
-    p = lambda *a: print(*a, file=sys.stderr)
-    p(f"machine: {r['machine']['cpus']} cpus, OpenCV threads {r['machine']['cv2_threads']}, "
-      f"load average before {r['machine']['load_before']} after {r['machine']['load_after']}")
-    for key in ("given_corners", "detection"):
-        if key not in r:
-            continue
-        b = r[key]
-        rt = b["real_time_factor"]
-        p(f"{b['label']}: {b['frames']} frames, {b['duration_s']:.1f} s, best of {len(b['runs_total_s'])} runs "
-          f"({', '.join(f'{x:.1f}' for x in b['runs_total_s'])} s); real-time factor frontends {rt['frontends']:.1f}, "
-          f"+EKF {rt['frontends_ekf']:.1f}, +iSAM2 {rt['frontends_isam2']:.1f}, +EKF+iSAM2 {rt['frontends_ekf_isam2']:.1f}")
-        p("  stage                     median /    p90 /    p99 ms  (frames)")
-        for s, v in b["stages"].items():
-            if v["n"]:
-                p(f"  {s:24s} {v['median_ms']:7.3f} / {v['p90_ms']:7.3f} / {v['p99_ms']:7.3f}  ({v['n']})")
-    if "read" in r:
-        p(f"read: {r['read']['seconds']:.2f} s, {r['read']['per_frame_ms']:.3f} ms per frame")
-    if r.get("pipeline_over_floor"):
-        f = r["pipeline_over_floor"]
-        p(f"OpenCV floor (FAST + forward KLT) {r['opencv_floor']['median_ms']:.3f} ms median per frame; "
-          f"pipeline / floor (medians): frontends {f['frontends']:.2f}, +iSAM2 {f['frontends_isam2']:.2f}, "
-          f"+EKF+iSAM2 {f['frontends_ekf_isam2']:.2f}")
-    for n, v in r["incremental_vs_batch"].items():
-        p(f"incremental vs batch at {n} frames: iSAM2 {v['isam2_per_frame_ms']:.2f} ms/frame, batch re-solve "
-          f"{v['batch_resolve_ms']:.0f} ms, ratio {v['ratio']:.0f}, max position diff {1e3 * v['max_position_diff_m']:.3f} mm")
-    for m, row in r["scaling"].items():
-        if m == "fixed_lag_longest_over_shortest":
-            p(f"fixed-lag, longest / shortest flight: last-frames median x{row['last_frames_median']:.2f}, "
-              f"mean per frame x{row['mean_per_frame']:.2f}")
-            continue
-        if m == "offline":
-            for mm, o in row.items():
-                p(f"offline {mm} ({o['frames']} frames): {o['offline_s']:.1f} s, peak RSS {o['peak_rss_mb']:.0f} MB")
-            continue
-        for mode in ("fixed_lag", "online_isam2"):
-            v = row[mode]
-            if isinstance(v, str):
-                p(f"{m} {mode}: {v}")
-                continue
-            p(f"{m} {mode} ({row['frames']} frames): {v['total_s']:.1f} s, median first {v['first_frames']['median_ms']:.3f} "
-              f"/ last {v['last_frames']['median_ms']:.3f} ms (x{v['last_over_first_median']:.2f}), "
-              f"max RSS {v['peak_rss_mb_before']:.0f} -> {v['peak_rss_mb_after']:.0f} MB")
+def _kernels(choice: str, flight, config, progress) -> list:
+    """The implementations of the frontends' kernels to time (``--kernels``), the compiled ones
+    compiled (or loaded from numba's cache) first, behind the "kernels" stage."""
+    from frontends.core import backend
+    impls = ["numba", "numpy"] if choice == "both" else [backend.select(choice)]
+    if "numba" in impls:
+        if not backend.numba_available():
+            from frontends.core.errors import UsageError
+            raise UsageError("--kernels numba: numba is not installed: pip install -e '.[fast]'")
+        backend.select("numba")
+        if flight.vision is None:
+            from frontends.pipeline import warm_up
+            with stage(progress, "kernels"):       # compiled on a machine's first use (20-45 s)
+                warm_up(flight.calib, config)
+    return impls
 
 
 def main(args) -> int:
     from dataclasses import replace
 
+    from frontends.core import backend
+    from graph.app.bench_summary import summary_table
     from graph.config import Config
 
+    progress = getattr(args, "progress", None)
     cv2.setNumThreads(1)      # "one core": OpenCV's worker threads would use the second core
     t_all = time.perf_counter()
     config = Config()
@@ -290,7 +298,8 @@ def main(args) -> int:
     if args.flight:
         from frontends.logs import read_flight
         t0 = time.perf_counter()
-        flight = read_flight(args.flight, truth=getattr(args, "truth", None), config=config)
+        with stage(progress, "read"):
+            flight = read_flight(args.flight, truth=getattr(args, "truth", None), config=config)
         t_read = time.perf_counter() - t0
         report["read"] = {"seconds": t_read, "per_frame_ms": 1e3 * t_read / max(len(flight), 1)}
         report["flight"] = str(args.flight)
@@ -298,23 +307,38 @@ def main(args) -> int:
         from frontends.sim import trajectory
         from frontends.sim.simulate import SimOptions, simulate
         dur = 4.0 if quick else 60.0
-        flight = simulate(trajectory.figure_eight(duration=dur), None, SimOptions(seed=0))
+        with stage(progress, "simulate"):
+            flight = simulate(trajectory.figure_eight(duration=dur), None, SimOptions(seed=0))
         report["flight"] = f"simulated figure-eight, {dur:.0f} s, 50 Hz, rendered images, given corners"
+    impls = _kernels(getattr(args, "kernels", None) or "auto", flight, config, progress)
+    report["kernels"] = impls[0]
+    report["kernels_compared"] = impls
+    report["versions"] = {"numba": _version("numba")} if "numba" in impls else {}
     # 1. given corners (no detection; a vision file: its given pose and twist); 2. detection
-    # from the images
+    # from the images; with --kernels both, each with both implementations, interleaved
     label = ("measurement level (given pose and twist)" if flight.vision is not None
              else "given corners" if any(len(g) for g in flight.tags) else "frontends as configured")
     repeat = max(1, int(getattr(args, "repeat", None) or (1 if quick else 3)))
     report["repeat"] = repeat
-    report["given_corners"] = pipeline_bench(flight, config, label, use_detection="auto", repeat=repeat)
-    if flight.has_images:
+    stripped = None
+    if flight.has_images and any(len(g) for g in flight.tags):
         from frontends.core.flight import Tags
-        if any(len(g) for g in flight.tags):
-            stripped = replace(flight, tags=[Tags.empty() for _ in flight.tags])
-            report["detection"] = pipeline_bench(stripped, config, "AprilTag detection from images", use_detection=True,
-                                                 repeat=repeat)
+        stripped = replace(flight, tags=[Tags.empty() for _ in flight.tags])
+    for impl in impls:
+        suffix = "" if impl == impls[0] else f"_{impl}"
+        report["given_corners" + suffix] = pipeline_bench(flight, config, label + (f" ({impl})" if suffix else ""),
+                                                          "auto", repeat, progress, impl)
+    if stripped is not None:
+        for impl in impls:
+            suffix = "" if impl == impls[0] else f"_{impl}"
+            report["detection" + suffix] = pipeline_bench(stripped, config, "detection" + (f" ({impl})" if suffix else ""),
+                                                          True, repeat, progress, impl)
+    backend.select(impls[0])
+    if flight.has_images:
         # the floor as often, its least median kept (the same rule as the pipeline's runs)
-        floor = min((opencv_floor(flight, config.flow) for _ in range(repeat)), key=lambda f: float(np.median(f)) if f else 0.0)
+        with stage(progress, "OpenCV floor"):
+            floor = min((opencv_floor(flight, config.flow) for _ in range(repeat)),
+                        key=lambda f: float(np.median(f)) if f else 0.0)
         report["opencv_floor"] = _stats(floor)
         if floor:
             fm = float(np.median(floor))
@@ -328,18 +352,30 @@ def main(args) -> int:
                 "frontends_mean": b["per_frame_ms"]["frontends"] / (1e3 * float(np.mean(floor))),
             }
     sizes = (200, 500) if quick else (1000, 5000)
-    report["incremental_vs_batch"] = incremental_vs_batch(config, sizes)
+    with stage(progress, "incremental vs batch"):
+        report["incremental_vs_batch"] = incremental_vs_batch(config, sizes)
     if quick:
-        report["scaling"] = smoother_scaling(config, (0.1, 0.2), online_max=1, offline=(0.1,))
+        report["scaling"] = smoother_scaling(config, (0.1, 0.2), online_max=1, offline=(0.1,), progress=progress)
     else:
-        report["scaling"] = smoother_scaling(config, (1, 5, 20), online_max=5, offline=(1, 5, 10))
+        report["scaling"] = smoother_scaling(config, (1, 5, 20), online_max=5, offline=(1, 5, 10), progress=progress)
     report["peak_rss_mb"] = peak_rss_mb()
     report["machine"]["load_after"] = _load()
     report["wall_s"] = time.perf_counter() - t_all
-    text = json.dumps(report, indent=2)
-    print(text)
-    _print_summary(report)
+    close = getattr(progress, "close", None)
+    if close is not None:
+        close()
     if args.out:
         from frontends.core.files import atomic_write_bytes
-        atomic_write_bytes(Path(args.out) / "bench.json", (text + "\n").encode())
+        atomic_write_bytes(Path(args.out) / "bench.json", (json.dumps(report, indent=2) + "\n").encode())
+    print(summary_table(report))
+    print(f"the whole result: {Path(args.out) / 'bench.json'}" if args.out else
+          "(the whole result as JSON: tagsmooth bench --out DIR)")
     return 0
+
+
+def _version(pkg: str) -> str | None:
+    from importlib import metadata
+    try:
+        return metadata.version(pkg)
+    except metadata.PackageNotFoundError:
+        return None

@@ -14,8 +14,9 @@ import threading
 from pathlib import Path
 
 from frontends.core.errors import FlightError, InputError, UsageError
+from frontends.core.progress import stage
 from frontends.core.version import tagsmooth_version
-from graph.app.progress import Progress
+from graph.app.progress import Progress, ProgressAwareHandler
 
 log = logging.getLogger("tagsmooth")
 
@@ -26,13 +27,31 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="tagsmooth", description="State estimation over an AprilTag mat: GTSAM smoother vs classic EKF.")
-    p.add_argument("--version", action="version", version=f"tagsmooth {tagsmooth_version()}")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or log lines")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+LOG_LEVELS = ("debug", "info", "warning", "error")
 
-    r = sub.add_parser("run", help="estimate a flight with every estimator and compare against truth",
+
+def _output_options(sub: bool) -> argparse.ArgumentParser:
+    """-q / -v / --log-level, before or after the subcommand: on the subcommands their default is
+    SUPPRESS, so that one not given after the subcommand leaves what was given before it."""
+    p = argparse.ArgumentParser(add_help=False)
+    kw = {"default": argparse.SUPPRESS} if sub else {}
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress, no log lines, no table: errors only",
+                   **({"default": False} | kw))
+    p.add_argument("-v", "--verbose", action="store_true", help="debug log lines too (--log-level debug)",
+                   **({"default": False} | kw))
+    p.add_argument("--log-level", choices=LOG_LEVELS, type=str.lower, help="log lines from this level on "
+                   "(default: info; warning with -q)", **({"default": None} | kw))
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="tagsmooth", description="State estimation over an AprilTag mat: GTSAM smoother vs classic EKF.",
+                parents=[_output_options(sub=False)])
+    p.add_argument("--version", action="version", version=f"tagsmooth {tagsmooth_version()}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    common = [_output_options(sub=True)]
+
+    r = sub.add_parser("run", help="estimate a flight with every estimator and compare against truth", parents=common,
                        description="Run vision, EKF, online and offline smoother on one flight; write "
                                    "trajectories/*.csv, metrics.json, figures and report.html.")
     r.add_argument("flight", nargs="?", help="course studentdata .mat, vision-estimate .mat (with --truth), "
@@ -49,13 +68,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--bag", metavar="OUT", help="also write the estimates and the truth as nav_msgs/Odometry "
                                                 "with covariance: a ROS 2 bag folder (mcap), or ROS 1 if OUT ends in .bag")
     r.add_argument("--out", default="tagsmooth-out", help="output directory (default: %(default)s)")
-    r.add_argument("--mode", choices=("online", "offline", "both"), default="both")
+    r.add_argument("--mode", choices=("online", "offline", "both"), default="both",
+                   help="online: the causal estimates only (vision, ekf, smoother_online: each frame's estimate from "
+                        "the frames up to it); offline: the smoothed one (smoother, the whole flight at once); "
+                        "both (default)")
+    r.add_argument("--detect", action="store_true",
+                   help="detect the tags in the images (cv2.aruco), even when the log also has their corners")
     r.add_argument("--estimators", nargs="+", metavar="NAME",
                    help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother")
     r.add_argument("--t0", type=float, default=None, help="start time (s, log clock)")
     r.add_argument("--t1", type=float, default=None, help="end time (s, log clock)")
 
     s = sub.add_parser("simulate", help="write a synthetic flight (course .mat, .npz, EuRoC folder, ROS bags)",
+                       parents=common,
                        description="Simulate a flight over the mat (or --board) and write it, with its truth, as a "
                                    "course studentdata .mat, a tagsmooth .npz, an EuRoC/ASL folder, a ROS 1 .bag or "
                                    "a ROS 2 bag folder (--format ros2).")
@@ -75,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="seconds (default: the preset's)")
     s.add_argument("--height", type=float, default=None, help="flight height over the mat, m")
     s.add_argument("--rate", type=float, default=50.0, help="packet rate, Hz")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0,
+                   help="seed of every random draw (noise, jitter, biases, wrong ids, drops): the same seed, the same "
+                        "flight (default: %(default)s)")
     s.add_argument("--pixel-noise", type=float, default=0.5, help="corner noise, px")
     s.add_argument("--no-images", action="store_true", help="corners and IMU only")
     s.add_argument("--no-jitter", action="store_true", help="regular packet times")
@@ -86,17 +113,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--drpy", action="store_true", help="name the gyro field drpy (older logs)")
     s.add_argument("--rgb", action="store_true", help="write 3-channel images")
 
-    b = sub.add_parser("bench", help="time the online pipeline and the smoothers (see README: speed)",
-                       description="Per-stage time per frame, real-time factor, peak memory and the ratios of issue 6.")
-    b.add_argument("flight", nargs="?", help="flight file (default: the demo flight)")
-    b.add_argument("--truth")
-    b.add_argument("--out", default=None, help="write the figures as JSON here")
+    b = sub.add_parser("bench", help="time the online pipeline and the smoothers (see README: speed)", parents=common,
+                       description="Per-stage time per frame, real-time factor, peak memory, the pipeline against "
+                                   "OpenCV's floor, incremental against batch, and the smoothers on long flights; "
+                                   "a summary table on stdout, the whole result as JSON in --out.")
+    b.add_argument("flight", nargs="?", help="flight file (default: a simulated 60 s figure-eight with images)")
+    b.add_argument("--truth", help="Vicon file for a vision-estimate flight (as run --truth)")
+    b.add_argument("--kernels", choices=("auto", "numpy", "numba"), default="auto",
+                   help="the frontends' kernels to time: auto (default) is numba when it is installed "
+                        "(pip install -e '.[fast]'), else numpy")
+    b.add_argument("--out", default=None, help="a folder: the whole result goes to OUT/bench.json")
     b.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     b.add_argument("--repeat", type=int, default=None,
                    help="runs of the online pipeline and the floor; the least is kept (default 3, --quick 1)")
 
     from graph.app.sweep_cli import add_sweep_parser
-    add_sweep_parser(sub)
+    add_sweep_parser(sub, parents=common)
     return p
 
 
@@ -153,7 +185,9 @@ def _run_into(args, config, out) -> int:
     from graph.outputs.report import write_run
     from graph.runner import run
 
-    flight = _load_flight(args, config)
+    progress = args.progress
+    with stage(progress, "read" if args.flight else "demo"):
+        flight = _load_flight(args, config)
     name = args.flight or "demo"
     span = f"the flight spans {flight.t[0]:.3f}-{flight.t[-1]:.3f} s" if len(flight) else "the flight has no packet"
     if args.t0 is not None or args.t1 is not None:
@@ -175,9 +209,11 @@ def _run_into(args, config, out) -> int:
         why = "; ".join(f"{k}: {v}" for k, v in sorted(s["tags_dropped"].items()))
         raise FlightError(f"{name}: data: no packet has a usable tag{' (dropped ' + why + ')' if why else ''}: "
                           "no pose to estimate")
+    if args.detect and not flight.has_images:
+        raise UsageError(f"--detect: {name} has no images to detect the tags in")
     log.info("%s", flight.summary_text())
-    progress = Progress(enabled=not args.quiet)
-    result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress)
+    result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress,
+                 use_detection=True if args.detect else "auto")
     if not any(f.tag_pose is not None for f in result.frames):
         from graph.outputs.report import measurement_skips
         why = "; ".join(f"{k}: {v}" for k, v in measurement_skips(result.frames).items() if k.startswith("tagpose"))
@@ -185,7 +221,8 @@ def _run_into(args, config, out) -> int:
     misfit = truth_misfit(result)
     if misfit:
         log.warning("%s: the truth does not fit this flight: %s", args.truth or name, misfit)
-    m = write_run(result, out, config)
+    m = write_run(result, out, config, progress)
+    progress.close()
     if args.bag:
         from graph.outputs.odometry import write_run_bag
         counts = write_run_bag(args.bag, result, config)
@@ -261,8 +298,21 @@ def _main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:          # --help, --version, a usage error: argparse has printed it
         return e.code if isinstance(e.code, int) else 2
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr,
-                        force=True)
+    if args.quiet and (args.verbose or args.log_level in ("debug", "info")):
+        print(f"tagsmooth {args.command}: error: -q and {'-v' if args.verbose else '--log-level ' + args.log_level} "
+              "contradict each other", file=sys.stderr)
+        return 2
+    level = getattr(logging, (args.log_level or ("debug" if args.verbose else "warning" if args.quiet else "info")).upper())
+    args.progress = Progress(enabled=not args.quiet)
+    handler = ProgressAwareHandler(args.progress, sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    # debug lines of this project only (matplotlib's, numba's and Dask's would drown them)
+    logging.basicConfig(level=max(level, logging.INFO), handlers=[handler], force=True)
+    for name in ("tagsmooth", "frontends", "graph"):
+        logging.getLogger(name).setLevel(level if level < logging.INFO else logging.NOTSET)
+    from frontends.core import backend
+    if backend.environment_note:
+        log.warning("%s", backend.environment_note)
     try:
         return {"run": cmd_run, "simulate": cmd_simulate, "bench": cmd_bench, "sweep": cmd_sweep}[args.command](args)
     except InputError as e:

@@ -10,12 +10,13 @@ stages that took time and what they took.
 """
 from __future__ import annotations
 
+import logging
 import sys
 import time
 
 from frontends.core.progress import stage
 
-__all__ = ["Progress", "stage"]
+__all__ = ["Progress", "ProgressAwareHandler", "stage"]
 
 
 class Progress:
@@ -32,6 +33,7 @@ class Progress:
         self._t0 = self._last_draw = 0.0
         self._quarter = -1
         self._done = self._total = 0
+        self._drawn = False             # a stage's line is on the terminal, without its newline
         self.times: dict = {}           # stage -> seconds, of the stages that ended
 
     def __call__(self, stage: str, done: int, total: int) -> None:
@@ -60,6 +62,14 @@ class Progress:
         if self.enabled and self._stage is not None:
             self._end(self._clock())
 
+    def clear_line(self) -> None:
+        """Take the stage's line off the terminal (before a log line; the next call redraws it)."""
+        if self._drawn:
+            self.stream.write("\r" + " " * 72 + "\r")
+            self.stream.flush()
+            self._drawn = False
+            self._last_draw = -1.0
+
     # ------------------------------------------------------------------------------------------
 
     def _end(self, now: float) -> None:
@@ -69,6 +79,7 @@ class Progress:
             self._draw(now, final=True)
             self.stream.write("\n")
             self.stream.flush()
+            self._drawn = False
         elif el >= self.quiet_s:
             count = f"{self._done}/{self._total}, " if self._total > 1 else ""
             self._line(f"{self._stage}: done ({count}{el:.1f} s)")
@@ -89,7 +100,20 @@ class Progress:
             txt = f"\r{self._stage:>10} {spin} {el:5.1f} s" + (f" ({done})" if done else "")
         self.stream.write(txt + " " * max(0, 64 - len(txt)))
         self.stream.flush()
+        self._drawn = True
 
     def _line(self, s: str) -> None:
         self.stream.write(s + "\n")
         self.stream.flush()
+
+
+class ProgressAwareHandler(logging.StreamHandler):
+    """A log handler that takes a progress line off the terminal before it writes a log line."""
+
+    def __init__(self, progress: Progress, stream=None):
+        super().__init__(stream)
+        self.progress = progress
+
+    def emit(self, record) -> None:
+        self.progress.clear_line()
+        super().emit(record)

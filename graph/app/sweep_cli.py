@@ -98,9 +98,9 @@ def parse_random(items) -> dict:
     return space
 
 
-def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+def add_sweep_parser(subparsers, parents=()) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "sweep", help="many flights x settings on Dask: Monte Carlo consistency, noise tuning",
+        "sweep", help="many flights x settings on Dask: Monte Carlo consistency, noise tuning", parents=list(parents),
         description="Run flights (files, or simulated by scenario and seed) x settings (a grid or a random "
                     "sample of configuration keys) on a Dask cluster; collect every run's metrics into "
                     "OUT/results.csv and a summary (summary.json, summary.html, figures). Finished runs are "
@@ -128,7 +128,8 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML configuration under every run")
     p.add_argument("--estimators", nargs="+", metavar="NAME",
                    help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother")
-    p.add_argument("--mode", choices=("online", "offline", "both"), default="both")
+    p.add_argument("--mode", choices=("online", "offline", "both"), default="both",
+                   help="online: the causal estimates only; offline: the smoothed one; both (default): as run --mode")
     p.add_argument("--out", default="tagsmooth-sweep", help="output directory (default: %(default)s)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask scheduler (default: a LocalCluster)")
@@ -213,12 +214,12 @@ def cmd_sweep(args) -> int:
     if not getattr(args, "quiet", False):
         print(f"{res.computed} runs computed, {res.skipped} already finished, {len(res.failed)} failed; "
               f"{res.wall_s:.1f} s on {res.where or 'nothing to run'}")
-        print(f"{'scenario':<22}{'setting':<28}{'estimator':<18}{'pos RMSE [cm] mean/med/worst':>30}{'ANEES pose':>12}  verdict")
+        print(f"{'scenario':<22}{'setting':<28}{'estimator':<18}{'pos RMSE [mm] mean/med/worst':>30}{'ANEES pose':>12}  verdict")
         for s in res.summary["groups"]:
             r = s["position_rmse_m"]
             c = s["nees_pose"]
             print(f"{s['scenario'][:21]:<22}{s['setting'][:27]:<28}{s['estimator']:<18}"
-                  f"{_fmt(r['mean'], 100) + ' / ' + _fmt(r['median'], 100) + ' / ' + _fmt(r['worst'], 100):>30}"
+                  f"{_fmt(r['mean'], 1e3) + ' / ' + _fmt(r['median'], 1e3) + ' / ' + _fmt(r['worst'], 1e3):>30}"
                   f"{_fmt(c.get('anees')):>12}  {c.get('verdict', '-')}")
         print(f"outputs in {Path(args.out).resolve()} (results.csv, summary.json, summary.html)")
     if res.failed:

@@ -11,6 +11,7 @@ import numpy as np
 from frontends.core.flight import Truth
 from graph.estimators.base import TrajectoryEstimate
 from graph.evaluation.errors import Errors, errors
+from graph.evaluation.truthnoise import nees_verdict
 
 
 def _rmse(x) -> float:
@@ -40,6 +41,10 @@ def metrics(est: TrajectoryEstimate, truth: Truth, err: Errors | None = None) ->
         if v.size:
             m[f"{key}_mean"] = float(v.mean())
             m[f"{key}_dof"] = dof
+            # the 95 % chi2 interval of the mean of that many independent frames, and the verdict
+            # (frames of one flight are correlated in time: the interval is then too narrow)
+            vd = nees_verdict(v, dof)
+            m[f"{key}_interval"], m[f"{key}_verdict"] = vd["interval"], vd["verdict"]
     return m
 
 

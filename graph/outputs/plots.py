@@ -205,20 +205,34 @@ def png_bytes(fig, dpi: int = 90) -> bytes:
 # Helpers of the notebooks (notebooks/tour.ipynb, notebooks/frontends.ipynb): they define nothing
 # of their own, so what they need beyond the report's figures lives here.
 
-_METRIC_COLUMNS = (("position_rmse_m", "pos RMSE [cm]", 100.0), ("rotation_rmse_deg", "rot RMSE [deg]", 1.0),
-                   ("velocity_rmse_mps", "vel RMSE [cm/s]", 100.0), ("nees_pose_mean", "pose NEES", 1.0))
+_METRIC_COLUMNS = (("position_rmse_m", "pos RMSE [mm]", 1e3, 2), ("rotation_rmse_deg", "rot RMSE [deg]", 1.0, 3),
+                   ("velocity_rmse_mps", "vel RMSE [mm/s]", 1e3, 1))
+
+
+def nees_text(e: dict, key: str = "nees_pose") -> str:
+    """Mean NEES, its 95 % chi-square interval and the verdict (``graph.evaluation.metrics``),
+    e.g. '5.86 [5.81, 6.20] consistent'; '-' without one."""
+    v = e.get(f"{key}_mean")
+    if not isinstance(v, float) or not np.isfinite(v):
+        return "-"
+    lo, hi = e.get(f"{key}_interval") or (np.nan, np.nan)
+    return f"{v:.2f} [{lo:.2f}, {hi:.2f}] {e.get(f'{key}_verdict', '')}".rstrip()
 
 
 def metrics_table(m: dict) -> str:
     """The metrics of ``graph.outputs.report.compute_metrics`` (or metrics.json) as a plain-text table:
-    one row per estimate, RMSE in cm / deg / cm/s, mean pose NEES (6 for a consistent
-    estimator), frames with truth out of all frames."""
-    head = f"{'estimate':<20}" + "".join(f"{title:>17}" for _, title, _ in _METRIC_COLUMNS) + f"{'frames':>13}"
+    one row per estimate, RMSE in mm / deg / mm/s (the README's units; metrics.json holds SI),
+    the mean pose NEES with the 95 % chi-square interval of the mean of that many frames and its
+    verdict (6 dof: about 6 for a consistent estimator), frames with truth out of all frames."""
+    nees_title = "pose NEES, 95 % interval"
+    head = (f"{'estimate':<20}" + "".join(f"{title:>17}" for _, title, _, _ in _METRIC_COLUMNS)
+            + f"  {nees_title:<36}{'frames':>11}")
     rows = [head, "-" * len(head)]
     for name, e in m["estimates"].items():
-        cells = "".join(f"{e[key] * scale:>17.3f}" if isinstance(e.get(key), float) and np.isfinite(e[key])
-                        else f"{'-':>17}" for key, _, scale in _METRIC_COLUMNS)
-        rows.append(f"{name:<20}{cells}{str(e.get('frames', 0)) + '/' + str(e.get('frames_total', 0)):>13}")
+        cells = "".join(f"{e[key] * scale:>17.{d}f}" if isinstance(e.get(key), float) and np.isfinite(e[key])
+                        else f"{'-':>17}" for key, _, scale, d in _METRIC_COLUMNS)
+        frames = f"{e.get('frames', 0)}/{e.get('frames_total', 0)}"
+        rows.append(f"{name:<20}{cells}  {nees_text(e):<36}{frames:>11}")
     return "\n".join(rows)
 
 
@@ -227,8 +241,8 @@ def window_rmse_figure(errs: dict, width_s: float = 1.0):
     velocity side by side (log scale)."""
     t0, per = rmse_windows(errs, width_s)
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.4), sharex=True)
-    for c, (label, scale) in enumerate((("position RMSE [cm]", 100.0), ("rotation RMSE [deg]", 1.0),
-                                        ("velocity RMSE [cm/s]", 100.0))):
+    for c, (label, scale) in enumerate((("position RMSE [mm]", 1e3), ("rotation RMSE [deg]", 1.0),
+                                        ("velocity RMSE [mm/s]", 1e3))):
         for name, v in per.items():
             kw = dict(color=_color(name), label=name, where="post", lw=1.2)
             if np.any(np.isfinite(v[:, c])):

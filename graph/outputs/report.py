@@ -11,11 +11,11 @@ from collections import Counter
 import numpy as np
 
 from frontends.core.progress import stage, tick
+from frontends.core import backend
 from frontends.core.version import versions
 from graph.evaluation.against_truth import evaluate_against_truth, shifted_truth
 from graph.evaluation.errors import errors
 from graph.evaluation.metrics import metrics
-from graph.evaluation.stats import chi2_interval
 from graph.outputs import plots
 from graph.outputs.contract import to_json, trajectory_csv
 from graph.outputs.exports import export_files
@@ -48,7 +48,7 @@ def compute_metrics(result, config=None) -> tuple[dict, dict, object]:
     summary["measurements_skipped"] = measurement_skips(result.frames)
     m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
          "timing": result.timing, "summary": summary,
-         "versions": versions()}
+         "versions": {**versions(), "kernels": backend.active()}}
     if truth is not None:       # aligned figures, NEES with the truth's noise, the truth's time offset
         extra, m["truth"] = evaluate_against_truth(result.estimates, truth, flight, truth_settings)
         for name, e in extra.items():
@@ -108,12 +108,9 @@ def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
         if vals:
             best[key] = min(vals, key=vals.get)
     for n, e in m["estimates"].items():
-        nees_txt = "–"
-        if "nees_pose_mean" in e:
-            lo, hi = chi2_interval(6, max(e["frames"], 1))
-            nees_txt = f"{e['nees_pose_mean']:.2f}"
+        nees_txt = html.escape(plots.nees_text(e)).replace("-", "–") if "nees_pose_mean" in e else "–"
         cells = [f"<td><b>{html.escape(n)}</b></td>"]
-        for key, scale, d in (("position_rmse_m", 100, 2), ("rotation_rmse_deg", 1, 3), ("velocity_rmse_mps", 100, 2)):
+        for key, scale, d in (("position_rmse_m", 1e3, 2), ("rotation_rmse_deg", 1, 3), ("velocity_rmse_mps", 1e3, 1)):
             v = e.get(key)
             txt = _fmt(v * scale if isinstance(v, float) else v, d)
             cells.append(f"<td class='{'best' if best.get(key) == n else ''}'>{txt}</td>")
@@ -137,11 +134,13 @@ def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
     cfg = html.escape(json.dumps(config_resolved, indent=1, default=str))
     body = f"""<p>Every estimate against ground truth, no alignment (the mat fixes the world frame). RMSE over the frames
 where both estimate and truth exist; best value per column in green. NEES: mean pose NEES (6 dof; a consistent
-estimator gives about 6).</p>
+estimator gives about 6), the 95 % chi-square interval of the mean of that many frames and the verdict (frames of
+one flight are correlated in time, which makes the interval too narrow: read "overconfident" near its edge
+with that in mind).</p>
 {truth_note}
 <h2>Accuracy</h2>
-<table><tr><th>estimate</th><th>position RMSE [cm]</th><th>rotation RMSE [deg]</th><th>velocity RMSE [cm/s]</th>
-<th>pose NEES</th><th>frames (with truth / all)</th><th>step median [ms]</th></tr>
+<table><tr><th>estimate</th><th>position RMSE [mm]</th><th>rotation RMSE [deg]</th><th>velocity RMSE [mm/s]</th>
+<th>pose NEES [95 % interval]</th><th>frames (with truth / all)</th><th>step median [ms]</th></tr>
 {''.join(rows)}</table>
 {truth_html(m)}
 <div class="grid">

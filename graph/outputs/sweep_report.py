@@ -101,14 +101,14 @@ def _figures(records: list, summary: dict) -> dict:
             gs = sorted((s for s in summary["groups"] if s["scenario"] == scen and s["estimator"] == name),
                         key=lambda s: xi[s["setting_id"]])
             x = [xi[s["setting_id"]] for s in gs]
-            rm = [np.nan if s["position_rmse_m"]["mean"] is None else 100 * s["position_rmse_m"]["mean"] for s in gs]
+            rm = [np.nan if s["position_rmse_m"]["mean"] is None else 1e3 * s["position_rmse_m"]["mean"] for s in gs]
             an = [np.nan if s["nees_pose"].get("anees") is None else s["nees_pose"]["anees"] for s in gs]
             lab = name if len({s["scenario"] for s in summary["groups"]}) == 1 else f"{name} ({scen})"
             axes[0].plot(x, rm, marker="o", ls=ls, color=_color(name), label=lab)
             if np.any(np.isfinite(an)):
                 axes[1].plot(x, an, marker="o", ls=ls, color=_color(name))
         axes[1].axhline(6, color="k", lw=1, ls="--")
-        axes[0].set_ylabel("mean position RMSE [cm]")
+        axes[0].set_ylabel("mean position RMSE [mm]")
         axes[1].set_ylabel("ANEES (pose, 6 dof)")
         _auto_log(axes[1])
         axes[1].set_xticks(range(len(settings)))
@@ -144,12 +144,12 @@ def render_summary_html(summary: dict, figs: dict, meta: dict) -> str:
         rows.append(
             f"<tr><td>{html.escape(s['scenario'])}</td><td>{html.escape(s['setting'])}</td>"
             f"<td><b>{html.escape(s['estimator'])}</b></td><td>{s['runs']}</td>"
-            + "".join(f"<td>{_fmt(s['position_rmse_m'][k], 100)}</td>" for k in ("mean", "median", "worst"))
-            + f"<td>{_fmt(s['rotation_rmse_deg']['mean'], 1, 3)}</td><td>{_fmt(s['velocity_rmse_mps']['mean'], 100)}</td>"
+            + "".join(f"<td>{_fmt(s['position_rmse_m'][k], 1e3)}</td>" for k in ("mean", "median", "worst"))
+            + f"<td>{_fmt(s['rotation_rmse_deg']['mean'], 1, 3)}</td><td>{_fmt(s['velocity_rmse_mps']['mean'], 1e3, 1)}</td>"
             + nees_cell(np_) + nees_cell(nf)
             + f"<td>{_fmt(s['estimator_runtime_s']['mean'], 1, 3)}</td></tr>")
     best = "".join(f"<tr><td>{html.escape(b['scenario'])}</td><td>{html.escape(b['estimator'])}</td>"
-                   f"<td>{html.escape(b['setting'])}</td><td>{_fmt(b['position_rmse_m'], 100)}</td>"
+                   f"<td>{html.escape(b['setting'])}</td><td>{_fmt(b['position_rmse_m'], 1e3)}</td>"
                    f"<td>{_fmt(b['anees_pose'])}</td></tr>" for b in summary["best"])
     imgs = figures_html(figs)
     failed = ""
@@ -160,12 +160,12 @@ def render_summary_html(summary: dict, figs: dict, meta: dict) -> str:
 wall time {meta['wall_s']:.1f} s. RMSE against truth, no alignment. ANEES: NEES averaged over every frame of every
 run; χ² 95 % interval for that many independent values (green inside, red above = overconfident, yellow below = conservative).</p>
 <h2>Per scenario, setting and estimator</h2>
-<table><tr><th>scenario</th><th>setting</th><th>estimator</th><th>runs</th><th>pos RMSE mean [cm]</th><th>median</th>
-<th>worst</th><th>rot RMSE mean [deg]</th><th>vel RMSE mean [cm/s]</th><th>ANEES pose (6)</th><th>interval</th>
+<table><tr><th>scenario</th><th>setting</th><th>estimator</th><th>runs</th><th>pos RMSE mean [mm]</th><th>median</th>
+<th>worst</th><th>rot RMSE mean [deg]</th><th>vel RMSE mean [mm/s]</th><th>ANEES pose (6)</th><th>interval</th>
 <th>ANEES full (9)</th><th>interval</th><th>estimator time / run [s]</th></tr>
 {''.join(rows)}</table>
 <h2>Best setting per estimator (lowest mean position RMSE)</h2>
-<table><tr><th>scenario</th><th>estimator</th><th>setting</th><th>pos RMSE [cm]</th><th>ANEES pose</th></tr>{best}</table>
+<table><tr><th>scenario</th><th>estimator</th><th>setting</th><th>pos RMSE [mm]</th><th>ANEES pose</th></tr>{best}</table>
 {failed}
 <h2>Figures</h2>
 {imgs}

@@ -70,8 +70,8 @@ def truth_html(m: dict) -> str:
     rows = []
     for name, e in m["estimates"].items():
         a = e.get("aligned", {})
-        cells = [html.escape(name), _num(a.get("position_rmse_m"), 100), _num(a.get("rotation_rmse_deg"), 1, 3),
-                 _num(a.get("velocity_rmse_mps"), 100), _nees(e.get("nees_truth_noise", {}).get("pose")),
+        cells = [html.escape(name), _num(a.get("position_rmse_m"), 1e3), _num(a.get("rotation_rmse_deg"), 1, 3),
+                 _num(a.get("velocity_rmse_mps"), 1e3, 1), _nees(e.get("nees_truth_noise", {}).get("pose")),
                  _nees(a.get("nees_truth_noise", {}).get("pose"))]
         rows.append("<tr>" + "".join(f"<td>{html.escape(c) if i else '<b>' + c + '</b>'}</td>"
                                      for i, c in enumerate(cells)) + "</tr>")
@@ -89,7 +89,7 @@ def truth_html(m: dict) -> str:
             f"({1e3 * nz['position_sigma_m']:.2f} mm, {np.degrees(nz['rotation_sigma_rad']):.3f}°, from "
             f"{html.escape(nz.get('source', '[truth]'))}), "
             "mean over the frames with its 95 % χ² interval (independent frames assumed: correlated errors widen "
-            "the true spread).</p><table><tr><th>estimate</th><th>aligned position RMSE [cm]</th>"
-            "<th>aligned rotation RMSE [deg]</th><th>aligned velocity RMSE [cm/s]</th><th>pose NEES, truth noise</th>"
+            "the true spread).</p><table><tr><th>estimate</th><th>aligned position RMSE [mm]</th>"
+            "<th>aligned rotation RMSE [deg]</th><th>aligned velocity RMSE [mm/s]</th><th>pose NEES, truth noise</th>"
             f"<th>pose NEES, truth noise, aligned</th></tr>{''.join(rows)}</table>{al_txt}"
             f"{'<p>' + html.escape(off) + '</p>' if off else ''}")
