@@ -1,0 +1,131 @@
+"""The rough edges a new user met on a first run (issue 16), each one through the command line:
+output options after the subcommand, what the first lines say, the sweep without Dask, the
+simulator's file names, ``--detect``, and the bench's short summary."""
+import builtins
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from graph.app.cli import main
+
+pytestmark = pytest.mark.system
+
+
+def _err_lines(capsys):
+    return [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+
+
+@pytest.fixture(scope="module")
+def short_flight(tmp_path_factory):
+    """A 3 s course-format flight with images (and the corners the simulator gives)."""
+    path = tmp_path_factory.mktemp("fr") / "short.mat"
+    assert main(["-q", "simulate", str(path), "--trajectory", "figure8", "--duration", "3", "--seed", "4"]) == 0
+    return path
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_quiet_works_before_and_after_the_subcommand(short_flight, tmp_path, capsys, where):
+    argv = ["run", str(short_flight), "--out", str(tmp_path / "o"), "--estimators", "vision", "ekf"]
+    argv = ["-q"] + argv if where == "before" else argv + ["-q"]
+    assert main(argv) == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and cap.out == ""           # errors only
+    assert (tmp_path / "o" / "metrics.json").is_file()
+
+
+def test_verbose_after_the_subcommand_gives_debug_lines_and_q_with_v_is_a_usage_error(short_flight, tmp_path, capsys):
+    assert main(["run", str(short_flight), "--out", str(tmp_path / "o"), "--estimators", "vision", "-v"]) == 0
+    assert logging.getLogger("tagsmooth").getEffectiveLevel() == logging.DEBUG
+    capsys.readouterr()
+    assert main(["run", str(short_flight), "--out", str(tmp_path / "o2"), "-q", "-v"]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and "contradict" in err[0]
+    assert not (tmp_path / "o2").exists()
+    assert main(["run", str(short_flight), "--log-level", "warning", "--out", str(tmp_path / "o3"),
+                 "--estimators", "vision"]) == 0
+    assert logging.getLogger("tagsmooth").getEffectiveLevel() == logging.WARNING
+
+
+def test_the_first_line_says_what_differs_from_the_defaults_not_the_whole_configuration(short_flight, tmp_path,
+                                                                                        capsys):
+    assert main(["run", str(short_flight), "--out", str(tmp_path / "a"), "--estimators", "vision"]) == 0
+    err = _err_lines(capsys)
+    assert err[0].startswith("configuration: the defaults")
+    assert all(len(ln) < 400 for ln in err), max(err, key=len)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[prior]\npos_sigma = 0.02\n")
+    assert main(["run", str(short_flight), "--config", str(cfg), "--out", str(tmp_path / "b"), "--estimators", "vision"]) == 0
+    first = _err_lines(capsys)[0]
+    assert first.startswith("configuration:") and "pos_sigma" in first and "the defaults" not in first
+    assert len(first) < 400
+    # the whole of it is in config.json
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["prior"]["pos_sigma"] == 0.02
+
+
+def test_run_detect_detects_the_tags_even_when_the_log_has_corners(short_flight, tmp_path, capsys):
+    for flag, out in (([], "given"), (["--detect"], "detected")):
+        assert main(["-q", "run", str(short_flight), "--out", str(tmp_path / out), "--estimators", "vision"] + flag) == 0
+    given = np.loadtxt(tmp_path / "given" / "trajectories" / "vision.csv", delimiter=",", skiprows=1)
+    det = np.loadtxt(tmp_path / "detected" / "trajectories" / "vision.csv", delimiter=",", skiprows=1)
+    assert given.shape == det.shape
+    # the simulator's corners are exact plus 0.5 px noise; the detector finds its own: close, not equal
+    assert not np.array_equal(given[:, 1:4], det[:, 1:4])
+    assert np.nanmedian(np.linalg.norm(given[:, 1:4] - det[:, 1:4], axis=1)) < 0.02
+
+
+def test_run_detect_without_images_is_a_usage_error(tmp_path, capsys):
+    path = tmp_path / "noimg.mat"
+    assert main(["-q", "simulate", str(path), "--trajectory", "hover", "--duration", "2", "--no-images"]) == 0
+    assert main(["run", str(path), "--detect", "--out", str(tmp_path / "o")]) == 2
+    err = _err_lines(capsys)       # the run's info lines, then the error in one line, no traceback
+    assert "--detect" in err[-1] and "no images" in err[-1] and not any("Traceback" in ln for ln in err)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("name", ["foo.csv", "foo.txt", "foo.MAT.gz"])
+def test_simulate_refuses_a_name_whose_suffix_is_no_format_it_writes(tmp_path, capsys, name):
+    assert main(["simulate", str(tmp_path / name), "--duration", "1"]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and name in err[0] and ".mat" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sweep_without_dask_runs_serially_and_says_what_to_install(tmp_path, capsys, monkeypatch):
+    real_import = builtins.__import__
+
+    def no_dask(name, *a, **kw):
+        if name.split(".")[0] in ("dask", "distributed"):
+            raise ModuleNotFoundError(f"No module named '{name}'")
+        return real_import(name, *a, **kw)
+
+    import importlib.util
+    real_find = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name.split(".")[0] in ("dask", "distributed") else real_find(name, *a))
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    out = tmp_path / "sw"
+    rc = main(["sweep", "--scenario", "hover", "--seeds", "0-1", "--duration", "2", "--level", "measurement",
+               "--estimators", "ekf", "--out", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "pip install -e '.[sweep]'" in cap.err and "serially" in cap.err
+    assert (out / "results.csv").is_file() and len((out / "results.csv").read_text().splitlines()) == 1 + 2
+    # with a scheduler named, there is nothing to fall back on: a usage error saying what to install
+    rc = main(["sweep", "--scenario", "hover", "--seeds", "0", "--duration", "2", "--scheduler", "tcp://127.0.0.1:1",
+               "--out", str(tmp_path / "sw2")])
+    err = _err_lines(capsys)
+    assert rc == 2 and len(err) == 1 and "pip install -e '.[sweep]'" in err[0]
+
+
+def test_help_texts_have_no_issue_numbers_and_every_option_has_help(capsys):
+    from graph.app.cli import build_parser
+    p = build_parser()
+    subs = next(a for a in p._actions if a.__class__.__name__ == "_SubParsersAction").choices
+    for name, sp in subs.items():
+        for a in sp._actions:
+            if a.option_strings and a.dest != "help":
+                assert a.help, f"{name} {a.option_strings}: no help text"
+        text = sp.format_help()
+        assert "issue" not in text.lower(), name
