@@ -14,3 +14,14 @@ def rob6213():
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data folder {SHARED_DATA} is absent")
     return SHARED_DATA
+
+
+@pytest.fixture(autouse=True)
+def _kernels_as_they_were():
+    """A test that selects the compiled kernels (the bench does) leaves the next test the ones it
+    found (``frontends.core.backend``: numpy unless TAGSMOOTH_KERNELS says otherwise)."""
+    from frontends.core import backend
+    before = backend.active()
+    yield
+    if backend.active() != before and before:
+        backend.select(before)

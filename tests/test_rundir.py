@@ -233,8 +233,8 @@ def shown(out: Path):
     """(tag, n) of the run the folder shows, or None; asserts the shown run is whole. The pointer
     is read before and after: a sample that straddles a switch says nothing and is dropped."""
     before = read_manifest(out)
-    if before is None:
-        return None
+    if before is None:         # the pointer was read, then its run removed by a switch: a straddle
+        return "switched" if (out / ".tagsmooth" / "current").is_symlink() else None
     try:
         man = check_run_dir(out)
         meta = json.loads((out / "metrics.json").read_text())

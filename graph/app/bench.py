@@ -5,7 +5,7 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
 
 - per-stage time per frame (median / p90 / p99): read (per frame of the flight file, when one is
   given), detection, tag pose, flow (corners, KLT, RANSAC), IMU, smoother update (iSAM2 update +
-  reading the new state) and its marginal covariance (``SmootherConfig.online_cov``) separately,
+  reading the new state) and its marginal covariance (``[smoother] online_cov``) separately,
   the EKF step; the real-time factor (flight duration / processing time) of the frontends alone,
   of frontends + EKF, of frontends + iSAM2 (the online pipeline) and of frontends + EKF + iSAM2
   (both estimators, as ``tagsmooth run`` compares them); peak memory (max RSS);
@@ -22,7 +22,10 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
   and the offline batch smoother (with marginals) on 1, 5 and 10 minutes, each in a child
   process so that its time and peak memory are its own. Full iSAM2 is skipped at 20 minutes
   (it grows without bound: that is what fixed-lag is for), offline at 20 minutes (the 10-minute
-  figure is the target).
+  figure is the target);
+- the lagged output (``smoother_lagged``, issue 18) against the fixed-lag smoother without it on
+  the 20-minute flight: per-frame cost interleaved in one process, memory in child processes
+  (``graph.app.bench_lagged``).
 
 ``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
 and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
@@ -295,6 +298,8 @@ def main(args) -> int:
     report = {"machine": {"python": sys.version.split()[0], "cpus": os.cpu_count(), "opencv": cv2.__version__,
                           "cv2_threads": cv2.getNumThreads(), "load_before": _load()},
               "quick": quick}
+    if getattr(args, "lagged_only", False):
+        return _lagged_only(report, config, quick, args, t_all, progress)
     if args.flight:
         from frontends.logs import read_flight
         t0 = time.perf_counter()
@@ -358,6 +363,9 @@ def main(args) -> int:
         report["scaling"] = smoother_scaling(config, (0.1, 0.2), online_max=1, offline=(0.1,), progress=progress)
     else:
         report["scaling"] = smoother_scaling(config, (1, 5, 20), online_max=5, offline=(1, 5, 10), progress=progress)
+    from graph.app.bench_lagged import lagged_bench
+    with stage(progress, "lagged"):
+        report["lagged"] = lagged_bench(config, 0.2 if quick else 20.0)
     report["peak_rss_mb"] = peak_rss_mb()
     report["machine"]["load_after"] = _load()
     report["wall_s"] = time.perf_counter() - t_all
@@ -379,3 +387,26 @@ def _version(pkg: str) -> str | None:
         return metadata.version(pkg)
     except metadata.PackageNotFoundError:
         return None
+
+
+def _lagged_only(report: dict, config, quick: bool, args, t_all: float, progress=None) -> int:
+    """``tagsmooth bench --lagged-only``: the lagged section alone (it takes ~6 of the bench's
+    ~25 minutes); its summary lines on stdout, the whole result in OUT/bench.json."""
+    from graph.app.bench_lagged import lagged_bench, summary_lines
+    with stage(progress, "lagged"):
+        report["lagged"] = lagged_bench(config, 0.2 if quick else 20.0)
+    report["machine"]["load_after"] = _load()
+    report["wall_s"] = time.perf_counter() - t_all
+    close = getattr(progress, "close", None)
+    if close is not None:
+        close()
+    if args.out:
+        from frontends.core.files import atomic_write_bytes
+        atomic_write_bytes(Path(args.out) / "bench.json", (json.dumps(report, indent=2) + "\n").encode())
+    print(f"machine: {report['machine']['cpus']} cpus, load average before {report['machine']['load_before']} "
+          f"after {report['machine']['load_after']}")
+    for line in summary_lines(report["lagged"]):
+        print(line)
+    print(f"the whole result: {Path(args.out) / 'bench.json'}" if args.out else
+          "(the whole result as JSON: tagsmooth bench --out DIR)")
+    return 0

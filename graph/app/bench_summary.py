@@ -93,6 +93,9 @@ def summary_table(r: dict) -> str:
     if off:
         out.append(f"{'offline batch LM + covariances':<{W}}" + ", ".join(
             f"{n} {v['offline_s']:.1f} s ({v['peak_rss_mb']:.0f} MB)" for n, v in off.items()))
+    if "lagged" in r:
+        from graph.app.bench_lagged import summary_lines
+        out += summary_lines(r["lagged"])
     if "peak_rss_mb" in r:
         out.append(f"{'peak memory, wall time':<{W}}{r['peak_rss_mb']:.0f} MB, {r.get('wall_s', float('nan')):.0f} s")
     return "\n".join(out)

@@ -7,6 +7,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -75,7 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--detect", action="store_true",
                    help="detect the tags in the images (cv2.aruco), even when the log also has their corners")
     r.add_argument("--estimators", nargs="+", metavar="NAME",
-                   help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother")
+                   help="subset of: vision ekf ekf_twist smoother_online smoother_fixed_lag smoother_lagged smoother")
+    r.add_argument("--lag", type=float, metavar="SECONDS",
+                   help="fixed-lag window, the delay of smoother_lagged (config [smoother] lag_s; default 2)")
+    r.add_argument("--lag-sweep", metavar="LAGS",
+                   help="comma-separated lags in seconds, e.g. 0,0.1,0.25,0.5,1,2,5: the fixed-lag smoother once per "
+                        "lag on the same frames, accuracy against delay in metrics.json, a figure and the report")
     r.add_argument("--t0", type=float, default=None, help="start time (s, log clock)")
     r.add_argument("--t1", type=float, default=None, help="end time (s, log clock)")
 
@@ -124,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(pip install -e '.[fast]'), else numpy")
     b.add_argument("--out", default=None, help="a folder: the whole result goes to OUT/bench.json")
     b.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+    b.add_argument("--lagged-only", action="store_true",
+                   help="only the lagged output against the fixed-lag smoother (20-minute flight; --quick: 12 s)")
     b.add_argument("--repeat", type=int, default=None,
                    help="runs of the online pipeline and the floor; the least is kept (default 3, --quick 1)")
 
@@ -165,6 +173,13 @@ def cmd_run(args) -> int:
     config = Config.load(args.config) if args.config else Config()
     try:
         select(args.estimators, args.mode)
+        if args.lag is not None:
+            if not (math.isfinite(args.lag) and args.lag >= 0):
+                raise ValueError(f"--lag {args.lag!r}: must be >= 0 and finite (seconds)")
+            config.smoother.lag_s = float(args.lag)
+        if args.lag_sweep is not None:
+            from graph.lagsweep import parse_lags
+            args.lag_sweep = parse_lags(args.lag_sweep)
     except ValueError as e:
         print(f"tagsmooth run: error: {e}", file=sys.stderr)
         return 2
@@ -212,6 +227,8 @@ def _run_into(args, config, out) -> int:
     if args.detect and not flight.has_images:
         raise UsageError(f"--detect: {name} has no images to detect the tags in")
     log.info("%s", flight.summary_text())
+    if args.lag_sweep and flight.truth is None:
+        raise FlightError(f"{name}: --lag-sweep needs a flight with truth (nothing to measure the delays against)")
     result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress,
                  use_detection=True if args.detect else "auto")
     if not any(f.tag_pose is not None for f in result.frames):
@@ -221,7 +238,11 @@ def _run_into(args, config, out) -> int:
     misfit = truth_misfit(result)
     if misfit:
         log.warning("%s: the truth does not fit this flight: %s", args.truth or name, misfit)
-    m = write_run(result, out, config, progress)
+    sweep = None
+    if args.lag_sweep:
+        from graph.lagsweep import lag_sweep
+        sweep = lag_sweep(result.frames, flight, config, args.lag_sweep, known=result.estimates, progress=progress)
+    m = write_run(result, out, config, progress, lag_sweep=sweep)
     progress.close()
     if args.bag:
         from graph.outputs.odometry import write_run_bag
@@ -233,6 +254,9 @@ def _run_into(args, config, out) -> int:
         print(metrics_table(m))
         if truth_text(m):
             print(truth_text(m))
+        if sweep is not None:
+            print("accuracy against delay (the fixed-lag smoother's lagged estimate, once per lag):")
+            print(sweep.text())
         t = m["timing"]
         print(f"real-time factor (online) {t['real_time_factor_online']:.1f}; outputs in {Path(args.out).resolve()}")
     return 0

@@ -20,6 +20,8 @@ class EstimatorSpec:
     default: bool                 # run by ``tagsmooth run`` when no --estimators is given
     help: str
     make: Callable | None = None  # (config, flight) -> Estimator, for the online ones (vision has none)
+    final: Callable | None = None  # estimator -> TrajectoryEstimate after the flight (None: its causal
+    #                                estimates, one per frame as it came)
 
 
 def _ekf(variant: str, name: str):
@@ -30,10 +32,10 @@ def _ekf(variant: str, name: str):
     return make
 
 
-def _smoother(mode: str):
+def _smoother(mode: str, lagged: bool = False):
     def make(config, flight):
         from graph.estimators.smoother.online import Smoother
-        return Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode)
+        return Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
     return make
 
 
@@ -45,6 +47,9 @@ REGISTRY: dict[str, EstimatorSpec] = {s.name: s for s in (
                   _smoother("online")),
     EstimatorSpec("smoother_fixed_lag", True, False, "the bounded-window smoother, its causal estimate",
                   _smoother("fixed_lag")),
+    EstimatorSpec("smoother_lagged", True, False, "the bounded-window smoother's lagged estimate: each frame as "
+                  "smoothed when it leaves the window, [smoother] lag_s later, with its covariance then",
+                  _smoother("fixed_lag", lagged=True), final=lambda est: est.lagged_trajectory()),
     EstimatorSpec("smoother", False, True, "the offline smoother over the whole flight (batch LM), with marginals"),
 )}
 

@@ -53,7 +53,7 @@ class SmootherSettings:
     #                                                                   exceeds this (rad, m, m/s, bias units)
     relinearize_skip: int = setting(1, 1, 1000000)                     # iSAM2: check every n updates
     online_cov: bool = setting(True)                                   # marginal of the newest state each update
-    lag_s: float = setting(2.0, 0, 3600, lo_open=True)                 # fixed-lag window (s)
+    lag_s: float = setting(2.0, 0, 3600)                               # s: fixed-lag window, the delay of smoother_lagged
     fixed_lag: str = setting("incremental", choices=("incremental", "batch"))
 
 
