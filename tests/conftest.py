@@ -100,3 +100,14 @@ def sim_frames():
         s = _once(made, lambda p, d, **k: simulate_frames(trajectory.make(p, duration=d), **k), preset, duration, **kw)
         return dataclasses.replace(s, frames=list(s.frames))
     return get
+
+
+@pytest.fixture(autouse=True)
+def _kernels_as_they_were():
+    """A test that selects the compiled kernels (the bench does) leaves the next test the ones it
+    found (``frontends.core.backend``: numpy unless TAGSMOOTH_KERNELS says otherwise)."""
+    from frontends.core import backend
+    before = backend.active()
+    yield
+    if backend.active() != before and before:
+        backend.select(before)

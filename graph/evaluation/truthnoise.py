@@ -73,15 +73,12 @@ def nees_with_truth_noise(est, truth_at_t, rotation_sigma: float, position_sigma
     R6 = truth_noise_cov(rotation_sigma, position_sigma)
     has_v = velocity_sigma is not None and truth_at_t.v_world is not None
     R9 = truth_noise_cov(rotation_sigma, position_sigma, velocity_sigma) if has_v else None
-    for k in np.flatnonzero(ok):
-        C = est.cov[k]
-        if not np.all(np.isfinite(C[:6, :6])):
-            continue
-        pose[k] = _mahalanobis(xi[k], C[:6, :6] + R6)
-        if has_v and np.all(np.isfinite(C)):
-            e = np.concatenate([xi[k], -(est.v_world[k] - truth_at_t.v_world[k])])
-            if np.all(np.isfinite(e)):
-                full[k] = _mahalanobis(e, C + R9)
+    k6 = ok & np.all(np.isfinite(est.cov[:, :6, :6]), axis=(1, 2))      # all frames at once
+    pose[k6] = _mahalanobis(xi[k6], est.cov[k6, :6, :6] + R6)
+    if has_v:
+        e = np.concatenate([xi, -(est.v_world - truth_at_t.v_world)], axis=1)
+        k9 = k6 & np.all(np.isfinite(est.cov), axis=(1, 2)) & np.all(np.isfinite(e), axis=1)
+        full[k9] = _mahalanobis(e[k9], est.cov[k9] + R9)
     return {"nees_pose": pose, "nees": full}
 
 

@@ -12,7 +12,7 @@ from frontends.core.geometry import make_T, pose_error, rotation_angle
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
 from graph.estimators.base import feed
-from graph.estimators.smoother import kernels as K
+from graph.estimators.smoother.lagged import kernels
 from graph.estimators.smoother.offline import smooth_offline
 from graph.estimators.smoother.online import Smoother
 from graph.evaluation.metrics import metrics
@@ -192,6 +192,7 @@ def test_failed_chain_step_restarts_from_gtsam(flight12, monkeypatch):
     frames = flight12.frames[:300]
     clean = _lagged(frames, 0.5).lagged_trajectory()
     calls = {"n": 0}
+    K = kernels()                      # the kernels the chain runs on (numpy, or numba when selected)
     push = K.push
 
     def failing(*a):

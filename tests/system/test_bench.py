@@ -19,7 +19,9 @@ def test_bench_quick_writes_all_figures(tmp_path, capsys):
     assert main(["bench", "--quick", "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
     r = json.loads((tmp_path / "bench.json").read_text())
-    assert json.loads(printed) == r            # stdout is the same JSON
+    # stdout: the short summary table, not the JSON (that goes to --out)
+    assert "real-time factor" in printed and str(tmp_path / "bench.json") in printed
+    assert len(printed.splitlines()) < 60 and not printed.lstrip().startswith("{")
     assert r["quick"] is True
     assert len(r["machine"]["load_before"]) == 3 and len(r["machine"]["load_after"]) == 3
 
@@ -74,7 +76,8 @@ def test_bench_lagged_only_quick(tmp_path, capsys):
     flight, shapes and consistency only; the timing and memory claims are the benchmark's
     (README), not a test's."""
     assert main(["bench", "--lagged-only", "--quick", "--out", str(tmp_path)]) == 0
-    assert "lagged output, 0.2 min" in capsys.readouterr().err
+    printed = capsys.readouterr().out          # the summary lines; the JSON only in --out
+    assert "lagged output, 0.2 min" in printed and not printed.lstrip().startswith("{")
     r = json.loads((tmp_path / "bench.json").read_text())
     assert set(r) >= {"machine", "quick", "lagged"} and "scaling" not in r
     t, m = r["lagged"]["timing"], r["lagged"]["memory"]

@@ -134,9 +134,10 @@ def test_notebook_runs_in_this_interpreter(executed, name):
 def test_tour_shows_the_comparison(executed):
     nb, _, _ = executed("tour.ipynb")
     text = text_of(nb)
-    # the metrics table: a row with four finite numbers for every estimate of the contract
+    # the metrics table: a row with three RMSEs and the NEES with its interval and verdict for every estimate
     for name in ("vision", "ekf", "smoother_online", "smoother"):
-        rows = re.findall(rf"^{name}\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+)\s+(\d+)/(\d+)$", text, re.M)
+        rows = re.findall(rf"^{name}\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+)\s+([-\d.]+) \[[\d.]+, [\d.]+\] "
+                          rf"(?:consistent|overconfident|conservative)\s+(\d+)/(\d+)$", text, re.M)
         assert rows, f"no metrics row for {name}"
         assert all(np.isfinite(float(v)) for v in rows[0][:4])
     real = (ROOT.parent / "shared" / "data" / "rob6213" / "dataset1_vision.mat").is_file() \
@@ -180,5 +181,3 @@ def test_frontends_notebook_shows_every_stage(executed):
     m = re.search(r"injected outliers (\d+): rejected (\d+); clean tracks rejected (\d+) of (\d+)", text)
     injected, caught, lost, clean = (int(x) for x in m.groups())
     assert injected > 0 and caught >= 0.8 * injected and lost <= 0.1 * clean
-
-

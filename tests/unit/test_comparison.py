@@ -73,4 +73,4 @@ def test_comparison_reads_the_ratios_off_the_metrics():
     assert f"{c['ratio']['velocity']:.2f}x" in text
     table = plots.metrics_table(m)
     assert all(re.search(rf"^{k}\s", table, re.M) for k in ests)
-    assert f"{100 * m['estimates']['smoother']['position_rmse_m']:.3f}" in table
+    assert f"{1e3 * m['estimates']['smoother']['position_rmse_m']:.2f}" in table       # mm, the README's unit
