@@ -28,12 +28,13 @@ MAX_LINES = 500
 # Files over MAX_LINES that are being dealt with elsewhere: each must come off this list when it
 # is fixed (its xfail below is strict, so the suite says so).
 KNOWN_LONG = {"graph/estimators/ekf/filter.py": "being split on branch calib"}
-# Circles found on main when this check came (each a strongly connected component): the same, a
-# strict xfail until the source breaks it.
-KNOWN_CIRCLES = {
-    ("graph.app.bench", "graph.app.bench_lagged"):
-        "bench imports bench_lagged (lagged_bench) and bench_lagged imports bench (_frames), both "
-        "inside functions: a source fix (one module for the bench flights), not a test's",
+# Imports that close the circles found on main when this check came: the check runs without them
+# (so any other circle fails), and each is a strict xfail until the source breaks its circle.
+KNOWN_CIRCLE_EDGES = {
+    ("graph.app.bench_lagged", "graph.app.bench"):
+        "bench_lagged imports bench (_frames) while bench imports bench_lagged (lagged_bench; and "
+        "bench_summary, which bench imports, does too), all inside functions: a source fix (one "
+        "module for the bench flights), not a test's",
 }
 GTSAM_HOME = "graph/estimators/smoother/"
 
@@ -151,17 +152,21 @@ def test_the_checker_sees_imports_inside_functions_relative_and_dynamic(tmp_path
 def test_no_import_circles():
     graph = import_graph()
     assert len(graph) > 50                       # the whole project was read
-    found = [c for c in cycles(graph) if tuple(c) not in KNOWN_CIRCLES]
+    for a, b in KNOWN_CIRCLE_EDGES:
+        graph[a].pop(b, None)
+    found = cycles(graph)
     assert not found, "import circles: " + " | ".join(_describe(c, graph) for c in found)
 
 
-@pytest.mark.parametrize("comp", [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=why), id="-".join(c))
-                                  for c, why in sorted(KNOWN_CIRCLES.items())])
-def test_known_circle_is_broken(comp):
-    """Fails while the known circle is there; once it is broken this XPASSes (strict: a failure)
-    and its entry in KNOWN_CIRCLES must go."""
+@pytest.mark.parametrize("edge", [pytest.param(e, marks=pytest.mark.xfail(strict=True, reason=why), id="->".join(e))
+                                  for e, why in sorted(KNOWN_CIRCLE_EDGES.items())])
+def test_known_circle_is_broken(edge):
+    """Fails while the import ``edge`` closes a circle; once the circle is broken (that import
+    gone, or the way back) this XPASSes (strict: a failure) and its entry must go."""
     graph = import_graph()
-    assert list(comp) not in cycles(graph), _describe(comp, graph)
+    a, b = edge
+    assert not [c for c in cycles(graph) if a in c and b in c], \
+        " | ".join(_describe(c, graph) for c in cycles(graph) if a in c)
 
 
 def test_graph_imports_frontends_never_the_reverse():
