@@ -44,6 +44,8 @@ def test_numba_absent_is_refused_with_what_to_install(monkeypatch, restore):
     assert backend.select("auto") == "numpy"
 
 
+@pytest.mark.slow
+@pytest.mark.system
 @pytest.mark.parametrize("value, impl, note", [
     ("", "numpy", ""),
     ("bogus", "numpy", "not one of numpy, numba, auto"),

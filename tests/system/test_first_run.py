@@ -25,6 +25,7 @@ def short_flight(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["before", "after"])
 def test_quiet_works_before_and_after_the_subcommand(short_flight, tmp_path, capsys, where):
     argv = ["run", str(short_flight), "--out", str(tmp_path / "o"), "--estimators", "vision", "ekf"]
@@ -35,6 +36,7 @@ def test_quiet_works_before_and_after_the_subcommand(short_flight, tmp_path, cap
     assert (tmp_path / "o" / "metrics.json").is_file()
 
 
+@pytest.mark.slow
 def test_verbose_after_the_subcommand_gives_debug_lines_and_q_with_v_is_a_usage_error(short_flight, tmp_path, capsys):
     assert main(["run", str(short_flight), "--out", str(tmp_path / "o"), "--estimators", "vision", "-v"]) == 0
     assert logging.getLogger("tagsmooth").getEffectiveLevel() == logging.DEBUG
@@ -48,6 +50,7 @@ def test_verbose_after_the_subcommand_gives_debug_lines_and_q_with_v_is_a_usage_
     assert logging.getLogger("tagsmooth").getEffectiveLevel() == logging.WARNING
 
 
+@pytest.mark.slow
 def test_the_first_line_says_what_differs_from_the_defaults_not_the_whole_configuration(short_flight, tmp_path,
                                                                                         capsys):
     assert main(["run", str(short_flight), "--out", str(tmp_path / "a"), "--estimators", "vision"]) == 0
@@ -64,6 +67,7 @@ def test_the_first_line_says_what_differs_from_the_defaults_not_the_whole_config
     assert json.loads((tmp_path / "b" / "config.json").read_text())["prior"]["pos_sigma"] == 0.02
 
 
+@pytest.mark.slow
 def test_run_detect_detects_the_tags_even_when_the_log_has_corners(short_flight, tmp_path, capsys):
     for flag, out in (([], "given"), (["--detect"], "detected")):
         assert main(["-q", "run", str(short_flight), "--out", str(tmp_path / out), "--estimators", "vision"] + flag) == 0
@@ -92,6 +96,7 @@ def test_simulate_refuses_a_name_whose_suffix_is_no_format_it_writes(tmp_path, c
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_sweep_without_dask_runs_serially_and_says_what_to_install(tmp_path, capsys, monkeypatch):
     real_import = builtins.__import__
 

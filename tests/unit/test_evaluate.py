@@ -100,6 +100,8 @@ def test_nees_of_a_stack_is_each_frames_own_and_nan_where_it_cannot_be():
                 assert val == pytest.approx(float(e @ np.linalg.solve(C, e)), rel=1e-9), k
 
 
+@pytest.mark.slow
+@pytest.mark.system
 def test_chi2_quantiles_are_scipy_stats_without_importing_it():
     """chi2_ppf (scipy.special's inverse incomplete gamma) is scipy.stats.chi2.ppf to the bit;
     the report's modules do not import scipy.stats (a second of every run)."""
