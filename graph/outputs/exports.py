@@ -64,18 +64,28 @@ def tum_text(t, p_world_body, R_world_body) -> str:
 
 def ov_eval_text(t, p_world_body, R_world_body, cov) -> str:
     """ov_eval rows (see the module docstring); a row without a finite pose covariance keeps its
-    8 pose columns."""
+    8 pose columns. Quaternions and world covariances for all rows at once (one scipy call, one
+    batched product: the per-row ones cost ~1.4 s on a 26 s flight's four estimates)."""
     t, p, R = np.asarray(t, float), np.asarray(p_world_body, float), np.asarray(R_world_body, float)
     out = io.StringIO()
     out.write(OV_EVAL_HEADER + "\n")
+    ok = np.flatnonzero(_valid(t, p, R))
+    if ok.size == 0:
+        return out.getvalue()
+    q = R_to_quat_wxyz(R[ok])
     iu = np.triu_indices(3)
-    for k in np.flatnonzero(_valid(t, p, R)):
-        w, x, y, z = R_to_quat_wxyz(R[k])
+    C = None if cov is None else np.asarray(cov, float)[ok]
+    has = np.zeros(ok.size, bool) if C is None else np.all(np.isfinite(C[:, :6, :6]), axis=(1, 2))
+    Pr = Pt = None
+    if has.any():
+        Rk = R[ok]
+        Pr = C[:, 0:3, 0:3][:, iu[0], iu[1]]
+        Pt = (Rk @ C[:, 3:6, 3:6] @ np.swapaxes(Rk, 1, 2))[:, iu[0], iu[1]]
+    for n, k in enumerate(ok):
+        w, x, y, z = q[n]
         fields = [_f(t[k])] + [_f(v) for v in (*p[k], x, y, z, w)]
-        C = None if cov is None else np.asarray(cov[k], float)
-        if C is not None and np.all(np.isfinite(C[:6, :6])):
-            Pt = R[k] @ C[3:6, 3:6] @ R[k].T
-            fields += [repr(float(v)) for v in (*C[0:3, 0:3][iu], *Pt[iu])]
+        if has[n]:
+            fields += [repr(float(v)) for v in (*Pr[n], *Pt[n])]
         out.write(" ".join(fields) + "\n")
     return out.getvalue()
 
