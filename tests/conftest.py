@@ -1,7 +1,12 @@
+import os
 import sys
 from pathlib import Path
 
 import pytest
+
+# the figures of in-process runs drawn in the test's own process (tests/system/test_first_run.py
+# checks the figure workers themselves): a test that calls main() should not spawn interpreters
+os.environ.setdefault("TAGSMOOTH_FIGURE_WORKERS", "0")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))

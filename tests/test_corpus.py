@@ -42,7 +42,7 @@ def no_figures():
     """The figures are not the point here and cost ~2 s a run: report.html without them."""
     import graph.outputs.report
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
+        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
         yield
 
 

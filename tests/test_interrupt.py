@@ -39,7 +39,7 @@ def no_figures():
     other file). The ``tagsmooth run`` processes draw them."""
     import graph.outputs.report
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
+        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
         yield
 
 

@@ -32,7 +32,7 @@ def log(tmp_path_factory):
 @pytest.fixture(autouse=True)
 def _no_figures(monkeypatch):
     import graph.outputs.report
-    monkeypatch.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
+    monkeypatch.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
 
 
 def run(*args) -> int:

@@ -191,11 +191,29 @@ def cmd_run(args) -> int:
         check_bag_target(args.bag, args.out)
     # the output folder is checked and locked before any work: a folder that cannot take the
     # run fails now, not after the estimators
-    with RunDir(args.out, inputs=[args.flight, args.truth]) as out:
-        return _run_into(args, config, out)
+    with RunDir(args.out, inputs=[args.flight, args.truth]) as out, _figure_workers() as workers:
+        return _run_into(args, config, out, workers)
 
 
-def _run_into(args, config, out) -> int:
+def _figure_workers():
+    """Worker processes for the report's figures, started now so that they import matplotlib
+    while the log is read and the estimators run (``graph.outputs.figworkers``). Their number:
+    TAGSMOOTH_FIGURE_WORKERS (0: the figures are drawn in this process), else 2 on a machine with
+    two cores or more, else none."""
+    import contextlib
+    import os
+    raw = os.environ.get("TAGSMOOTH_FIGURE_WORKERS", "")
+    try:
+        n = int(raw) if raw.strip() else (2 if (os.cpu_count() or 1) >= 2 else 0)
+    except ValueError:
+        raise UsageError(f"TAGSMOOTH_FIGURE_WORKERS={raw!r}: must be a whole number (0: no workers)") from None
+    if n <= 0:
+        return contextlib.nullcontext(None)
+    from graph.outputs.figworkers import FigureWorkers
+    return FigureWorkers(min(n, 8))
+
+
+def _run_into(args, config, out, workers=None) -> int:
     from graph.evaluation.errors import truth_misfit
     from graph.outputs.report import write_run
     from graph.runner import run
@@ -242,14 +260,14 @@ def _run_into(args, config, out) -> int:
     if args.lag_sweep:
         from graph.lagsweep import lag_sweep
         sweep = lag_sweep(result.frames, flight, config, args.lag_sweep, known=result.estimates, progress=progress)
-    m = write_run(result, out, config, progress, lag_sweep=sweep)
+    m = write_run(result, out, config, progress, lag_sweep=sweep, workers=workers)
     progress.close()
     if args.bag:
         from graph.outputs.odometry import write_run_bag
         counts = write_run_bag(args.bag, result, config)
         log.info("wrote %s: %s", args.bag, ", ".join(f"{t} ({n})" for t, n in counts.items()))
     if not args.quiet:
-        from graph.outputs.plots import metrics_table
+        from graph.outputs.tables import metrics_table
         from graph.outputs.truth_report import truth_text
         print(metrics_table(m))
         if truth_text(m):

@@ -16,11 +16,11 @@ from frontends.core.version import versions
 from graph.evaluation.against_truth import evaluate_against_truth, shifted_truth
 from graph.evaluation.errors import errors
 from graph.evaluation.metrics import metrics
-from graph.outputs import plots
 from graph.outputs.contract import to_json, trajectory_csv
 from graph.outputs.exports import export_files
 from graph.outputs.html import figures_html, page
 from graph.outputs.rundir import RunDir
+from graph.outputs.tables import nees_text
 from graph.outputs.truth_report import truth_html
 
 
@@ -64,8 +64,9 @@ def measurement_skips(frames) -> dict:
     return dict(sorted(c.items()))
 
 
-def figures(result, errs: dict, truth) -> dict:
-    """name -> PNG bytes (``tick``: one step a figure)."""
+def figure_jobs(result, errs: dict) -> list:
+    """The report's figures as ``[(png name, graph.outputs.plots function name, args)]``, the
+    heaviest first (what ``graph.outputs.figworkers`` draws)."""
     est = result.estimates
     truth_full = result.flight.truth
     if truth_full is not None:
@@ -74,24 +75,40 @@ def figures(result, errs: dict, truth) -> dict:
         truth_plot = truth_full.at(truth_full.t[keep])
     else:
         truth_plot = None
-    jobs = [("states.png", lambda: plots.states(est, truth_plot, f"{result.flight.name}: estimates against truth"))]
+    jobs = [("states.png", "states", (est, truth_plot, f"{result.flight.name}: estimates against truth"))]
+    if errs:
+        jobs.append(("errors_3sigma.png", "errors_3sigma", (errs, est)))
     tw = [f.twist for f in result.frames]
     if any(x is not None for x in tw):
         om = np.array([x.omega_body if x is not None else [np.nan] * 3 for x in tw])
         tt = np.array([f.t for f in result.frames])
-        jobs.append(("angular_rates.png", lambda: plots.angular_rates(tt, om, truth_plot)))
-    jobs.append(("top_view.png", lambda: plots.top_view(est, truth_plot, result.flight.calib.tagmap)))
+        jobs.append(("angular_rates.png", "angular_rates", (tt, om, truth_plot)))
+    jobs.append(("top_view.png", "top_view", (est, truth_plot, result.flight.calib.tagmap)))
     if errs:
-        jobs.append(("errors_3sigma.png", lambda: plots.errors_3sigma(errs, est)))
-        jobs.append(("nees.png", lambda: plots.nees(errs)))
+        jobs.append(("nees.png", "nees", (errs,)))
     if result.latencies:
         period = float(np.median(np.diff(result.flight.t))) if len(result.flight) > 1 else None
-        jobs.append(("latency.png", lambda: plots.latency_hist(result.latencies, period)))
-    figs = {}
-    for i, (name, draw) in enumerate(jobs):
-        tick(i, len(jobs))
-        figs[name] = plots.png_bytes(draw())
-    return figs
+        jobs.append(("latency.png", "latency_hist", (result.latencies, period)))
+    return jobs
+
+
+_ORDER = ("states.png", "angular_rates.png", "top_view.png", "errors_3sigma.png", "nees.png", "latency.png",
+          "lag_sweep.png")
+
+
+def figures(result, errs: dict, truth=None, workers=None, extra=()) -> dict:
+    """name -> PNG bytes, in the report's order: drawn by ``workers`` (a ``FigureWorkers``) or
+    here, a step of the open stage a figure when here."""
+    from graph.outputs.figworkers import draw_here
+    jobs = figure_jobs(result, errs) + list(extra)
+    if workers is not None:
+        figs = workers.draw(jobs)
+    else:
+        figs = {}
+        for i, job in enumerate(jobs):
+            tick(i, len(jobs))
+            figs.update(draw_here([job]))
+    return dict(sorted(figs.items(), key=lambda kv: _ORDER.index(kv[0]) if kv[0] in _ORDER else len(_ORDER)))
 
 
 def _fmt(v, digits=3):
@@ -110,7 +127,7 @@ def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
         if vals:
             best[key] = min(vals, key=vals.get)
     for n, e in m["estimates"].items():
-        nees_txt = html.escape(plots.nees_text(e)).replace("-", "–") if "nees_pose_mean" in e else "–"
+        nees_txt = html.escape(nees_text(e)).replace("-", "–") if "nees_pose_mean" in e else "–"
         cells = [f"<td><b>{html.escape(n)}</b></td>"]
         for key, scale, d in (("position_rmse_m", 1e3, 2), ("rotation_rmse_deg", 1, 3), ("velocity_rmse_mps", 1e3, 1)):
             v = e.get(key)
@@ -172,18 +189,20 @@ def lag_sweep_html(sweep: dict) -> str:
             "<th>velocity RMSE [mm/s]</th><th>pose NEES</th></tr>" + "".join(rows) + "</table>")
 
 
-def write_run(result, out, config, progress=None, lag_sweep=None) -> dict:
+def write_run(result, out, config, progress=None, lag_sweep=None, workers=None) -> dict:
     """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
     and locked before the run: it stays open); return the metrics dict. progress: its stages
     "metrics", "figures" (a step per figure) and "report" (the files written). lag_sweep: a
-    ``graph.lagsweep.LagSweep`` to add (metrics.json "lag_sweep", its figure and table)."""
+    ``graph.lagsweep.LagSweep`` to add (metrics.json "lag_sweep", its figure and table).
+    workers: ``graph.outputs.figworkers.FigureWorkers`` to draw the figures (else drawn here)."""
     with stage(progress, "metrics"):
         m, errs, truth = compute_metrics(result, config)
+    extra = []
+    if lag_sweep is not None:
+        m["lag_sweep"] = lag_sweep.to_dict()
+        extra.append(("lag_sweep.png", "lag_sweep", (m["lag_sweep"],)))
     with stage(progress, "figures"):
-        figs = figures(result, errs, truth)
-        if lag_sweep is not None:
-            m["lag_sweep"] = lag_sweep.to_dict()
-            figs["lag_sweep.png"] = plots.png_bytes(plots.lag_sweep(m["lag_sweep"]))
+        figs = figures(result, errs, truth, workers=workers, extra=extra)
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
     if progress is not None:

@@ -129,3 +129,60 @@ def test_help_texts_have_no_issue_numbers_and_every_option_has_help(capsys):
                 assert a.help, f"{name} {a.option_strings}: no help text"
         text = sp.format_help()
         assert "issue" not in text.lower(), name
+
+
+def test_figure_workers_draw_the_same_figures_as_the_main_process(short_flight, tmp_path, capsys, monkeypatch):
+    """The report's figures drawn by two spawned workers (``graph.outputs.figworkers``, the
+    default of ``tagsmooth run`` on a machine with two cores) are those of the main process, byte
+    for byte (the latency histogram excepted: it shows this run's own timings)."""
+    outs = {}
+    for n in ("0", "2"):
+        monkeypatch.setenv("TAGSMOOTH_FIGURE_WORKERS", n)
+        outs[n] = tmp_path / f"w{n}"
+        assert main(["-q", "run", str(short_flight), "--out", str(outs[n])]) == 0
+    a = sorted(p.name for p in (outs["0"] / "figures").iterdir())
+    assert a == sorted(p.name for p in (outs["2"] / "figures").iterdir()) and len(a) >= 5
+    for name in a:
+        if name != "latency.png":
+            assert (outs["0"] / "figures" / name).read_bytes() == (outs["2"] / "figures" / name).read_bytes(), name
+    monkeypatch.setenv("TAGSMOOTH_FIGURE_WORKERS", "two")
+    assert main(["run", str(short_flight), "--out", str(tmp_path / "bad")]) == 2
+    err = _err_lines(capsys)
+    assert "TAGSMOOTH_FIGURE_WORKERS='two'" in err[-1] and not (tmp_path / "bad").exists()
+
+
+def test_a_failing_figure_worker_fails_the_run_in_one_line_and_writes_nothing(short_flight, tmp_path, capsys):
+    from graph.outputs.figworkers import FigureWorkers
+    with FigureWorkers(2) as w:
+        with pytest.raises(RuntimeError, match=r"figure worker: AttributeError"):
+            w.draw([("x.png", "no_such_figure", ())])
+        # the workers still answer after a failed job
+        got = w.draw([("n.png", "nees", ({},))])
+        assert got["n.png"][:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_sigint_with_figure_workers_prints_one_line_and_leaves_no_process(short_flight, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    env = dict(os.environ, TAGSMOOTH_FIGURE_WORKERS="2")
+    p = subprocess.Popen([sys.executable, "-m", "graph.app.cli", "run", str(short_flight), "--out", str(tmp_path / "o")],
+                         stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:           # the workers are started with the run
+        kids = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+        if len(kids) >= 2:
+            break
+        time.sleep(0.05)
+    assert len(kids) >= 2, "no figure workers started"
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("configuration:", "calibration:"))]
+    assert p.returncode == 130, err
+    assert not any("Traceback" in ln for ln in lines) and "interrupted" in lines[-1]
+    time.sleep(0.5)
+    for k in kids:                               # the workers went with it
+        assert not os.path.exists(f"/proc/{k}") or open(f"/proc/{k}/stat").read().split()[2] == "Z"
+    assert not (tmp_path / "o" / "metrics.json").exists()

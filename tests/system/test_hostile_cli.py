@@ -25,7 +25,7 @@ EST = ["--estimators", "vision", "ekf"]
 def _no_figures():
     import graph.outputs.report
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
+        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
         yield
 
 

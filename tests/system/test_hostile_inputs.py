@@ -35,7 +35,7 @@ PEAK_RSS_LIMIT_MB = 1536
 def _no_figures():
     import graph.outputs.report
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth: {})
+        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
         yield
 
 

@@ -1,0 +1,96 @@
+"""The run report's figures drawn in worker processes started at the beginning of a run.
+
+``tagsmooth run`` spends its first seconds reading the log and running the estimators on one
+core. Workers started then import matplotlib and warm its font and text caches on the other
+core, so the main process never imports matplotlib; when the estimates are done they draw the
+figures side by side (a figure is single-threaded: matplotlib's Agg renderer), while the main
+process writes the CSVs. Measured on a 26 s flight with images on this 2-core machine: see the
+README's "The whole run".
+
+``FigureWorkers(n)`` starts them (spawned: a fresh interpreter, no inherited threads or locks of
+gtsam, OpenCV or BLAS); ``draw(jobs)`` takes ``[(png name, plots function name, args)]`` (the
+heaviest first), deals them out in turn, and returns ``{png name: bytes}`` in the order given;
+``close()`` ends them. A worker that fails makes ``draw`` raise RuntimeError with its message (the
+run then fails as it would in one process: exit 3); an interrupted main process takes its
+daemonic workers with it, and a worker ignores SIGINT, so Ctrl-C prints one message, the main
+process's. ``draw_here(jobs)`` is the same in this process (no workers: library callers, tests).
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+
+__all__ = ["FigureWorkers", "draw_here"]
+
+
+def draw_here(jobs) -> dict:
+    from graph.outputs import plots
+    return {name: plots.png_bytes(getattr(plots, fn)(*args)) for name, fn, args in jobs}
+
+
+def _serve(conn) -> None:
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)          # the main process reports Ctrl-C
+    from graph.outputs import plots
+    plots.png_bytes(plots.plt.figure(figsize=(2, 2)))     # fonts, text and Agg caches warm
+    while True:
+        try:
+            jobs = conn.recv()
+        except (EOFError, OSError):
+            return
+        if jobs is None:
+            return
+        try:
+            conn.send(("ok", list(draw_here(jobs).items())))
+        except Exception as e:  # noqa: BLE001  (the main process re-raises it)
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+class FigureWorkers:
+    def __init__(self, n: int = 2):
+        ctx = mp.get_context("spawn")
+        self._conns, self._procs = [], []
+        for _ in range(max(1, int(n))):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_serve, args=(child,), daemon=True, name="tagsmooth-figures")
+            p.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(p)
+
+    def draw(self, jobs) -> dict:
+        """jobs: [(name, plots function, args)], heaviest first: dealt out in turn (worker 0
+        gets the 1st, 3rd, ...), so the heavy ones land on different workers."""
+        jobs = list(jobs)
+        share = [jobs[i::len(self._conns)] for i in range(len(self._conns))]
+        for conn, part in zip(self._conns, share):
+            conn.send(part)
+        got = {}
+        for conn in self._conns:
+            try:
+                status, out = conn.recv()
+            except EOFError:
+                raise RuntimeError("figure worker: ended without an answer") from None
+            if status != "ok":
+                raise RuntimeError(f"figure worker: {out}")
+            got.update(out)
+        return {name: got[name] for name, _, _ in jobs}
+
+    def close(self) -> None:
+        for conn in self._conns:
+            try:
+                conn.send(None)
+                conn.close()
+            except OSError:
+                pass
+        for p in self._procs:
+            p.join(timeout=2.0)
+            if p.is_alive():
+                p.terminate()
+        self._conns, self._procs = [], []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
