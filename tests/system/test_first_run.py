@@ -136,6 +136,7 @@ def test_help_texts_have_no_issue_numbers_and_every_option_has_help(capsys):
         assert "issue" not in text.lower(), name
 
 
+@pytest.mark.slow
 def test_figure_workers_draw_the_same_figures_as_the_main_process(short_flight, tmp_path, capsys, monkeypatch):
     """The report's figures drawn by two spawned workers (``graph.outputs.figworkers``, the
     default of ``tagsmooth run`` on a machine with two cores) are those of the main process, byte
@@ -156,6 +157,7 @@ def test_figure_workers_draw_the_same_figures_as_the_main_process(short_flight, 
     assert "TAGSMOOTH_FIGURE_WORKERS='two'" in err[-1] and not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_a_failing_figure_worker_fails_the_run_in_one_line_and_writes_nothing(short_flight, tmp_path, capsys):
     from graph.outputs.figworkers import FigureWorkers
     with FigureWorkers(2) as w:
@@ -166,6 +168,7 @@ def test_a_failing_figure_worker_fails_the_run_in_one_line_and_writes_nothing(sh
         assert got["n.png"][:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_sigint_with_figure_workers_prints_one_line_and_leaves_no_process(short_flight, tmp_path):
     import os
     import signal
