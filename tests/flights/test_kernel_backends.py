@@ -28,6 +28,7 @@ def restore():
     backend.select(before)
 
 
+@pytest.mark.slow
 def test_numpy_is_the_default_and_the_switch_says_what_it_chose(restore):
     assert backend.select("numpy") == "numpy" and backend.active() == "numpy"   # unset: numpy (below)
     from frontends.flow import kernels as flow_numpy

@@ -111,6 +111,7 @@ def test_euler_rate_matrix_is_the_right_perturbation():
         np.testing.assert_allclose(E.R_euler(E.euler_R(q)), q, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_rodrigues_exp_and_left_jacobian():
     for phi in [np.zeros(3), np.array([1e-7, -2e-7, 0]), RNG.normal(0, 0.5, 3), RNG.normal(0, 2, 3)]:
         Ex, Jl = (np.array(m).reshape(3, 3) for m in rodrigues9(*phi, True))

@@ -8,6 +8,7 @@ on the tracks the covariance is honest (mean NEES in its 95 % chi-square interva
 the images `simulate` renders: tests/flights/test_flow_tracker.py.
 """
 import numpy as np
+import pytest
 from scipy.stats import chi2
 
 from frontends.config import FlowConfig
@@ -188,6 +189,7 @@ def test_ransac_stage_alone():
     assert not (e2[:20] < 1e-4).any() and (e2[20:] < 1e-4).all() and n_hyp >= 11
 
 
+@pytest.mark.slow
 def test_nees_of_the_twist_with_pixel_noise_on_the_tracks():
     """Exact tracks + 0.3 px white noise on both ends (KLT would add its own errors): the mean
     NEES over 400 frames inside the 95 % interval, for the [omega, v] body twist."""

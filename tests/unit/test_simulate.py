@@ -379,6 +379,7 @@ def test_wrong_ids_are_valid_ids_not_in_view():
     assert n_wrong > 10
 
 
+@pytest.mark.slow
 def test_off_mat_interval_has_no_tags_but_images():
     f = simulate(hover(duration=2.0), opts=SimOptions(off_mat=(0.8, 1.4), seed=6))
     off = (f.t >= 0.8) & (f.t <= 1.4)
