@@ -12,6 +12,8 @@ symmetric. ``tests/test_kernels.py`` checks both against plain numpy and against
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotri
 
@@ -19,25 +21,31 @@ __all__ = ["information", "spd_inverse", "condition", "push", "compose", "apply"
            "backward", "retract", "warm_up"]
 
 D = 15      # state tangent dimension (X 6, V 3, B 6)
+_DIAG3 = (np.arange(3), np.arange(3))
 
 
 def _sym(M: np.ndarray) -> np.ndarray:
     return 0.5 * (M + M.T)
 
 
+_IU = np.triu_indices(D, 1)
+
+
 def spd_inverse(M, out) -> bool:
-    """out = M^-1 of a symmetric positive definite M (its lower triangle) through its Cholesky
-    factor, exactly symmetric; False when M is not positive definite (out then undefined)."""
-    if not np.all(np.isfinite(M)):
+    """out = M^-1 of a symmetric positive definite M (its upper triangle) through its Cholesky
+    factor (LAPACK's potrf and potri: 9 us at 15x15, against 24 for numpy's cholesky + inv),
+    exactly symmetric; False when M is not positive definite (out then undefined)."""
+    if not np.isfinite(M).all():
         return False
-    L, info = dpotrf(M, lower=1, clean=0)
+    U, info = dpotrf(M, lower=0, clean=0)
     if info != 0:
         return False
-    inv, info = dpotri(L, lower=1)
+    inv, info = dpotri(U, lower=0)
     if info != 0:
         return False
-    low = np.tril(inv)
-    out[:, :] = low + np.tril(inv, -1).T
+    iu = _IU if inv.shape[0] == D else np.triu_indices(inv.shape[0], 1)
+    inv.T[iu] = inv[iu]                 # the upper triangle mirrored into the lower
+    out[:, :] = inv
     return True
 
 
@@ -66,8 +74,11 @@ def compose(G1, Q1, c1, G2, Q2, c2, G_out, Q_out, c_out) -> None:
     """(f1 o f2) -- f2 the map of the later state: ``G = G1 G2``, ``Q = Q1 + G1 Q2 G1^T``,
     ``c = G1 c2 + c1``. The outputs may alias f1 (not f2)."""
     G, cc = G1 @ G2, G1 @ c2 + c1
-    Qn = _sym(G1 @ Q2 @ G1.T) + _sym(Q1)
-    G_out[:, :], Q_out[:, :], c_out[:] = G, Qn, cc
+    Qn = G1 @ Q2 @ G1.T + Q1
+    G_out[:, :], c_out[:] = G, cc
+    Q_out[:, :] = Qn
+    Q_out += Qn.T
+    Q_out *= 0.5
 
 
 def push(A, b, F, h, S, G, Q, c, aG, aQ, ac, keep) -> bool:
@@ -87,7 +98,8 @@ def apply(G, Q, c, S, mu, rows):
     """The map applied to (mu, S): ``(G mu + c, (G S G^T + Q)[:rows, :rows])``, the covariance
     exactly symmetric."""
     g = G[:rows]
-    return G @ mu + c, _sym(g @ S @ g.T) + _sym(Q[:rows, :rows])
+    C = g @ S @ g.T + Q[:rows, :rows]
+    return G @ mu + c, _sym(C)
 
 
 def oldest(fG, fQ, fc, aG, aQ, ac, S, h, has_back, rows):
@@ -126,16 +138,19 @@ def retract(T, v, b, mu):
     if th2 < 1e-16:       # series of sin(t)/t, (1 - cos t)/t^2, (t - sin t)/t^3
         a, bb, cc = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
     else:
-        th = np.sqrt(th2)
-        a, bb, cc = np.sin(th) / th, (1.0 - np.cos(th)) / th2, (th - np.sin(th)) / (th2 * th)
+        th = math.sqrt(th2)
+        s, co = math.sin(th), math.cos(th)
+        a, bb, cc = s / th, (1.0 - co) / th2, (th - s) / (th2 * th)
     W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     W2 = W @ W
-    R = np.eye(3) + a * W + bb * W2               # Rodrigues
-    J = np.eye(3) + bb * W + cc * W2              # the SO(3) left Jacobian: Exp's translation is J rho
+    R = a * W + bb * W2               # Rodrigues, less the identity
+    J = bb * W + cc * W2              # the SO(3) left Jacobian less the identity: Exp's translation is J rho
+    R[_DIAG3] += 1.0
+    J[_DIAG3] += 1.0
     out = np.eye(4)
     out[:3, :3] = T[:3, :3] @ R
     out[:3, 3] = T[:3, 3] + T[:3, :3] @ (J @ mu[3:6])
-    return out, v + mu[6:9], np.r_[b[:3] + mu[12:15], b[3:] + mu[9:12]]
+    return out, v + mu[6:9], np.concatenate((b[:3] + mu[12:15], b[3:] + mu[9:12]))
 
 
 def warm_up() -> None:
