@@ -198,15 +198,8 @@ def lstsq_masked(A, b, mask, x):
 
 @nb.njit(cache=True, nogil=True)
 def refit_twist(A, b, inl, s2_min, chi2, max_rounds):
-    """The refit of ``flow.twist_from_tracks``: least squares on the inliers, residual scale
-    ``s2 = max(sum_inl e2 / max(2 n - 8, 1), s2_min)``, re-gate at ``e2 < chi2 s2``; repeated
-    until the inlier set stops changing, fewer than 3 pass, or ``max_rounds`` fits.
-
-    inl (N,) bool: the starting inliers (overwritten with the final ones, those of the last fit).
-    Returns ``(status, x (6,), s2, Ninv (6, 6))``: status 0 ok, 1 a fit was rank deficient
-    ("inliers do not fix the twist"), 2 the final normal matrix is not positive definite
-    ("not observable"); Ninv = (A_inl^T A_inl)^-1 of the final inliers, symmetric.
-    """
+    """The compiled twin of ``frontends.flow.kernels.refit_twist``: the same contract (inputs,
+    the inliers overwritten, status codes, outputs), the same results to rounding."""
     n = A.shape[0] // 2
     x = np.empty(6)
     Ninv = np.zeros((6, 6))

@@ -295,15 +295,8 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
 
 @nb.njit(cache=True, nogil=True)
 def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
-    """Body pose from the world points X (N, 3) on the mat plane and their normalised image
-    points xy (N, 2): DLT homography -> camera pose -> body pose (through T_cam_body =
-    (R_cb, t_cb)) -> Gauss-Newton on the reprojection error (``refine``).
-
-    Returns ``(status, T_world_body (4, 4), r (2N,), JtJ (6, 6), ssr)``: status 0 ok, 1 the
-    points are degenerate (collinear or coincident: quality <= 1e-9 or H not finite), 2 the
-    points lie on both sides of the camera, 3 the refinement failed (residual not finite).
-    r is the residual at the solution (pixels), JtJ the normal matrix of its Jacobian.
-    """
+    """The compiled twin of ``frontends.tags.kernels.tag_fit``: the same contract (status codes,
+    outputs), the same results to rounding."""
     n = X.shape[0]
     T = np.eye(4)
     r = np.empty(2 * n)
