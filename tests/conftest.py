@@ -1,5 +1,6 @@
-"""Shared by every test folder: the repository on sys.path (so the tests import the package
-from any folder, installed or not), the real-data fixture, and the markers given by folder.
+"""Shared by every test folder: the repository on sys.path (the tests import the package, and
+each other's helpers as ``tests.<folder>.<module>``, from any folder, installed or not), the
+real-data fixture, the markers given by folder, and the simulated flights built once per session.
 
 Where tests go (README, Development): tests/unit (pure, fast), tests/flights (simulated flights
 through the frontends and estimators), tests/real (the real course flight, ``rob6213``),
