@@ -194,3 +194,144 @@ def pose_error(T_est, T_true) -> np.ndarray:
     dR = R_est_T @ T_true[..., :3, :3]
     dp = np.einsum("...ij,...j->...i", R_est_T, T_true[..., :3, 3] - T_est[..., :3, 3])
     return np.concatenate([so3_log(dR), dp], axis=-1)
+
+
+# --- SE(3) with Jacobians, batched over leading axes (self-calibration, issue 14) ----------------
+# gtsam's conventions: tangent [rotation, translation], right perturbation ``T Exp(xi)``, Exp =
+# Pose3.Expmap (the full SE(3) exponential), ``J_r(xi)`` with ``Exp(xi + d) ~ Exp(xi) Exp(J_r d)``,
+# ``Ad(T) xi`` with ``T Exp(xi) T^-1 = Exp(Ad(T) xi)``. Series below SMALL_ANGLE rad keep every
+# coefficient to ~1e-12 where the closed forms cancel (checked against gtsam: tests).
+
+SMALL_ANGLE = 0.03
+
+
+def hat(w) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices (``skew`` batched)."""
+    w = np.asarray(w, float)
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return K
+
+
+def _series(th, closed, coeffs):
+    """closed(th) where th >= SMALL_ANGLE, else the series sum_k coeffs[k] th^(2k)."""
+    small = th < SMALL_ANGLE
+    ths = np.where(small, 1.0, th)
+    t2 = th * th
+    ser = coeffs[0] + t2 * (coeffs[1] + t2 * coeffs[2])
+    return np.where(small, ser, closed(ths))
+
+
+def _so3_parts(phi):
+    phi = np.asarray(phi, float)
+    th = np.sqrt(np.sum(phi * phi, axis=-1))[..., None, None]
+    K = hat(phi)
+    return th, K, K @ K
+
+
+def so3_exp_batch(phi) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3): Exp of rotation vectors (Rodrigues)."""
+    th, K, K2 = _so3_parts(phi)
+    a = _series(th, lambda t: np.sin(t) / t, (1.0, -1 / 6, 1 / 120))
+    b = _series(th, lambda t: (1 - np.cos(t)) / t**2, (0.5, -1 / 24, 1 / 720))
+    return np.eye(3) + a * K + b * K2
+
+
+def so3_log_batch(R) -> np.ndarray:
+    """(..., 3, 3) -> (..., 3) rotation vectors, accurate near 0 and, through scipy, near pi."""
+    R = np.asarray(R, float)
+    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = np.sqrt(np.sum(w * w, axis=-1))
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    th = np.arctan2(s, c)
+    scale = np.where(th < SMALL_ANGLE, 1.0 + th * th / 6.0 + 7.0 * th**4 / 360.0, th / np.where(s > 0, s, 1.0))
+    out = w * scale[..., None]
+    far = th > np.pi - 1e-3                       # sin(th) ~ 0: the axis from the symmetric part
+    if np.any(far):
+        out[far] = Rotation.from_matrix(R[far]).as_rotvec()
+    return out
+
+
+def so3_jl_batch(phi) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3): the SO(3) left Jacobian (``so3_left_jacobian``, any batch shape)."""
+    th, K, K2 = _so3_parts(phi)
+    a = _series(th, lambda t: (1 - np.cos(t)) / t**2, (0.5, -1 / 24, 1 / 720))
+    b = _series(th, lambda t: (t - np.sin(t)) / t**3, (1 / 6, -1 / 120, 1 / 5040))
+    return np.eye(3) + a * K + b * K2
+
+
+def so3_jl_inv_batch(phi) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3): inverse of the SO(3) left Jacobian."""
+    th, K, K2 = _so3_parts(phi)
+    b = _series(th, lambda t: 1 / t**2 - (1 + np.cos(t)) / (2 * t * np.sin(t)), (1 / 12, 1 / 720, 1 / 30240))
+    return np.eye(3) - 0.5 * K + b * K2
+
+
+def _se3_Q(phi, rho) -> np.ndarray:
+    """The lower-left block of the SE(3) left Jacobian in [rotation, translation] order
+    (Barfoot, State Estimation for Robotics, eq. 7.86)."""
+    th, P, PP = _so3_parts(phi)
+    Rh = hat(rho)
+    c1 = _series(th, lambda t: (t - np.sin(t)) / t**3, (1 / 6, -1 / 120, 1 / 5040))
+    c2 = _series(th, lambda t: (t**2 + 2 * np.cos(t) - 2) / (2 * t**4), (1 / 24, -1 / 720, 1 / 40320))
+    c3 = _series(th, lambda t: (2 * t - 3 * np.sin(t) + t * np.cos(t)) / (2 * t**5), (1 / 120, -1 / 2520, 1 / 120960))
+    PR, RP = P @ Rh, Rh @ P
+    PRP = PR @ P
+    return 0.5 * Rh + c1 * (PR + RP + PRP) + c2 * (PP @ Rh + RP @ P - 3.0 * PRP) + c3 * (PRP @ P + PP @ RP)
+
+
+def se3_exp_batch(xi) -> np.ndarray:
+    """(..., 6) -> (..., 4, 4): gtsam's Pose3.Expmap, any batch shape."""
+    xi = np.asarray(xi, float)
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = so3_exp_batch(xi[..., :3])
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", so3_jl_batch(xi[..., :3]), xi[..., 3:])
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def se3_log_batch(T) -> np.ndarray:
+    """(..., 4, 4) -> (..., 6): gtsam's Pose3.Logmap, any batch shape."""
+    T = np.asarray(T, float)
+    phi = so3_log_batch(T[..., :3, :3])
+    rho = np.einsum("...ij,...j->...i", so3_jl_inv_batch(phi), T[..., :3, 3])
+    return np.concatenate([phi, rho], axis=-1)
+
+
+def se3_jl_batch(xi) -> np.ndarray:
+    """(..., 6) -> (..., 6, 6): SE(3) left Jacobian, ``Exp(xi + d) ~ Exp(J_l d) Exp(xi)``."""
+    xi = np.asarray(xi, float)
+    J = np.zeros(xi.shape[:-1] + (6, 6))
+    Jp = so3_jl_batch(xi[..., :3])
+    J[..., :3, :3] = Jp
+    J[..., 3:, 3:] = Jp
+    J[..., 3:, :3] = _se3_Q(xi[..., :3], xi[..., 3:])
+    return J
+
+
+def se3_jr_batch(xi) -> np.ndarray:
+    """(..., 6) -> (..., 6, 6): SE(3) right Jacobian ``J_r(xi) = J_l(-xi)`` (gtsam's Expmap H)."""
+    return se3_jl_batch(-np.asarray(xi, float))
+
+
+def se3_jr_inv_batch(xi) -> np.ndarray:
+    """(..., 6) -> (..., 6, 6): inverse of the SE(3) right Jacobian (gtsam's Logmap H at Exp(xi))."""
+    m = -np.asarray(xi, float)
+    A = so3_jl_inv_batch(m[..., :3])
+    J = np.zeros(m.shape[:-1] + (6, 6))
+    J[..., :3, :3] = A
+    J[..., 3:, 3:] = A
+    J[..., 3:, :3] = -A @ _se3_Q(m[..., :3], m[..., 3:]) @ A
+    return J
+
+
+def adjoint_batch(T) -> np.ndarray:
+    """(..., 4, 4) -> (..., 6, 6): ``adjoint`` for any batch shape."""
+    T = np.asarray(T, float)
+    R = T[..., :3, :3]
+    Ad = np.zeros(T.shape[:-2] + (6, 6))
+    Ad[..., :3, :3] = R
+    Ad[..., 3:, 3:] = R
+    Ad[..., 3:, :3] = hat(T[..., :3, 3]) @ R
+    return Ad

@@ -1,0 +1,84 @@
+"""Single-frame forms of the SE(3) maths the online estimators run every frame (numpy and Python
+floats): at 4x4 and 6x6 the batched helpers of ``frontends.core.geometry`` spend their time in
+numpy's per-call overhead, not the arithmetic (tests hold these to them)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from frontends.core.geometry import rodrigues9
+
+__all__ = ["exp6", "log6", "adj6", "ad6", "inv4", "jr6_small"]
+
+
+def exp6(xi) -> np.ndarray:
+    """gtsam's Pose3.Expmap of one 6-vector [rotation, translation] -> 4x4."""
+    a, b, c, x, y, z = (float(v) for v in xi)
+    E, J = rodrigues9(a, b, c, True)
+    T = np.empty((4, 4))
+    T[0, :3], T[1, :3], T[2, :3] = E[0:3], E[3:6], E[6:9]
+    T[0, 3] = J[0] * x + J[1] * y + J[2] * z
+    T[1, 3] = J[3] * x + J[4] * y + J[5] * z
+    T[2, 3] = J[6] * x + J[7] * y + J[8] * z
+    T[3] = (0.0, 0.0, 0.0, 1.0)
+    return T
+
+
+def log6(T) -> np.ndarray:
+    """gtsam's Pose3.Logmap of one 4x4 (rotation angle below pi - 1e-3)."""
+    R = T[:3, :3]
+    wx, wy, wz = 0.5 * (R[2, 1] - R[1, 2]), 0.5 * (R[0, 2] - R[2, 0]), 0.5 * (R[1, 0] - R[0, 1])
+    s = math.sqrt(wx * wx + wy * wy + wz * wz)
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    th = math.atan2(s, c)
+    k = 1.0 + th * th / 6.0 + 7.0 * th**4 / 360.0 if th < 0.03 else th / s
+    a, b, cc = wx * k, wy * k, wz * k
+    # J_l^-1 = I - K/2 + beta K², K = hat(phi), K² = phi phi^T - th² I
+    t2 = a * a + b * b + cc * cc
+    beta = 1.0 / 12.0 + t2 / 720.0 if th < 0.03 else 1.0 / t2 - (1.0 + math.cos(th)) / (2.0 * th * math.sin(th))
+    x, y, z = float(T[0, 3]), float(T[1, 3]), float(T[2, 3])
+    pd = a * x + b * y + cc * z
+    kx, ky, kz = b * z - cc * y, cc * x - a * z, a * y - b * x          # phi x p
+    return np.array([a, b, cc, x - 0.5 * kx + beta * (a * pd - t2 * x), y - 0.5 * ky + beta * (b * pd - t2 * y),
+                     z - 0.5 * kz + beta * (cc * pd - t2 * z)])
+
+
+def inv4(T) -> np.ndarray:
+    out = np.empty((4, 4))
+    Rt = T[:3, :3].T
+    out[:3, :3] = Rt
+    out[:3, 3] = -(Rt @ T[:3, 3])
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def _hat(x, y, z) -> np.ndarray:
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def adj6(T) -> np.ndarray:
+    """Ad(T) in [rotation, translation] order."""
+    R = T[:3, :3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = _hat(T[0, 3], T[1, 3], T[2, 3]) @ R
+    return A
+
+
+def ad6(xi) -> np.ndarray:
+    """ad(xi) = [[w^, 0], [v^, w^]]: ``Ad(Exp(xi)) = exp(ad(xi))``, ``ad(a) b = -ad(b) a``."""
+    W = _hat(xi[0], xi[1], xi[2])
+    A = np.zeros((6, 6))
+    A[:3, :3] = W
+    A[3:, 3:] = W
+    A[3:, :3] = _hat(xi[3], xi[4], xi[5])
+    return A
+
+
+def jr6_small(xi) -> np.ndarray:
+    """The SE(3) right Jacobian to second order, ``I - ad/2 + ad²/6`` (error |xi|³/24: 2e-6 at
+    2 degrees), for the Jacobians of a small calibration error."""
+    A = ad6(xi)
+    return np.eye(6) - 0.5 * A + (A @ A) / 6.0
