@@ -30,13 +30,14 @@ covariances the measurements carry, so estimators weigh them as usual. numpy onl
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from frontends.config import ImuNoise
-from frontends.core.geometry import inv_T, make_T, se3_exp, se3_log, so3_left_jacobian
+from frontends.core.geometry import adjoint, inv_T, make_T, se3_exp, se3_log, so3_left_jacobian
 from frontends.core.measurements import Frame, ImuSamples, Skip, TagPose, Twist
 from frontends.sim.trajectory import Trajectory, TrajectorySample
 
@@ -52,6 +53,7 @@ class SimFrames:
     bias: np.ndarray
     tagpose_outlier: np.ndarray
     name: str = "sim"
+    errors: dict = field(default_factory=dict)   # the calibration errors injected (simulate_frames)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -144,6 +146,10 @@ def simulate_frames(
     bias0_sigma: tuple = (0.01, 0.1),
     duration: float | None = None,
     imu_model: str = "increment",
+    T_body_cam_true=None,
+    imu_time_offset_s: float = 0.0,
+    twist_time_offset_s: float = 0.0,
+    imu_per_frame: int = 1,
 ) -> SimFrames:
     """Frames of a flight along ``traj``.
 
@@ -156,6 +162,18 @@ def simulate_frames(
     covariance. require_view: no tag pose when no tag is fully in view (needs ``calib``).
     bias0: initial IMU bias [gyro, accel] (6,), else drawn from N(0, bias0_sigma) (zero when
     noiseless). imu_model: "increment" (default) or "midpoint" (see the module docstring).
+
+    Calibration errors (issue 14; DESIGN.md's conventions), each a deterministic change of the
+    values, so the same seed draws the same noise with and without them: ``T_body_cam_true``,
+    the real camera mount, when the frontends assume ``calib.T_body_cam`` (default: the course
+    mount): the tag pose is then ``X_true S`` and the twist ``Ad(S^-1) xi_true`` with
+    ``S = T_body_cam_true T_body_cam^-1``, what the frontends report through the wrong mount;
+    ``imu_time_offset_s = d``: the IMU samples of frame k cover the true interval
+    [t_{k-1} - d, t_k - d) (stamped [t_{k-1}, t_k)); ``twist_time_offset_s = d`` (with
+    ``twist_instant``): the twist stamped t is the body twist at t - d. ``imu_per_frame``: that
+    many samples over each frame interval (sub-intervals of equal length, each with the
+    increment model): the held samples' O(dt³) position error shrinks with its cube.
+    ``errors`` of the result records what was injected.
     """
     rng = np.random.default_rng(seed)
     imu_noise = imu_noise or ImuNoise()
@@ -178,24 +196,35 @@ def simulate_frames(
     if not imu:
         bias[:] = 0.0
 
-    # IMU samples: see the module docstring ("increment": exact rotation and velocity increments).
+    # IMU samples: see the module docstring ("increment": exact rotation and velocity increments),
+    # over imu_per_frame sub-intervals of each frame interval, from the motion d earlier.
+    n_sub = int(imu_per_frame)
+    if n_sub < 1:
+        raise ValueError(f"simulate_frames: imu_per_frame must be >= 1, got {imu_per_frame!r}")
     if imu and n > 1:
+        if n_sub == 1:
+            ts = t_all
+        else:
+            frac = np.arange(n_sub) / n_sub
+            ts = np.concatenate([(t_all[:-1, None] + frac * dts[:, None]).ravel(), t_all[-1:]])
+        si = s if (n_sub == 1 and not imu_time_offset_s) else traj.sample(ts - imu_time_offset_s)
+        dti = np.diff(ts)
         if imu_model == "increment":
-            phi = Rotation.from_matrix(np.einsum("nji,njk->nik", s.R_world_body[:-1], s.R_world_body[1:])).as_rotvec()
-            true_gyro = phi / dts[:, None]
+            phi = Rotation.from_matrix(np.einsum("nji,njk->nik", si.R_world_body[:-1], si.R_world_body[1:])).as_rotvec()
+            true_gyro = phi / dti[:, None]
             g_world = np.array([0.0, 0.0, -traj.gravity])
-            dv_body = np.einsum("nji,nj->ni", s.R_world_body[:-1], s.v_world[1:] - s.v_world[:-1] - g_world * dts[:, None])
-            true_accel = np.linalg.solve(so3_left_jacobian(phi), dv_body[..., None])[..., 0] / dts[:, None]
+            dv_body = np.einsum("nji,nj->ni", si.R_world_body[:-1], si.v_world[1:] - si.v_world[:-1] - g_world * dti[:, None])
+            true_accel = np.linalg.solve(so3_left_jacobian(phi), dv_body[..., None])[..., 0] / dti[:, None]
         elif imu_model == "midpoint":
-            mid = traj.sample(0.5 * (t_all[1:] + t_all[:-1]))
+            mid = traj.sample(0.5 * (ts[1:] + ts[:-1]) - imu_time_offset_s)
             true_gyro, true_accel = mid.omega_body, mid.accel_body
         else:
             raise ValueError(f"simulate_frames: imu_model must be 'increment' or 'midpoint', got {imu_model!r}")
-        gyro = true_gyro + bias[:-1, :3]
-        accel = true_accel + bias[:-1, 3:]
+        gyro = true_gyro + np.repeat(bias[:-1, :3], n_sub, axis=0)
+        accel = true_accel + np.repeat(bias[:-1, 3:], n_sub, axis=0)
         if not noiseless:
-            gyro = gyro + rng.normal(0, 1, gyro.shape) * (imu_noise.gyro_sigma / np.sqrt(dts))[:, None]
-            accel = accel + rng.normal(0, 1, accel.shape) * (imu_noise.accel_sigma / np.sqrt(dts))[:, None]
+            gyro = gyro + rng.normal(0, 1, gyro.shape) * (imu_noise.gyro_sigma / np.sqrt(dti))[:, None]
+            accel = accel + rng.normal(0, 1, accel.shape) * (imu_noise.accel_sigma / np.sqrt(dti))[:, None]
 
     # Which camera frames survive (the first one always does).
     keep = np.ones(n, bool)
@@ -218,9 +247,16 @@ def simulate_frames(
         if calib is None:
             from frontends.core.calib import Calibration
             calib = Calibration.default()
-        has_pose &= _visible(T_all[idx], calib)
+        seen = calib if T_body_cam_true is None else dataclasses.replace(calib, T_body_cam=np.asarray(T_body_cam_true, float))
+        has_pose &= _visible(T_all[idx], seen)
     xi = np.zeros((m, 6)) if noiseless else rng.normal(0, 1, (m, 6)) @ L_pose.T
-    T_meas = T_all[idx] @ se3_exp(-xi)  # T_true = T_meas Exp(xi)
+    S = None                            # the frontend's body is X_true S (a wrong mount), S = T_bc_true T_bc^-1
+    if T_body_cam_true is not None:
+        if calib is None:
+            from frontends.core.calib import Calibration
+            calib = Calibration.default()
+        S = np.asarray(T_body_cam_true, float) @ inv_T(calib.T_body_cam)
+    T_meas = (T_all[idx] if S is None else T_all[idx] @ S) @ se3_exp(-xi)  # T_true S = T_meas Exp(xi)
     outlier = np.zeros(m, bool)
     if tagpose_outlier > 0 and not noiseless:
         outlier = has_pose & (rng.random(m) < tagpose_outlier)
@@ -232,11 +268,16 @@ def simulate_frames(
     C_tw = np.diag([twist_sigma[0] ** 2] * 3 + [twist_sigma[1] ** 2] * 3)
     L_tw = np.linalg.cholesky(C_tw)
     if twist_instant:
-        v_body = np.einsum("nji,nj->ni", s.R_world_body, s.v_world)
-        tw_true = np.concatenate([s.omega_body, v_body], axis=1)[idx[1:]]
+        st = s if not twist_time_offset_s else traj.sample(t_all - twist_time_offset_s)
+        v_body = np.einsum("nji,nj->ni", st.R_world_body, st.v_world)
+        tw_true = np.concatenate([st.omega_body, v_body], axis=1)[idx[1:]]
     else:
+        if twist_time_offset_s:
+            raise ValueError("simulate_frames: twist_time_offset_s needs instantaneous twists (twist_instant=True)")
         rel = inv_T(T_all[idx[:-1]]) @ T_all[idx[1:]]
         tw_true = se3_log(rel) / np.diff(t_all[idx])[:, None]
+    if S is not None:                     # seen through the wrong mount: Ad(S^-1) xi (exact for relative motion)
+        tw_true = tw_true @ adjoint(inv_T(S)).T
     tw_noise = np.zeros_like(tw_true) if noiseless else rng.normal(0, 1, tw_true.shape) @ L_tw.T
     tw_meas = tw_true + tw_noise
     has_twist = np.ones(m, bool)
@@ -261,9 +302,12 @@ def simulate_frames(
         ims = None
         if imu and j > 0:
             a, b = idx[j - 1], k  # packets a..b-1 cover [t_a, t_b)
-            ims = ImuSamples(float(t_all[a]), float(t_all[b]), t_all[a:b], gyro[a:b], accel[a:b])
+            ims = ImuSamples(float(t_all[a]), float(t_all[b]), ts[a * n_sub:b * n_sub], gyro[a * n_sub:b * n_sub],
+                             accel[a * n_sub:b * n_sub])
         frames.append(Frame(k=j, t=float(t_all[k]), tag_pose=tag, twist=tw, imu=ims, skipped=tuple(skipped)))
 
     truth = traj.sample(t_all[idx])
-    return SimFrames(frames, truth, bias[idx], outlier, name=traj.name)
+    errors = {"T_body_cam_true": None if T_body_cam_true is None else np.asarray(T_body_cam_true, float),
+              "imu_time_offset_s": float(imu_time_offset_s), "twist_time_offset_s": float(twist_time_offset_s)}
+    return SimFrames(frames, truth, bias[idx], outlier, name=traj.name, errors=errors)
 
