@@ -28,11 +28,13 @@ from graph.estimators.settings import (
     EkfSettings,
     MotionSettings,
     PriorSettings,
+    SelfCalSettings,
     SmootherSettings,
 )
 
 SECTIONS = {"tagpose": TagPoseConfig, "flow": FlowConfig, "imu": ImuNoise, "noise": MeasurementNoise,
-            "prior": PriorSettings, "motion": MotionSettings, "smoother": SmootherSettings, "ekf": EkfSettings}
+            "prior": PriorSettings, "motion": MotionSettings, "smoother": SmootherSettings, "ekf": EkfSettings,
+            "selfcal": SelfCalSettings}
 # keys that moved (the message says where to)
 MOVED = {f"{s}.{a}": f"{b}" for s in ("smoother", "ekf") for a, b in (
     ("const_vel_accel_sigma", "motion.accel_sigma"), ("const_vel_alpha_sigma", "motion.alpha_sigma"),
@@ -48,6 +50,7 @@ class Config(FrontendConfig):
     motion: MotionSettings = field(default_factory=MotionSettings)
     smoother: SmootherSettings = field(default_factory=SmootherSettings)
     ekf: EkfSettings = field(default_factory=EkfSettings)
+    selfcal: SelfCalSettings = field(default_factory=SelfCalSettings)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "config") -> "Config":

@@ -44,6 +44,7 @@ class TrajectoryEstimate:
     v_world: np.ndarray
     cov: np.ndarray | None = None
     bias: np.ndarray | None = None
+    calibration: object = None     # the estimator's CalibEstimate (graph.estimators.calibration), if it calibrated
 
     def __len__(self) -> int:
         return int(self.t.size)

@@ -65,3 +65,35 @@ class EkfSettings:
     use_twist_omega: bool = setting(True)                              # fuse the twist's angular rate too
     gate_chi2_p: float = setting(0.0, 0, 0.5)                          # 0: no gate; else the chi-square tail
     gate_reinit_after: int = setting(10, 1, 1000000)                   # rejected pose updates that re-initialise
+
+
+@dataclass
+class SelfCalSettings:
+    """Self-calibration (issue 14): which parts of the calibration the estimators estimate, and
+    the priors around the given calibration (``flight.calib``: the defaults, the log's own,
+    ``[calibration]``, ``--calib``). Each part is on by default where the log can tell it: the
+    mount ``T_body_cam`` and ``time_offset_imu_s`` need an IMU (the IMU is what sees the true
+    body), ``time_offset_twist_s`` a log of vision estimates (instantaneous twists, no IMU).
+    The start-up estimate (cross-correlation over the first ``startup_s``; ``calibration.startup``)
+    seeds the time offset and re-cuts the IMU samples with it, so the estimators refine a small
+    residual; its prior is then ``startup_sigma_scale`` times its own sigma (at least
+    ``startup_sigma_floor_s``) instead of the ``*_offset_sigma`` around the given offset.
+    What is estimated is always reported (metrics.json, with its sigma); a part -- the mount's
+    rotation, its translation, the offset -- changes the trajectory only where the flight shows it
+    differs from the given value (``apply_p``): on a flight whose calibration is right, the
+    estimators give today's trajectory, with covariances that still carry the calibration's
+    uncertainty (``graph.estimators.calibration.plan``)."""
+    mount: bool = setting(True)                                        # estimate T_body_cam (IMU logs)
+    imu_offset: bool = setting(True)                                   # estimate time_offset_imu_s (IMU logs)
+    twist_offset: bool = setting(True)                                 # estimate time_offset_twist_s (vision logs)
+    mount_rot_sigma: float = setting(0.02, 0, 1.0, lo_open=True)       # rad per axis: prior of the mount rotation
+    mount_pos_sigma: float = setting(0.01, 0, 1.0, lo_open=True)       # m per axis: prior of the mount translation
+    imu_offset_sigma: float = setting(0.05, 0, 1.0, lo_open=True)      # s: prior of time_offset_imu_s (no start-up)
+    twist_offset_sigma: float = setting(0.05, 0, 1.0, lo_open=True)    # s: prior of time_offset_twist_s (no start-up)
+    startup: bool = setting(True)                                      # seed the offsets by cross-correlation
+    startup_s: float = setting(5.0, 0.5, 3600)                         # s of flight the start-up reads
+    startup_sigma_scale: float = setting(3.0, 1.0, 100)                # prior sigma / the start-up's own sigma
+    startup_sigma_floor_s: float = setting(0.003, 0, 1.0, lo_open=True)  # s: least prior sigma after a start-up
+    max_offset_s: float = setting(0.15, 0.001, 1.0)                    # s: the lags the start-up searches
+    apply_p: float = setting(0.01, 0, 0.5)                             # a part is applied to the trajectory only
+    #   when it differs from the given one at this significance (chi-square tail; 0: always); see plan.py
