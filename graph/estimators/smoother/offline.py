@@ -108,12 +108,18 @@ def batch_graph(frames, config: Config, has_imu: bool = True):
 
 
 def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bool = True,
-                   method: str = "batch", with_cov: bool = True) -> TrajectoryEstimate:
+                   method: str = "batch", with_cov: bool = True, plan=None) -> TrajectoryEstimate:
     """Smooth a whole recorded flight: ``method='batch'`` (Levenberg-Marquardt on the full graph,
     marginals from ``gtsam.Marginals``) or ``'isam2'`` (the online smoother run to the end, then
-    iterated to convergence). Both build the same graph and agree to well under 1 mm / 0.05 deg."""
+    iterated to convergence). Both build the same graph and agree to well under 1 mm / 0.05 deg.
+    plan: the run's self-calibration (``graph.estimators.calibration.plan``); when it estimates
+    something, the batch smoother with the calibration (``smoother.calibrated``), whose estimate
+    is the result's ``calibration``."""
     config = config or Config()
     frames = list(frames)
+    if plan is not None and plan.active and method == "batch":
+        from graph.estimators.smoother.calibrated import smooth_offline_calib
+        return smooth_offline_calib(frames, config, plan, has_imu, with_cov=with_cov)[0]
     if method == "isam2":
         sm = Smoother(config, calib, has_imu, mode="online", online_cov=False)
         for f in frames:

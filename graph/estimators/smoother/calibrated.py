@@ -1,0 +1,392 @@
+"""The offline smoother with self-calibration: the camera mount and the time offset as one
+calibration vector ``C(0) = c`` (``graph.estimators.calibration``) in the whole flight's graph.
+
+The graph is today's (``offline.batch_graph``: priors, IMU / motion factors, initial values from
+each frame's tag pose) with the measurement factors replaced:
+
+- image + IMU logs: every frame's tag pose and flow twist become one linear factor on
+  (X(k-1), X(k), c) (``calib_factors``): ``z = X Exp(delta xi) S(m)`` and the twist through the
+  same S, the states on the IMU's clock (true time t_k - delta); the trajectory written out is
+  moved back to the stamps, ``X(t_k) = X_k Exp(delta xi_k)``, ``v + delta a`` (``shift_state``),
+  with the cross-covariance of the state and delta;
+- vision-estimate logs: the tag pose stays native; each twist is attached to the two states that
+  bracket ``t - d`` (``calib_factors.delayed_twist_factors``); the mount is not observable.
+
+Solving: Levenberg-Marquardt on the native factors plus the linear ones; the linear ones are then
+relinearised at the solution and LM runs again, until c moves by less than ``tol`` times its
+prior sigma (each round's LM starts from the last solution: a few iterations). Marginals:
+``arrow_marginals``, the O(n) recursion of the chain's block-tridiagonal information with the
+border of the global c (``offline._chain_marginals`` generalised), exact at the solution.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from graph.config import Config
+from graph.estimators.base import State, TrajectoryEstimate
+from frontends.core.geometry import se3_exp_batch
+from graph.estimators.calibration.models import shift_state
+from graph.estimators.smoother import calib_factors as cf
+from graph.estimators.smoother import models as noise
+from graph.estimators.smoother.factors import _Builder
+from graph.estimators.smoother.offline import _SLOT, _inv_spd
+
+__all__ = ["smooth_offline_calib", "arrow_marginals", "rate_function"]
+
+
+class _RecordingBuilder(_Builder):
+    """Today's builder, but the frame's measurements are recorded (IMU logs: all of them;
+    vision logs: the twist) for the calibration factors instead of being added."""
+
+    def __init__(self, config, has_imu, kind: str):
+        super().__init__(config, has_imu)
+        self.kind = kind
+        self.records: list = []          # (state index, frame, dt)
+
+    def _measurements(self, g, i, frame, dt):
+        self.records.append((i, frame, dt))
+        if self.kind == "twist" and frame.tag_pose is not None:
+            super()._measurements(g, i, dataclasses.replace(frame, twist=None), dt)
+
+
+def _batch(frames, config, has_imu, kind):
+    b = _RecordingBuilder(config, has_imu, kind)
+    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    key = np.full(len(frames), -1)
+    n, prev, t_prev = 0, None, None
+    for row, f in enumerate(frames):
+        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
+        if built is None:
+            continue
+        g, vals, prev = built
+        graph.push_back(g)
+        init.insert(vals)
+        key[row], t_prev, n = n, f.t, n + 1
+    return graph, init, key, n, b.records
+
+
+def rate_function(frames, field: str = "gyro", half_window: int = 1):
+    """A rate of the frames' held IMU samples at any time (the frames' stamps): piecewise linear
+    through the samples' midpoints after a local straight-line fit over 2 half_window + 1 samples.
+    Why smoothed, and by so little: the flow twist's offset column is the change of the body twist
+    over one frame, and white gyro noise in that regressor shrinks the offset towards zero (errors
+    in variables: -3 ms for a 3 ms residual on flights with 2 mm tag poses and raw samples); three
+    samples remove that (errors within their sigma), while a fit over seven biased a noiseless
+    flight's offset by 0.1 ms (the lag of a line through a curved rate) against 0.02 ms here."""
+    tm, val = [], []
+    for f in frames:
+        imu = f.imu
+        if imu is None:
+            continue
+        ends = np.r_[imu.t[1:], imu.t1]
+        tm.append(0.5 * (imu.t + ends))
+        val.append(getattr(imu, field))
+    if not tm:
+        return None
+    tm, val = np.concatenate(tm), np.concatenate(val)
+    if half_window > 0 and len(tm) > 2 * half_window + 1:
+        val = _moving_line(val, half_window)
+    return lambda t: np.column_stack([np.interp(t, tm, val[:, j]) for j in range(3)])
+
+
+def _moving_line(x, h: int) -> np.ndarray:
+    """The value at each sample of a straight line fitted over the 2h+1 samples around it (a
+    first-order Savitzky-Golay filter: in the interior the centred mean; at the ends the line
+    through the first / last 2h+1 samples)."""
+    n = len(x)
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    w = 2 * h + 1
+    out = x.copy()
+    out[h:n - h] = (c[w:] - c[:-w]) / w
+    k = np.arange(w) - h
+    for sl, centre in ((slice(0, w), h), (slice(n - w, n), n - h - 1)):
+        seg = x[sl]
+        mean = seg.mean(axis=0)
+        slope = (k[:, None] * (seg - mean)).sum(axis=0) / np.sum(k * k)
+        idx = np.arange(sl.start, sl.stop)
+        ends = idx[:h] if centre == h else idx[-h:]
+        out[ends] = mean + slope[None] * (ends - centre)[:, None]
+    return out
+
+
+def _states(values, n):
+    P = gtsam.utilities.extractPose3(values)[:n]
+    T = np.zeros((n, 4, 4))
+    T[:, :3, :3] = P[:, :9].reshape(n, 3, 3)
+    T[:, :3, 3] = P[:, 9:]
+    T[:, 3, 3] = 1.0
+    v = gtsam.utilities.extractVectors(values, "v")[:n]
+    b = np.array([noise.from_gtsam_bias(values.atConstantBias(B(i))) for i in range(n)])
+    return T, np.ascontiguousarray(v), b
+
+
+def _lm(graph, init, iters: int, rel_tol: float, info: dict | None = None):
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(iters)
+    p.setRelativeErrorTol(rel_tol)
+    p.setAbsoluteErrorTol(1e-12)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, init, p)
+    out = opt.optimize()
+    if info is not None:
+        info.setdefault("lm_iterations", []).append(int(opt.iterations()))
+    return out
+
+
+def _with(native, factors) -> gtsam.NonlinearFactorGraph:
+    """native's factors (shared, not copied) and the given ones."""
+    g = gtsam.NonlinearFactorGraph()
+    g.push_back(native)
+    for f in factors:
+        g.add(f)
+    return g
+
+
+class _Problem:
+    """The calibration factors of one flight, rebuilt at any linearisation point."""
+
+    def __init__(self, frames, config, plan, has_imu, state_t, records):
+        self.plan, self.lay, self.has_imu = plan, plan.layout, has_imu
+        self.T0 = plan.T0
+        self.huber_k = config.smoother.huber_k
+        self.state_t = np.asarray(state_t, float)
+        self.gyro = rate_function(frames, "gyro") if has_imu else None
+        self.accel = rate_function(frames, "accel") if has_imu else None
+        self.g_world = np.array([0.0, 0.0, -config.imu.gravity])
+        if plan.kind == "imu":
+            self.rec = cf.FrameRecords.build(records, config.smoother.use_twist)
+        else:
+            self.twists = [(f.twist.t1, f.twist.omega_body, f.twist.v_body, i) for i, f, _ in records
+                           if f.twist is not None and config.smoother.use_twist]
+            cov = next((f.twist.cov for _, f, _ in records if f.twist is not None), np.eye(6))
+            self.W_w = cf.whiteners(cov[None, :3, :3])[0]
+            self.W_v = cf.whiteners(cov[None, 3:, 3:])[0]
+
+    def xi(self, T, v, bias, delta):
+        """Body twists of the states over the shift delta to the image: ``[omega; R^T v]`` at the
+        shift's midpoint -- omega from the smoothed gyro there, the velocity moved there by the
+        accelerometer (``v + a delta / 2``: the shift's position then errs by O(delta³), not by
+        a delta² / 2, ~0.02 mm at 3 m/s² and 4 ms)."""
+        tm = self.state_t + 0.5 * delta
+        om = self.gyro(tm) - bias[:, :3]
+        R = T[:, :3, :3]
+        a_w = np.einsum("nij,nj->ni", R, self.accel(tm) - bias[:, 3:]) + self.g_world
+        return np.concatenate((om, np.einsum("nji,nj->ni", R, v + 0.5 * delta * a_w)), axis=1)
+
+    def factors(self, values, n, container: bool = False):
+        """The calibration factors at values -> (factors, their cost there): JacobianFactors (a
+        Gauss-Newton step) or, with container, LinearContainerFactors (for LM)."""
+        c = np.asarray(values.atVector(cf.KEY_C), float)
+        T, v, bias = _states(values, n)
+        if self.plan.kind == "imu":
+            _, d = self.lay.split(c)
+            rows = cf.frame_rows(self.rec, T, self.xi(T, v, bias, d), self.lay, self.T0, c, self.huber_k)
+            cost = cf.rows_cost(rows, self.huber_k)
+            if not container:
+                return cf.jacobian_factors(rows), cost
+            poses = {}
+            for i, r in rows.items():
+                poses[i] = values.atPose3(X(i))
+                if r[0] is not None:
+                    poses[i - 1] = values.atPose3(X(i - 1))
+            return cf.jacobian_factors(rows, poses, c), cost
+        d = float(c[self.lay.i_d])
+        # no IMU: the gyro-bias slot is minus the body rate
+        return cf.delayed_twist_factors(self.twists, self.state_t, v, bias[:, :3], T[:, :3, :3], d, self.lay,
+                                        self.W_w, self.W_v, container)
+
+
+def _gauss_newton(native, prob, values, n, sig, tol: float, max_iters: int, info):
+    """Gauss-Newton on the whole problem, every factor linearised anew at each iterate (the
+    calibration factors by us, the native ones by gtsam): -> (values, the linearised graph at
+    them) when it converged, or (values, None) when a step raised the cost (the caller then
+    falls back on Levenberg-Marquardt from there)."""
+    cost_prev, converged, prev = np.inf, False, values
+    for it in range(max_iters + 1):
+        facs, cost_c = prob.factors(values, n)
+        gfg = native.linearize(values)
+        for f in facs:
+            gfg.push_back(f)
+        cost = native.error(values) + cost_c
+        if info is not None:
+            info.setdefault("cost", []).append(float(cost))
+        # (the calibration rows leave out the held twist's velocity and bias columns, so a step
+        # near the optimum can raise the cost by a few 1e-6 of it: that is convergence too)
+        if cost > cost_prev * (1.0 + 1e-4) + 1e-9:
+            return prev, None                      # a step that raised the cost: not converging
+        if it == max_iters or (converged and cost > cost_prev * (1.0 - 1e-6) - 1e-9):
+            break                                  # the last step moved nothing the cost can see
+        delta = gfg.optimize()
+        converged = bool(np.all(np.abs(np.asarray(delta.at(cf.KEY_C))) / sig < tol)
+                         and float(np.max(np.abs(delta.vector()))) < 1e-4)
+        prev, cost_prev = values, cost
+        values = values.retract(delta)
+        if info is not None:
+            info["gn_iterations"] = it + 1
+    return values, gfg
+
+
+def smooth_offline_calib(frames, config: Config | None = None, plan=None, has_imu: bool = True,
+                         with_cov: bool = True, tol: float = 0.02, max_rounds: int = 12, info: dict | None = None):
+    """The whole flight with the calibration -> (TrajectoryEstimate at the frame stamps,
+    CalibEstimate). tol: stop when no component of c moves by more than tol times its prior
+    sigma in a Gauss-Newton step (and no state by more than 1e-4); max_rounds: of those steps.
+    info (optional dict): gn_iterations, cost per iterate, lm_iterations (a fallback), solve_s,
+    cov_s."""
+    config = config or Config()
+    frames = list(frames)
+    t0 = time.perf_counter()
+    t_all = np.array([f.t for f in frames], float)
+    graph, init, key, n, records = _batch(frames, config, has_imu, plan.kind)
+    out = TrajectoryEstimate.empty("smoother", t_all, with_cov=with_cov, with_bias=has_imu)
+    if n == 0:
+        out.calibration = plan.prior_estimate()
+        return out, out.calibration
+    state_t = t_all[key >= 0]
+    prob = _Problem(frames, config, plan, has_imu, state_t, records)
+    graph.add(cf.calib_prior(plan))
+    init.insert(cf.KEY_C, vector=np.asarray(plan.prior_mean, float))
+    native = graph
+    sig = np.asarray(plan.prior_sigma, float)
+    values, lin = _gauss_newton(native, prob, init, n, sig, tol, max_rounds, info)
+    if lin is None:
+        # a Gauss-Newton step raised the cost (a poor start): Levenberg-Marquardt on the native
+        # factors and the calibration factors linearised at the last point, relinearised between
+        # rounds, then Gauss-Newton again from the result
+        for r in range(max_rounds):
+            facs, _ = prob.factors(values, n, container=True)
+            new = _lm(_with(native, facs), values, 100 if r == 0 else 5, 1e-6, info)
+            step = np.abs(np.asarray(new.atVector(cf.KEY_C)) - np.asarray(values.atVector(cf.KEY_C))) / sig
+            values = new
+            if np.all(step < tol):
+                break
+        values, lin = _gauss_newton(native, prob, values, n, sig, tol, 2, info)
+        if lin is None:
+            facs, _ = prob.factors(values, n)
+            lin = native.linearize(values)
+            for f in facs:
+                lin.push_back(f)
+    t_solve = time.perf_counter() - t0
+    marg = arrow_marginals(lin, values, n) if with_cov else None
+    c = np.asarray(values.atVector(cf.KEY_C), float)
+    calib = plan.estimate(c, marg[1] if marg is not None else None)
+    if info is not None:
+        info.update(solve_s=t_solve, cov_s=time.perf_counter() - t0 - t_solve)
+    T, v, bias = _states(values, n)
+    cov = marg[0] if marg is not None else None
+    if marg is not None:
+        # the parts not significantly different from the given calibration: the trajectory
+        # conditioned on the given values (plan.conditioned), the joint covariance kept
+        c, b, w, _ = plan.conditioned(c, marg[1])
+        if len(b):
+            dx = marg[2][:, :, b] @ w
+            T = T @ se3_exp_batch(dx[:, :6])
+            v = v + dx[:, 6:9]
+    _, delta = plan.layout.split(c)
+    if plan.kind == "imu" and plan.layout.offset:
+        om = prob.gyro(state_t + 0.5 * delta) - bias[:, :3]
+        a_w = np.einsum("nij,nj->ni", T[:, :3, :3], prob.accel(state_t + 0.5 * delta) - bias[:, 3:]) + prob.g_world
+        i_d = plan.layout.i_d
+        T, v, cov = shift_state(T, v, om, a_w, delta, cov, None if marg is None else marg[1][i_d, i_d],
+                                None if marg is None else marg[2][:, :, i_d])
+    rows = np.flatnonzero(key >= 0)
+    idx = key[rows]
+    out.p_world_body[rows] = T[idx, :3, 3]
+    out.R_world_body[rows] = T[idx, :3, :3]
+    out.v_world[rows] = v[idx]
+    if cov is not None and out.cov is not None:
+        out.cov[rows] = cov[idx]
+    if has_imu and out.bias is not None:
+        out.bias[rows] = bias[idx]
+    out.calibration = calib
+    return out, calib
+
+
+_GLOBAL = ord("c")
+
+
+def arrow_marginals(gfg, values, n: int):
+    """Marginals of a chain of 15-dim states (X, V, B; factors on consecutive states) with a
+    global vector variable c linked to any of them: the Hessian is block tridiagonal with a
+    dense border. Forward Schur complements of the chain carry the border along, the Schur
+    complement onto c gives its marginal, and the backward (RTS-like) recursion of the chain is
+    corrected by the border: ``Sigma_ii = (A^-1)_ii + Y_i S^-1 Y_i^T``, ``Y = A^-1 B``.
+
+    Returns (cov9 (n, 9, 9) [rot, pos, vel], cov_c, cross (n, 9, dim c)), or None when the graph
+    is not of that shape. gfg: the graph linearised at values (a GaussianFactorGraph)."""
+    gdim = int(np.asarray(values.atVector(cf.KEY_C)).size)
+    D = np.zeros((n, 15, 15))
+    U = np.zeros((max(n - 1, 0), 15, 15))
+    Bd = np.zeros((n, 15, gdim))
+    G = np.zeros((gdim, gdim))
+    cache = {}
+    for j in range(gfg.size()):
+        f = gfg.at(j)
+        if f is None:
+            continue
+        parts, o = [], 0          # (state index or -1 for c, slot offset, dim, column in f)
+        for k in f.keys():
+            p = cache.get(k)
+            if p is None:
+                sym = gtsam.Symbol(k)
+                if sym.chr() == _GLOBAL:
+                    p = (-1, 0, gdim)
+                else:
+                    slot = _SLOT.get(sym.chr())
+                    if slot is None or sym.index() >= n:
+                        return None
+                    p = (int(sym.index()), slot[0], slot[1])
+                cache[k] = p
+            parts.append((*p, o))
+            o += p[2]
+        idx = [p[0] for p in parts if p[0] >= 0]
+        if idx and max(idx) - min(idx) > 1:
+            return None
+        info = f.information()
+        for p in parts:
+            ip = slice(p[3], p[3] + p[2])
+            for q in parts:
+                blk = info[ip, q[3]:q[3] + q[2]]
+                if p[0] >= 0 and q[0] >= 0:
+                    if p[0] == q[0]:
+                        D[p[0], p[1]:p[1] + p[2], q[1]:q[1] + q[2]] += blk
+                    elif q[0] == p[0] + 1:
+                        U[p[0], p[1]:p[1] + p[2], q[1]:q[1] + q[2]] += blk
+                elif p[0] >= 0:
+                    Bd[p[0], p[1]:p[1] + p[2]] += blk
+                elif q[0] < 0:
+                    G += blk
+    Sinv = np.empty_like(D)
+    bp = np.empty_like(Bd)
+    for i in range(n):
+        if i:
+            L = U[i - 1].T @ Sinv[i - 1]
+            S = D[i] - L @ U[i - 1]
+            bp[i] = Bd[i] - L @ bp[i - 1]
+        else:
+            S, bp[0] = D[0], Bd[0]
+        ok, Sinv[i] = _inv_spd(S)
+        if not ok:
+            return None
+    Y = np.empty_like(Bd)
+    Y[n - 1] = Sinv[n - 1] @ bp[n - 1]
+    for i in range(n - 2, -1, -1):
+        Y[i] = Sinv[i] @ (bp[i] - U[i] @ Y[i + 1])
+    ok, Sg = _inv_spd(G - np.einsum("nij,nik->jk", Bd, Y))
+    if not ok:
+        return None
+    out = np.empty((n, 9, 9))
+    cross = np.empty((n, 9, gdim))
+    Sig = Sinv[n - 1]
+    for i in range(n - 1, -1, -1):
+        if i < n - 1:
+            Gm = Sinv[i] @ U[i]
+            Sig = Sinv[i] + Gm @ Sig @ Gm.T
+        Yi = Y[i][:9]
+        out[i] = Sig[:9, :9] + Yi @ Sg @ Yi.T
+        cross[i] = -Yi @ Sg
+    return 0.5 * (out + np.swapaxes(out, 1, 2)), 0.5 * (Sg + Sg.T), cross
