@@ -29,6 +29,7 @@ class RunResult:
     frontend_timings: dict = field(default_factory=dict)   # stage -> per-frame seconds
     frontend_frame_s: list = field(default_factory=list)   # all frontends, per frame
     use_detection: bool = False                             # tags were detected in the images
+    calibration: dict = field(default_factory=dict)         # self-calibration: plan, estimates, histories
 
 
 def vision_state(frame) -> State | None:
@@ -61,11 +62,13 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     given = None if frames is None else list(frames)
     config = config or Config()
     names = select(estimators, mode)
-    online = {n: REGISTRY[n].make(config, flight) for n in names if REGISTRY[n].make is not None}
-    states = {n: [] for n in online}
-    lat = {n: [] for n in online}
+    makers = {n: REGISTRY[n].make for n in names if REGISTRY[n].make is not None}
+    online: dict = {}
+    states = {n: [] for n in makers}
+    lat = {n: [] for n in makers}
     vision = []
     frames = []
+    cal = _Calibrating(config, flight, given)
     warm_s = 0.0
     if given is None and flight.vision is None:    # tag pose and flow to run: their kernels
         from frontends.pipeline import warm_up
@@ -83,13 +86,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         pipe, it = None, iter(given)
     n_total = len(flight) if given is None else len(given)
     front_s = []
-    while True:
-        t0 = time.perf_counter()
-        try:
-            frame = next(it)
-        except StopIteration:
-            break
-        front_s.append(time.perf_counter() - t0)
+    def feed(frame):
         frames.append(frame)
         vision.append(vision_state(frame))
         for n, est in online.items():
@@ -98,6 +95,25 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
             states[n].append(s)
         if progress is not None:
             progress("online", len(frames), n_total)
+
+    while True:
+        t0 = time.perf_counter()
+        try:
+            frame = next(it)
+        except StopIteration:
+            break
+        ready = cal.take(frame)           # the start-up window's frames wait for its estimate
+        front_s.append(time.perf_counter() - t0)
+        if ready is not None:
+            if not online and makers:
+                online = {n: _make(mk, config, flight, cal.plan) for n, mk in makers.items()}
+            for f in ready:
+                feed(f)
+    if cal.plan is None:                  # a flight shorter than the start-up window
+        ready = cal.finish()
+        online = {n: _make(mk, config, flight, cal.plan) for n, mk in makers.items()}
+        for f in ready:
+            feed(f)
     t_online = time.perf_counter() - t_start
     t = np.array([f.t for f in frames])
     estimates = {}
@@ -112,7 +128,8 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         if progress is not None:
             progress("offline", 0, 1)
         t0 = time.perf_counter()
-        estimates["smoother"] = smooth_offline(frames, config, calib=flight.calib, has_imu=flight.has_imu)
+        estimates["smoother"] = smooth_offline(frames, config, calib=flight.calib, has_imu=flight.has_imu,
+                                               plan=cal.plan)
         estimates["smoother"].name = "smoother"
         timing["offline_s"] = time.perf_counter() - t0
         if progress is not None:
@@ -124,7 +141,92 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     timing["flight_duration_s"] = dur
     timing["real_time_factor_online"] = dur / t_online if t_online > 0 else float("inf")
     ordered = {n: estimates[n] for n in REGISTRY if n in estimates}
+    timing.update(cal.timing)
     return RunResult(flight, ordered, frames, timing, lat,
                      {n: getattr(e, "stats", {}) for n, e in online.items()},
                      {k: list(v) for k, v in getattr(pipe, "timings", {}).items()},
-                     front_s, bool(getattr(pipe, "use_detection", False)))
+                     front_s, bool(getattr(pipe, "use_detection", False)),
+                     calibration=cal.results(ordered, online))
+
+
+def _make(make, config, flight, plan):
+    return make(config, flight, plan)
+
+
+class _Calibrating:
+    """The run's self-calibration plan (``graph.estimators.calibration``): the frames of the
+    start-up window are held until its time offset is estimated (the start-up of a visual-inertial
+    estimator: they are then fed to the estimators at once), and every frame's IMU samples are
+    cut anew with the offset it found, so all estimators see the same frames."""
+
+    def __init__(self, config, flight, given):
+        from graph.estimators.calibration.startup import needs_startup
+        self.config, self.flight, self.given = config, flight, given
+        self.settings = config.selfcal
+        self.kind = needs_startup(self.settings, flight)
+        self.plan = None
+        self.buffer: list = []
+        self.stream = None
+        self.t_prev = None
+        self.timing: dict = {}
+        if not self.kind:
+            self._start()
+
+    def _start(self) -> list:
+        from graph.estimators.calibration.plan import plan_for
+        from graph.estimators.calibration.startup import recut_imu, recut_stream, startup_estimate
+        t0 = time.perf_counter()
+        fl = self.flight
+        startup = startup_estimate(self.kind, self.buffer, self.settings) if self.kind else None
+        self.plan = plan_for(self.settings, fl.calib, fl.has_imu, fl.vision is not None, startup)
+        ready = self.buffer
+        shift = self.plan.applied_imu_offset_s - fl.calib.time_offset_imu_s if self.plan.kind == "imu" else 0.0
+        if shift:
+            self.stream = recut_stream(fl, self.given or ready, shift, self.given is not None)
+            if self.stream is not None:
+                ready = recut_imu(ready, self.stream)
+        self.buffer = []
+        self.timing["calibration_startup_s"] = time.perf_counter() - t0
+        if startup is not None:
+            log.info("calibration start-up: %s %.1f +- %.1f ms over the first %.1f s (%s)",
+                     "time_offset_imu_s (residual)" if self.kind == "imu" else "time_offset_twist_s",
+                     1e3 * startup["offset_s"], 1e3 * startup["sigma_s"], startup["window_s"], startup["what"])
+        return ready
+
+    def take(self, frame):
+        """The frames ready for the estimators after this one (None while the window fills)."""
+        if self.plan is None:
+            self.buffer.append(frame)
+            if frame.t - self.buffer[0].t < self.settings.startup_s:
+                return None
+            ready = self._start()
+        else:
+            ready = [self._recut(frame) if self.stream is not None else frame]
+        if ready:
+            self.t_prev = ready[-1].t
+        return ready
+
+    def _recut(self, frame):
+        import dataclasses
+        if frame.imu is None or self.t_prev is None:
+            return frame
+        imu, _ = self.stream.between(self.t_prev, frame.t)
+        return dataclasses.replace(frame, imu=imu)
+
+    def finish(self) -> list:
+        return self._start()
+
+    def results(self, estimates: dict, online: dict) -> dict:
+        """{"plan", "estimates": {name: CalibEstimate}, "histories": {name: CalibHistory}}."""
+        plan = self.plan
+        if plan is None or not plan.active:
+            return {"plan": plan, "estimates": {}, "histories": {}}
+        est, hist = {}, {}
+        for name, e in estimates.items():
+            if getattr(e, "calibration", None) is not None:
+                est[name] = e.calibration
+        for name, o in online.items():
+            if hasattr(o, "calibration") and callable(o.calibration):
+                est[name] = o.calibration()
+                hist[name] = o.calibration_history()
+        return {"plan": plan, "estimates": est, "histories": hist}

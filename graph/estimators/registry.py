@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class EstimatorSpec:
@@ -19,19 +21,24 @@ class EstimatorSpec:
     online: bool                  # fed frame by frame by the runner (else it smooths the whole flight)
     default: bool                 # run by ``tagsmooth run`` when no --estimators is given
     help: str
-    make: Callable | None = None  # (config, flight) -> Estimator, for the online ones (vision has none)
+    make: Callable | None = None  # (config, flight, plan=None) -> Estimator, for the online ones (vision has
+    #                               none); plan: the run's self-calibration (graph.estimators.calibration.plan)
 
 
 def _ekf(variant: str, name: str):
-    def make(config, flight):
-        from graph.estimators.ekf.filter import Ekf
+    def make(config, flight, plan=None):
         cfg = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant=variant))
+        if plan is not None and plan.active:          # self-calibration: the augmented state
+            from graph.estimators.ekf.calibrated import CalibEkf
+            period = float(np.median(np.diff(flight.t))) if len(flight) > 1 else 0.02
+            return CalibEkf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name, plan=plan, frame_period_s=period)
+        from graph.estimators.ekf.filter import Ekf
         return Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name)
     return make
 
 
 def _smoother(mode: str):
-    def make(config, flight):
+    def make(config, flight, plan=None):
         from graph.estimators.smoother.online import Smoother
         return Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode)
     return make

@@ -187,15 +187,7 @@ class Ekf:
                 self.stats["latency_s"].append(time.perf_counter() - t0)
                 self._states.append((float(frame.t), self.x.copy(), self.P.copy()))
                 return
-            parts = []
-            if self.variant == "filter1" and frame.tag_pose is not None:
-                parts.append(self._pose_part(frame.tag_pose))
-            tw = frame.twist if self.use_twist else None
-            if tw is not None:
-                # A twist averaged over [t0, t1] is the body velocity at the interval's midpoint
-                # (to O(dt²); at 1 m/s² it differs from the end-point velocity by ~1 cm/s): its
-                # model maps the state back by tau = t - t_mid along the last held sample.
-                parts.append(self._twist_part(tw, max(0.0, self.t - 0.5 * (tw.t0 + tw.t1)), w_last, a_last))
+            parts = self._parts(frame, w_last, a_last)
             if parts:
                 self._update(parts, frame)
         self.stats["latency_s"].append(time.perf_counter() - t0)
@@ -318,7 +310,7 @@ class Ekf:
         for gyro, accel, dt in segments:
             xs = x.tolist()
             F, (cp, tp, R, w, f) = self._transition_f(xs, gyro.tolist(), accel.tolist(), dt)
-            P = F @ P @ F.T
+            P = self._covariance_step(P, F)
             # Process noise in one scatter: the white densities and walks (dt, dt², dt³ terms),
             # the attitude block sg² dt G^-1 G^-T = sg² dt [[1 + tan²p, 0, tan p / cos p],
             # [0, 1, 0], [tan p / cos p, 0, 1 / cos² p]] (pitch only), and the position floor.
@@ -341,6 +333,11 @@ class Ekf:
             a_w = (ax, ay, az)
         self.P = P
         return w, a_w
+
+    @staticmethod
+    def _covariance_step(P, F):
+        """F P F^T (a layout with more blocks than the 15 of the core: ``ekf.calibrated``)."""
+        return F @ P @ F.T
 
     def _transition_f(self, xs, gyro, accel, dt: float):
         """F = I + A dt (A = A_continuous at the start of the hold), and the kinematics the
@@ -373,6 +370,19 @@ class Ekf:
     def _transition(self, x, gyro, accel, dt: float) -> np.ndarray:
         """F of a hold (for the tests: the hot path's F against I + A_continuous dt)."""
         return self._transition_f(np.asarray(x, float).tolist(), [float(g) for g in gyro], [float(a) for a in accel], dt)[0]
+
+    def _parts(self, frame: Frame, w_last, a_last) -> list:
+        """The frame's measurement parts (pose first, then twist) for ``_update``."""
+        parts = []
+        if self.variant == "filter1" and frame.tag_pose is not None:
+            parts.append(self._pose_part(frame.tag_pose))
+        tw = frame.twist if self.use_twist else None
+        if tw is not None:
+            # A twist averaged over [t0, t1] is the body velocity at the interval's midpoint
+            # (to O(dt²); at 1 m/s² it differs from the end-point velocity by ~1 cm/s): its
+            # model maps the state back by tau = t - t_mid along the last held sample.
+            parts.append(self._twist_part(tw, max(0.0, self.t - 0.5 * (tw.t0 + tw.t1)), w_last, a_last))
+        return parts
 
     def _pose_part(self, tp):
         """(kind, residual, H, R): z = [p, q], linear; angle residual wrapped; R converted from
@@ -443,24 +453,25 @@ class Ekf:
                 (_, r1, H1, R1, _), (_, r2, H2, R2, _) = parts
                 m1 = r1.size
                 r = np.concatenate((r1, r2))
-                H, Rm = self._stack_buffers(m1, r.size)  # reused: off-diagonal blocks stay zero
+                H, Rm = self._stack_buffers(m1, r.size, H1.shape[1])  # reused: off-diagonal blocks stay zero
                 H[:m1] = H1
                 H[m1:] = H2
                 Rm[:m1, :m1] = R1
                 Rm[m1:, m1:] = R2
             P = self.P
+            n = P.shape[0]                 # 15, or more with a layout's extra blocks (ekf.calibrated)
             PHt = P @ H.T
             S = H @ PHt + Rm
-            rhs = np.empty((r.size, 16))
-            rhs[:, :15] = PHt.T
-            rhs[:, 15] = r
+            rhs = np.empty((r.size, n + 1))
+            rhs[:, :n] = PHt.T
+            rhs[:, n] = r
             U, sol, info = _dposv(S, rhs)
             if info != 0:
                 return
             if not (self.gate or self.track_nis):
                 break
             # U's strict lower triangle still holds S (LAPACK leaves it): mask it off
-            z = (U * self._triu(r.size)) @ sol[:, 15]
+            z = (U * self._triu(r.size)) @ sol[:, n]
             o, rejected = 0, None
             for p in parts:
                 m = p[1].size
@@ -483,24 +494,24 @@ class Ekf:
             break
         if not parts:
             return
-        self.last_innovation, self.last_nis = r, float(r @ sol[:, 15])
+        self.last_innovation, self.last_nis = r, float(r @ sol[:, n])
         self.last_update = parts[0][0] if len(parts) == 1 else "pose+twist"
-        K = sol[:, :15].T
+        K = sol[:, :n].T
         x = self.x
-        x += PHt @ sol[:, 15]
+        x += PHt @ sol[:, n]
         x[3:6] = [_wrap1(a) for a in x[3:6].tolist()]
         # Joseph form: (I - KH) P (I - KH)^T + K R K^T stays symmetric positive definite under
         # round-off (and for any gain), unlike (I - KH) P.
-        IKH = self._I15 - K @ H
+        IKH = (self._I15 if n == 15 else np.eye(n)) - K @ H
         P = IKH @ P @ IKH.T + (K @ Rm) @ K.T
         P = P + P.T  # (not P += P.T: the overlap makes numpy copy anyway)
         P *= 0.5
         self.P = P
 
-    def _stack_buffers(self, m1: int, m: int):
-        buf = self._stacks.get((m1, m))
+    def _stack_buffers(self, m1: int, m: int, n: int = 15):
+        buf = self._stacks.get((m1, m, n))
         if buf is None:
-            buf = self._stacks[(m1, m)] = (np.zeros((m, 15)), np.zeros((m, m)))
+            buf = self._stacks[(m1, m, n)] = (np.zeros((m, n)), np.zeros((m, m)))
         return buf
 
     def _triu(self, m: int) -> np.ndarray:
