@@ -9,32 +9,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from frontends.config import (
-    FlowConfig,
-    FrontendConfig,
-    ImuNoise,
-    MeasurementNoise,
-    TagPoseConfig,
-)
+from frontends.config import FlowConfig, FrontendConfig, ImuNoise, MeasurementNoise, TagPoseConfig
 from frontends.core.errors import ConfigError
-from frontends.core.settings import (
-    changed,
-    check_keys,
-    check_section,
-    load_toml,
-    section_from_dict,
-)
-from graph.estimators.settings import (
-    EkfSettings,
-    MotionSettings,
-    PriorSettings,
-    SelfCalSettings,
-    SmootherSettings,
-)
+from frontends.core.settings import changed, check_keys, check_section, load_toml, section_from_dict
+from graph.estimators.settings import EkfSettings, MotionSettings, PriorSettings, SelfCalSettings, SmootherSettings
+from graph.evaluation.truthnoise import TruthSettings
 
 SECTIONS = {"tagpose": TagPoseConfig, "flow": FlowConfig, "imu": ImuNoise, "noise": MeasurementNoise,
             "prior": PriorSettings, "motion": MotionSettings, "smoother": SmootherSettings, "ekf": EkfSettings,
-            "selfcal": SelfCalSettings}
+            "truth": TruthSettings, "selfcal": SelfCalSettings}
 # keys that moved (the message says where to)
 MOVED = {f"{s}.{a}": f"{b}" for s in ("smoother", "ekf") for a, b in (
     ("const_vel_accel_sigma", "motion.accel_sigma"), ("const_vel_alpha_sigma", "motion.alpha_sigma"),
@@ -51,6 +34,7 @@ class Config(FrontendConfig):
     smoother: SmootherSettings = field(default_factory=SmootherSettings)
     ekf: EkfSettings = field(default_factory=EkfSettings)
     selfcal: SelfCalSettings = field(default_factory=SelfCalSettings)
+    truth: TruthSettings = field(default_factory=TruthSettings)    # the evaluation's view of the truth
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "config") -> "Config":

@@ -23,6 +23,8 @@ class EstimatorSpec:
     help: str
     make: Callable | None = None  # (config, flight, plan=None) -> Estimator, for the online ones (vision has
     #                               none); plan: the run's self-calibration (graph.estimators.calibration.plan)
+    final: Callable | None = None  # estimator -> TrajectoryEstimate after the flight (None: its causal
+    #                                estimates, one per frame as it came)
 
 
 def _ekf(variant: str, name: str):
@@ -37,10 +39,10 @@ def _ekf(variant: str, name: str):
     return make
 
 
-def _smoother(mode: str):
+def _smoother(mode: str, lagged: bool = False):
     def make(config, flight, plan=None):
         from graph.estimators.smoother.online import Smoother
-        return Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode)
+        return Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
     return make
 
 
@@ -52,6 +54,9 @@ REGISTRY: dict[str, EstimatorSpec] = {s.name: s for s in (
                   _smoother("online")),
     EstimatorSpec("smoother_fixed_lag", True, False, "the bounded-window smoother, its causal estimate",
                   _smoother("fixed_lag")),
+    EstimatorSpec("smoother_lagged", True, False, "the bounded-window smoother's lagged estimate: each frame as "
+                  "smoothed when it leaves the window, [smoother] lag_s later, with its covariance then",
+                  _smoother("fixed_lag", lagged=True), final=lambda est: est.lagged_trajectory()),
     EstimatorSpec("smoother", False, True, "the offline smoother over the whole flight (batch LM), with marginals"),
 )}
 
