@@ -25,11 +25,11 @@ import time
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, X
 
-from graph.config import Config
-from graph.estimators.base import State, TrajectoryEstimate
 from frontends.core.geometry import se3_exp_batch
+from graph.config import Config
+from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.calibration.models import shift_state
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
