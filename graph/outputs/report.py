@@ -16,6 +16,7 @@ from graph.evaluation.errors import errors
 from graph.evaluation.metrics import metrics
 from graph.evaluation.stats import chi2_interval
 from graph.outputs import plots
+from graph.outputs.calibration import calibration_html, calibration_metrics, calibration_toml, convergence_figure
 from graph.outputs.contract import to_json, trajectory_csv
 from graph.outputs.exports import export_files
 from graph.outputs.html import figures_html, page
@@ -50,6 +51,9 @@ def compute_metrics(result, config=None) -> tuple[dict, dict, object]:
     m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
          "timing": result.timing, "summary": summary,
          "versions": versions()}
+    calib = calibration_metrics(result)
+    if calib is not None:       # self-calibration: the given and the estimated (issue 14)
+        m["calibration"] = calib
     if truth is not None:       # aligned figures, NEES with the truth's noise, the truth's time offset
         extra, m["truth"] = evaluate_against_truth(result.estimates, truth, flight, truth_settings)
         for name, e in extra.items():
@@ -87,6 +91,9 @@ def figures(result, errs: dict, truth) -> dict:
     if result.latencies:
         period = float(np.median(np.diff(result.flight.t))) if len(result.flight) > 1 else None
         figs["latency.png"] = plots.png_bytes(plots.latency_hist(result.latencies, period))
+    conv = convergence_figure((getattr(result, "calibration", None) or {}).get("histories", {}))
+    if conv is not None:
+        figs["calibration.png"] = plots.png_bytes(conv)
     return figs
 
 
@@ -142,6 +149,7 @@ estimator gives about 6).</p>
 <th>pose NEES</th><th>frames (with truth / all)</th><th>step median [ms]</th></tr>
 {''.join(rows)}</table>
 {truth_html(m)}
+{calibration_html(m)}
 <div class="grid">
 <div><h2>Flight</h2><table>{summary_rows}</table></div>
 <div><h2>Runtime</h2><table>{timing_rows}</table></div>
@@ -186,6 +194,9 @@ def write_run(result, out, config, lag_sweep=None) -> dict:
         for rel, data in export_files(result.estimates, truth).items():     # TUM, truth, covariances
             rd.write_bytes(rel, data if isinstance(data, bytes) else data.encode())
         rd.write_text("metrics.json", to_json(m) + "\n")
+        toml = calibration_toml(result)
+        if toml is not None:       # the estimated calibration, for --config on the next flight
+            rd.write_text("calibration.toml", toml)
         for name, data in figs.items():
             rd.write_bytes(f"figures/{name}", data)
         rd.write_text("report.html", render_html(m, figs, config.resolved()))
