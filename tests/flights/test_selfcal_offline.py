@@ -121,7 +121,7 @@ def test_errors_make_today_inconsistent_and_calibration_restores_it():
     assert on["smoother"]["rotation_rmse_deg"] < 0.1 * off["smoother"]["rotation_rmse_deg"]
 
 
-def mc_flights(n: int = 20, duration: float = 10.0, seed0: int = 100):
+def mc_flights(n: int = 20, duration: float = 10.0, seed0: int = 100, config=None, **kw):
     """n short figure-eights with random mount errors (<= 2 deg, <= 1 cm) and IMU offsets
     (+-30 ms): per flight the calibration's NEES (mount 6, offset 1, all 7) against the truth."""
     rng = np.random.default_rng(seed0)
@@ -133,8 +133,8 @@ def mc_flights(n: int = 20, duration: float = 10.0, seed0: int = 100):
         pos *= rng.uniform(0.002, 0.01) / np.linalg.norm(pos)
         d = float(rng.uniform(-0.03, 0.03))
         sim, T_true = _flight(np.r_[rot, pos], d, duration=duration, seed=seed0 + k,
-                              period=float(rng.uniform(4.0, 6.0)), yaw_rate=float(rng.uniform(0.2, 0.5)))
-        res, _ = _run(sim, _config())
+                              period=float(rng.uniform(4.0, 6.0)), yaw_rate=float(rng.uniform(0.2, 0.5)), **kw)
+        res, _ = _run(sim, config or _config())
         est = res.calibration["estimates"]["smoother"]
         err = est.errors_to(T_true, imu_true=d)
         e7 = np.r_[np.radians(err["rotation_deg"]), err["translation_m"], err["time_offset_imu_s"]]

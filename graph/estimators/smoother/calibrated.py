@@ -70,14 +70,16 @@ def _batch(frames, config, has_imu, kind):
     return graph, init, key, n, b.records
 
 
-def rate_function(frames, field: str = "gyro", half_window: int = 1):
+def rate_function(frames, field: str = "gyro", half_window: int = 3):
     """A rate of the frames' held IMU samples at any time (the frames' stamps): piecewise linear
     through the samples' midpoints after a local straight-line fit over 2 half_window + 1 samples.
-    Why smoothed, and by so little: the flow twist's offset column is the change of the body twist
-    over one frame, and white gyro noise in that regressor shrinks the offset towards zero (errors
-    in variables: -3 ms for a 3 ms residual on flights with 2 mm tag poses and raw samples); three
-    samples remove that (errors within their sigma), while a fit over seven biased a noiseless
-    flight's offset by 0.1 ms (the lag of a line through a curved rate) against 0.02 ms here."""
+    Why smoothed: the flow twist's offset column is the change of the body twist over one frame,
+    and white gyro noise in that regressor pulls the offset (errors in variables). Measured over
+    20 simulated 10 s figure-eights (tests/flights/test_selfcal_offline.py, ``mc_flights``), mean
+    NEES of the offset (1 dof; 99 % interval [0.37, 2.0]) with fits over 1 / 3 / 5 / 7 samples:
+    18.3 / 3.8 / 2.3 / 1.8 (the mount's 8.9 / 6.6 / 6.2 / 6.2 for 6 dof), and the same flights
+    without the flow twist 0.63: seven samples make the offset's sigma honest. The line's own lag
+    on a curved rate stays below 0.03 ms on noiseless flights (one or four samples a frame)."""
     tm, val = [], []
     for f in frames:
         imu = f.imu
