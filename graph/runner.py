@@ -106,12 +106,12 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         front_s.append(time.perf_counter() - t0)
         if ready is not None:
             if not online and makers:
-                online = {n: _make(mk, config, flight, cal.plan) for n, mk in makers.items()}
+                online = {n: _make(mk, config, flight, cal.online_plan) for n, mk in makers.items()}
             for f in ready:
                 feed(f)
     if cal.plan is None:                  # a flight shorter than the start-up window
         ready = cal.finish()
-        online = {n: _make(mk, config, flight, cal.plan) for n, mk in makers.items()}
+        online = {n: _make(mk, config, flight, cal.online_plan) for n, mk in makers.items()}
         for f in ready:
             feed(f)
     t_online = time.perf_counter() - t_start
@@ -166,6 +166,7 @@ class _Calibrating:
         self.settings = config.selfcal
         self.kind = needs_startup(self.settings, flight)
         self.plan = None
+        self.online_plan = None
         self.buffer: list = []
         self.stream = None
         self.t_prev = None
@@ -187,12 +188,27 @@ class _Calibrating:
             if self.stream is not None:
                 ready = recut_imu(ready, self.stream)
         self.buffer = []
+        self.online_plan = self._seeded(ready)
         self.timing["calibration_startup_s"] = time.perf_counter() - t0
         if startup is not None:
             log.info("calibration start-up: %s %.1f +- %.1f ms over the first %.1f s (%s)",
                      "time_offset_imu_s (residual)" if self.kind == "imu" else "time_offset_twist_s",
                      1e3 * startup["offset_s"], 1e3 * startup["sigma_s"], startup["window_s"], startup["what"])
         return ready
+
+    def _seeded(self, ready):
+        """The online estimators' plan: the mount's prior from the offline smoother over the
+        start-up window (``[selfcal] startup_mount``), so they do not start from a wrong mount."""
+        plan = self.plan
+        if not (plan.kind == "imu" and plan.layout.mount and self.settings.startup and self.settings.startup_mount
+                and len(ready) > 10):
+            return plan
+        from graph.estimators.smoother.calibrated import smooth_offline_calib
+        info: dict = {}
+        smooth_offline_calib(ready, self.config, plan, self.flight.has_imu, with_cov=True, info=info)
+        if info.get("cov_c") is None:
+            return plan
+        return plan.seeded(info["c"], info["cov_c"], self.settings.startup_sigma_scale)
 
     def take(self, frame):
         """The frames ready for the estimators after this one (None while the window fills)."""

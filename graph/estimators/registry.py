@@ -42,7 +42,11 @@ def _ekf(variant: str, name: str):
 def _smoother(mode: str, lagged: bool = False):
     def make(config, flight, plan=None):
         from graph.estimators.smoother.online import Smoother
-        return Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
+        sm = Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
+        if plan is not None and plan.active and plan.seed is not None:   # the start-up window's mount
+            from graph.estimators.calibration.corrected import MountCorrected
+            return MountCorrected(sm, plan)
+        return sm
     return make
 
 

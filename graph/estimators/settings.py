@@ -92,8 +92,12 @@ class SelfCalSettings:
     twist_offset_sigma: float = setting(0.05, 0, 1.0, lo_open=True)    # s: prior of time_offset_twist_s (no start-up)
     startup: bool = setting(True)                                      # seed the offsets by cross-correlation
     startup_s: float = setting(5.0, 0.5, 3600)                         # s of flight the start-up reads
+    startup_mount: bool = setting(True)                                # the online estimators' mount prior from
+    #   the offline smoother over the start-up window (its sigmas times startup_sigma_scale)
     startup_sigma_scale: float = setting(3.0, 1.0, 100)                # prior sigma / the start-up's own sigma
     startup_sigma_floor_s: float = setting(0.003, 0, 1.0, lo_open=True)  # s: least prior sigma after a start-up
     max_offset_s: float = setting(0.15, 0.001, 1.0)                    # s: the lags the start-up searches
-    apply_p: float = setting(0.01, 0, 0.5)                             # a part is applied to the trajectory only
-    #   when it differs from the given one at this significance (chi-square tail; 0: always); see plan.py
+    apply_p: float = setting(0.2, 0, 0.5)                              # a part is applied to the trajectory only
+    #   when it differs from the given one at this significance (chi-square tail; 0: always); see plan.py.
+    #   Measured (README, self-calibration): 0.01 left a 9 mm mount error unapplied (the smoother 8.8x the
+    #   error-free flight, NEES 19); 0.2 applies it (2.1-3.6x, NEES 7-8) and keeps error-free flights at 1.0x

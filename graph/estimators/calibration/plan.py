@@ -44,6 +44,8 @@ class CalibPlan:
     startup: dict | None = None
 
     apply_p: float = 0.01
+    reference: np.ndarray | None = None    # what the gate tests against (None: prior_mean)
+    seed: dict | None = None               # the start-up window's estimate the prior came from
 
     @property
     def active(self) -> bool:
@@ -64,8 +66,9 @@ class CalibPlan:
         calibration, or the start-up's offset) and whether it is significant at ``apply_p``."""
         c = np.asarray(c, float)
         out = {}
+        ref = self.prior_mean if self.reference is None else self.reference
         for name, idx, lim in self._limits():
-            dev = c[idx] - self.prior_mean[idx]
+            dev = c[idx] - ref[idx]
             if cov_c is None:
                 stat = np.inf
             else:
@@ -95,8 +98,26 @@ class CalibPlan:
         if not len(b) or cov_c is None:
             return c.copy(), b, np.zeros(len(b)), used
         C = np.asarray(cov_c, float)
-        w = np.linalg.solve(C[np.ix_(b, b)], self.prior_mean[b] - c[b])
+        ref = self.prior_mean if self.reference is None else self.reference
+        w = np.linalg.solve(C[np.ix_(b, b)], ref[b] - c[b])
         return c + C[:, b] @ w, b, w, used
+
+    def seeded(self, c, cov_c, scale: float) -> "CalibPlan":
+        """This plan with the mount's prior from a start-up window's estimate (c, cov_c of the
+        offline smoother over the window): mean c's mount part, sigmas ``scale`` times its own
+        (the online estimators see the window's frames again: the scale keeps that honest). The
+        gate still tests against the given mount."""
+        if not self.layout.mount or cov_c is None:
+            return self
+        import dataclasses
+        mean, sig = self.prior_mean.copy(), self.prior_sigma.copy()
+        mean[:6] = np.asarray(c, float)[:6]
+        sig[:6] = np.minimum(sig[:6], scale * np.sqrt(np.clip(np.diag(np.asarray(cov_c, float))[:6], 0.0, None)))
+        ref = self.prior_mean.copy() if self.reference is None else self.reference
+        est = self.estimate(c, cov_c)
+        return dataclasses.replace(self, prior_mean=mean, prior_sigma=sig, reference=ref,
+                                   seed={"c": np.asarray(c, float).copy(), "cov_c": np.asarray(cov_c, float).copy(),
+                                         "estimate": est, "scale": float(scale)})
 
     def estimate(self, c, cov_c=None) -> "CalibEstimate":
         """The estimate of a calibration vector (and its covariance)."""

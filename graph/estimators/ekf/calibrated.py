@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from frontends.core.geometry import so3_exp
+from frontends.core.geometry import R_to_euler, so3_exp
 from frontends.core.measurements import Frame
 from graph.estimators.base import State
 from graph.estimators.calibration.fast import ad6, adj6, exp6, inv4, jr6_small, log6
@@ -185,12 +185,21 @@ class CalibEkf(Ekf):
         x[cs] = plan.prior_mean
         if self.kind != "imu":
             return
+        JS = self._AdT0
+        if lay.mount and np.any(x[lay.M]):     # a seeded mount (runner: the start-up window's): X = z S^-1
+            self.x = x
+            S, JS, Si = self._S()
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = euler_R(x[Q_]), x[P_]
+            T = T @ Si
+            x[P_] = T[:3, 3]
+            x[Q_] = R_to_euler(T[:3, :3][None])[0]
         R, q = euler_R(x[Q_]), x[Q_]
         Mp = _pose_map(R, q)
         J = np.zeros((9, lay.n))              # d[p, q, v] / d c of the first state
         tw = frame.twist
         if lay.mount:
-            J[:6, lay.M] = -Mp @ self._AdT0                           # dx = -Ad(T0) dm at m = 0
+            J[:6, lay.M] = -Mp @ JS                                   # dx = -J dm (J = Ad(T0) at m = 0)
             if tw is not None:
                 xi_z = np.r_[tw.omega_body, tw.v_body]
                 J[6:, lay.M] = R @ (-(ad6(xi_z) @ self._AdT0))[3:]   # Ad(Exp(s)) xi ~ xi - ad(xi) s

@@ -277,7 +277,8 @@ def smooth_offline_calib(frames, config: Config | None = None, plan=None, has_im
     c = np.asarray(values.atVector(cf.KEY_C), float)
     calib = plan.estimate(c, marg[1] if marg is not None else None)
     if info is not None:
-        info.update(solve_s=t_solve, cov_s=time.perf_counter() - t0 - t_solve)
+        info.update(solve_s=t_solve, cov_s=time.perf_counter() - t0 - t_solve, c=c.copy(),
+                    cov_c=None if marg is None else marg[1])
     T, v, bias = _states(values, n)
     cov = marg[0] if marg is not None else None
     if marg is not None:

@@ -1,0 +1,82 @@
+"""An online estimator fed measurements corrected by a fixed calibration estimate: the online
+smoother's self-calibration (issue 14), numpy only.
+
+The online smoother does not carry the calibration as a variable (a global variable in iSAM2 is
+re-eliminated at every update and its back-substitution touches every clique: measured O(n) per
+frame, 4.8x today's median cost over 30 s; /work/scratch/calib/NOTES.md section 5.1). It gets
+instead what the runner's start-up found before the estimators start: the IMU samples re-cut with
+the start-up offset (every estimator gets those frames), and the mount of the offline smoother
+over the start-up window (``CalibPlan.seeded``), applied here to each frame when it differs
+significantly from the given one (the plan's gate):
+
+- tag pose: the frontend's ``z = X S`` (``S = T0 Exp(m) T0^-1``) becomes ``z S^-1``, its right
+  perturbation ``Ad(S)`` e, so its covariance ``Ad(S) C Ad(S)^T``;
+- flow twist: the frontend's ``Ad(S^-1) xi`` becomes ``Ad(S) meas``, covariance likewise.
+
+The estimate it reports (``calibration()``) is that start-up estimate with its sigmas, the same at
+every frame; the trajectory's covariance does not carry the mount's uncertainty (the price of a
+constant correction: its NEES says how much that matters).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from graph.estimators.calibration.fast import adj6, exp6, inv4
+from graph.estimators.calibration.plan import CalibHistory
+
+__all__ = ["MountCorrected", "corrected_frame"]
+
+
+def corrected_frame(frame, S):
+    """The frame's tag pose and flow twist seen through the mount S (see the module docstring)."""
+    Si = inv4(S)
+    Ad = adj6(S)
+    tp, tw = frame.tag_pose, frame.twist
+    changes = {}
+    if tp is not None:
+        changes["tag_pose"] = dataclasses.replace(tp, T_world_body=tp.T_world_body @ Si, cov=Ad @ tp.cov @ Ad.T)
+    if tw is not None:
+        xi = Ad @ np.r_[tw.omega_body, tw.v_body]
+        changes["twist"] = dataclasses.replace(tw, omega_body=xi[:3], v_body=xi[3:], cov=Ad @ tw.cov @ Ad.T)
+    return dataclasses.replace(frame, **changes) if changes else frame
+
+
+class MountCorrected:
+    """``inner`` (an online estimator) fed frames corrected by the seeded plan's mount; every
+    other attribute is the inner estimator's."""
+
+    def __init__(self, inner, plan):
+        self.inner = inner
+        self.plan = plan
+        seed = plan.seed or {}
+        est = seed.get("estimate")
+        self._estimate = est if est is not None else plan.prior_estimate()
+        c = np.asarray(seed.get("c", np.zeros(plan.layout.dim)), float)
+        cov = seed.get("cov_c")
+        sig = plan.significance(c, cov) if cov is not None else {}
+        self.applied = bool(sig.get("rotation", (0, False))[1] or sig.get("translation", (0, False))[1])
+        m = c[:6].copy()
+        if cov is not None and self.applied:         # the parts that are not significant: at the given mount
+            c_used, _, _, _ = plan.conditioned(c, cov)
+            m = c_used[:6]
+        T0 = np.asarray(plan.T0, float)
+        self.S = T0 @ exp6(m) @ inv4(T0) if self.applied else None
+        self._history = CalibHistory()
+
+    def add(self, frame) -> None:
+        self.inner.add(frame if self.S is None else corrected_frame(frame, self.S))
+        self._history.append(frame.t, self._estimate, self.plan.T0)
+
+    def estimate(self):
+        return self.inner.estimate()
+
+    def calibration(self):
+        return self._estimate
+
+    def calibration_history(self) -> CalibHistory:
+        return self._history
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)

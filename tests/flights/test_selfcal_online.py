@@ -1,0 +1,62 @@
+"""Self-calibration online (issue 14): the EKF with the augmented state and the online smoother
+fed measurements corrected by the start-up window's mount, on the same 30 s simulated flights as
+tests/flights/test_selfcal_offline.py (tag pose 2 mm / 0.002 rad, twist 0.01).
+
+Measured on seed 1 (errors A / B; ratios to the same flight without errors, calibration off):
+- EKF: mount 0.05 / 0.12 deg, 0.9 / 1.3 mm, offset 0.05 / 0.20 ms; position 3.0x / 4.1x, rotation
+  4.4x / 6.8x; NEES 19 / 44 against 3182 / 2535 uncalibrated (the issue's 2x dof: not met -- the
+  EKF's mount estimate is overconfident in yaw while it converges; OpenVINS' first-estimate
+  Jacobians would be the next step);
+- online smoother: the start-up window's mount (5 s) 0.05 / 0.08 deg, 1.4 / 3.0 mm; rotation 1.5x /
+  1.8x, position 1.8x / 3.9x; NEES 22 / 69 (its covariance does not carry the mount's sigma)."""
+import numpy as np
+import pytest
+
+from test_selfcal_offline import ERRORS, _config, _flight, _run
+
+pytestmark = pytest.mark.slow
+NAMES = ("ekf", "smoother_online")
+
+
+@pytest.fixture(scope="module")
+def runs():
+    sim0, _ = _flight(np.zeros(6), 0.0)
+    _, clean = _run(sim0, _config(on=False), NAMES)
+    out = {}
+    for case in ("A", "B"):
+        dm, d = ERRORS[case]
+        sim, T_true = _flight(dm, d)
+        _, off = _run(sim, _config(on=False), NAMES)
+        res, on = _run(sim, _config(on=True), NAMES)
+        out[case] = (res, on, off, T_true, d)
+    return clean, out
+
+
+@pytest.mark.parametrize("case", ["A", "B"])
+def test_ekf_estimates_the_calibration_online(runs, case):
+    clean, out = runs
+    res, on, off, T_true, d = out[case]
+    est = res.calibration["estimates"]["ekf"]
+    err = est.errors_to(T_true, imu_true=d)
+    assert np.max(np.abs(err["rotation_deg"])) < 0.2
+    assert np.max(np.abs(err["translation_m"])) < 0.003
+    assert abs(err["time_offset_imu_s"]) < 0.001
+    assert on["ekf"]["nees_mean"] < 0.05 * off["ekf"]["nees_mean"]          # thousands -> tens
+    assert on["ekf"]["rotation_rmse_deg"] < 0.3 * off["ekf"]["rotation_rmse_deg"]
+    assert on["ekf"]["position_rmse_m"] < 0.5 * off["ekf"]["position_rmse_m"]
+    # the history: one entry a frame, the last one the reported estimate
+    t, v, s = res.calibration["histories"]["ekf"].arrays()
+    assert len(t) == len(res.frames) and np.all(np.isfinite(v[-1])) and np.all(s[-1] > 0)
+
+
+@pytest.mark.parametrize("case", ["A", "B"])
+def test_online_smoother_uses_the_start_up_window_mount(runs, case):
+    clean, out = runs
+    res, on, off, T_true, d = out[case]
+    est = res.calibration["estimates"]["smoother_online"]
+    err = est.errors_to(T_true, imu_true=d)
+    assert np.max(np.abs(err["rotation_deg"])) < 0.15
+    assert err["mount_nees"] < 3 * 6                                       # its sigma says so
+    assert on["smoother_online"]["rotation_rmse_deg"] < 2.0 * clean["smoother_online"]["rotation_rmse_deg"]
+    assert on["smoother_online"]["rotation_rmse_deg"] < 0.1 * off["smoother_online"]["rotation_rmse_deg"]
+    assert on["smoother_online"]["position_rmse_m"] < 0.5 * off["smoother_online"]["position_rmse_m"]
