@@ -10,11 +10,12 @@ from collections import Counter
 
 import numpy as np
 
+from frontends.core.progress import stage, tick
+from frontends.core import backend
 from frontends.core.version import versions
 from graph.evaluation.against_truth import evaluate_against_truth, shifted_truth
 from graph.evaluation.errors import errors
 from graph.evaluation.metrics import metrics
-from graph.evaluation.stats import chi2_interval
 from graph.outputs import plots
 from graph.outputs.calibration import calibration_html, calibration_metrics, calibration_toml, convergence_figure
 from graph.outputs.contract import to_json, trajectory_csv
@@ -50,7 +51,7 @@ def compute_metrics(result, config=None) -> tuple[dict, dict, object]:
     summary["measurements_skipped"] = measurement_skips(result.frames)
     m = {"flight": flight.name, "has_truth": truth is not None, "estimates": per,
          "timing": result.timing, "summary": summary,
-         "versions": versions()}
+         "versions": {**versions(), "kernels": backend.active()}}
     calib = calibration_metrics(result)
     if calib is not None:       # self-calibration: the given and the estimated (issue 14)
         m["calibration"] = calib
@@ -68,9 +69,8 @@ def measurement_skips(frames) -> dict:
 
 
 def figures(result, errs: dict, truth) -> dict:
-    """name -> PNG bytes."""
+    """name -> PNG bytes (``tick``: one step a figure)."""
     est = result.estimates
-    figs = {}
     truth_full = result.flight.truth
     if truth_full is not None:
         t0, t1 = result.flight.t[0], result.flight.t[-1]
@@ -78,22 +78,26 @@ def figures(result, errs: dict, truth) -> dict:
         truth_plot = truth_full.at(truth_full.t[keep])
     else:
         truth_plot = None
-    figs["states.png"] = plots.png_bytes(plots.states(est, truth_plot, f"{result.flight.name}: estimates against truth"))
+    jobs = [("states.png", lambda: plots.states(est, truth_plot, f"{result.flight.name}: estimates against truth"))]
     tw = [f.twist for f in result.frames]
     if any(x is not None for x in tw):
         om = np.array([x.omega_body if x is not None else [np.nan] * 3 for x in tw])
         tt = np.array([f.t for f in result.frames])
-        figs["angular_rates.png"] = plots.png_bytes(plots.angular_rates(tt, om, truth_plot))
-    figs["top_view.png"] = plots.png_bytes(plots.top_view(est, truth_plot, result.flight.calib.tagmap))
+        jobs.append(("angular_rates.png", lambda: plots.angular_rates(tt, om, truth_plot)))
+    jobs.append(("top_view.png", lambda: plots.top_view(est, truth_plot, result.flight.calib.tagmap)))
     if errs:
-        figs["errors_3sigma.png"] = plots.png_bytes(plots.errors_3sigma(errs, est))
-        figs["nees.png"] = plots.png_bytes(plots.nees(errs))
+        jobs.append(("errors_3sigma.png", lambda: plots.errors_3sigma(errs, est)))
+        jobs.append(("nees.png", lambda: plots.nees(errs)))
     if result.latencies:
         period = float(np.median(np.diff(result.flight.t))) if len(result.flight) > 1 else None
-        figs["latency.png"] = plots.png_bytes(plots.latency_hist(result.latencies, period))
-    conv = convergence_figure((getattr(result, "calibration", None) or {}).get("histories", {}))
-    if conv is not None:
-        figs["calibration.png"] = plots.png_bytes(conv)
+        jobs.append(("latency.png", lambda: plots.latency_hist(result.latencies, period)))
+    conv = (getattr(result, "calibration", None) or {}).get("histories", {})
+    if any(h is not None and len(h.t) for h in conv.values()):
+        jobs.append(("calibration.png", lambda: convergence_figure(conv)))
+    figs = {}
+    for i, (name, draw) in enumerate(jobs):
+        tick(i, len(jobs))
+        figs[name] = plots.png_bytes(draw())
     return figs
 
 
@@ -113,12 +117,9 @@ def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
         if vals:
             best[key] = min(vals, key=vals.get)
     for n, e in m["estimates"].items():
-        nees_txt = "–"
-        if "nees_pose_mean" in e:
-            lo, hi = chi2_interval(6, max(e["frames"], 1))
-            nees_txt = f"{e['nees_pose_mean']:.2f}"
+        nees_txt = html.escape(plots.nees_text(e)).replace("-", "–") if "nees_pose_mean" in e else "–"
         cells = [f"<td><b>{html.escape(n)}</b></td>"]
-        for key, scale, d in (("position_rmse_m", 100, 2), ("rotation_rmse_deg", 1, 3), ("velocity_rmse_mps", 100, 2)):
+        for key, scale, d in (("position_rmse_m", 1e3, 2), ("rotation_rmse_deg", 1, 3), ("velocity_rmse_mps", 1e3, 1)):
             v = e.get(key)
             txt = _fmt(v * scale if isinstance(v, float) else v, d)
             cells.append(f"<td class='{'best' if best.get(key) == n else ''}'>{txt}</td>")
@@ -142,11 +143,13 @@ def render_html(m: dict, figs: dict, config_resolved: dict) -> str:
     cfg = html.escape(json.dumps(config_resolved, indent=1, default=str))
     body = f"""<p>Every estimate against ground truth, no alignment (the mat fixes the world frame). RMSE over the frames
 where both estimate and truth exist; best value per column in green. NEES: mean pose NEES (6 dof; a consistent
-estimator gives about 6).</p>
+estimator gives about 6), the 95 % chi-square interval of the mean of that many frames and the verdict (frames of
+one flight are correlated in time, which makes the interval too narrow: read "overconfident" near its edge
+with that in mind).</p>
 {truth_note}
 <h2>Accuracy</h2>
-<table><tr><th>estimate</th><th>position RMSE [cm]</th><th>rotation RMSE [deg]</th><th>velocity RMSE [cm/s]</th>
-<th>pose NEES</th><th>frames (with truth / all)</th><th>step median [ms]</th></tr>
+<table><tr><th>estimate</th><th>position RMSE [mm]</th><th>rotation RMSE [deg]</th><th>velocity RMSE [mm/s]</th>
+<th>pose NEES [95 % interval]</th><th>frames (with truth / all)</th><th>step median [ms]</th></tr>
 {''.join(rows)}</table>
 {truth_html(m)}
 {calibration_html(m)}
@@ -177,17 +180,22 @@ def lag_sweep_html(sweep: dict) -> str:
             "<th>velocity RMSE [mm/s]</th><th>pose NEES</th></tr>" + "".join(rows) + "</table>")
 
 
-def write_run(result, out, config, lag_sweep=None) -> dict:
+def write_run(result, out, config, progress=None, lag_sweep=None) -> dict:
     """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
-    and locked before the run: it stays open); return the metrics dict. lag_sweep: a
+    and locked before the run: it stays open); return the metrics dict. progress: its stages
+    "metrics", "figures" (a step per figure) and "report" (the files written). lag_sweep: a
     ``graph.lagsweep.LagSweep`` to add (metrics.json "lag_sweep", its figure and table)."""
-    m, errs, truth = compute_metrics(result, config)
-    figs = figures(result, errs, truth)
-    if lag_sweep is not None:
-        m["lag_sweep"] = lag_sweep.to_dict()
-        figs["lag_sweep.png"] = plots.png_bytes(plots.lag_sweep(m["lag_sweep"]))
+    with stage(progress, "metrics"):
+        m, errs, truth = compute_metrics(result, config)
+    with stage(progress, "figures"):
+        figs = figures(result, errs, truth)
+        if lag_sweep is not None:
+            m["lag_sweep"] = lag_sweep.to_dict()
+            figs["lag_sweep.png"] = plots.png_bytes(plots.lag_sweep(m["lag_sweep"]))
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
+    if progress is not None:
+        progress("report", 0, 0)
     try:
         for name, est in result.estimates.items():
             rd.write_text(f"trajectories/{name}.csv", trajectory_csv(est))
@@ -205,4 +213,6 @@ def write_run(result, out, config, lag_sweep=None) -> dict:
     finally:
         if own:
             rd.__exit__(None, None, None)
+    if progress is not None:
+        progress("report", 1, 1)
     return m

@@ -52,9 +52,9 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from graph.estimators.smoother import kernels as K
+from graph.estimators.smoother import kernels as _numpy_kernels
 
-D = K.D                     # state tangent dimension
+D = _numpy_kernels.D                    # state tangent dimension
 ROWS = 9                    # covariance handed out: [rotation, position, velocity]
 
 
@@ -104,7 +104,8 @@ class LaggedChain:
     """
 
     def __init__(self, capacity: int = 128):
-        K.warm_up()                        # compiled or loaded now, not inside a frame's time
+        self.K = kernels()
+        self.K.warm_up()                   # compiled or loaded now (numba), not inside a frame's time
         self.first = self.newest = -1      # state indices: the window is first..newest
         self.ok = False
         self._F, self._h, self._S = np.zeros((D, D)), np.zeros(D), np.zeros((D, D))   # newest state
@@ -129,7 +130,7 @@ class LaggedChain:
         self._lin_newest = values
         if graph is not None:
             try:
-                return self.start_system(i, point, *K.information(*frame_system(graph, values, state_keys(i))))
+                return self.start_system(i, point, *self.K.information(*frame_system(graph, values, state_keys(i))))
             except RuntimeError:
                 return self.start_system(i, point, np.full((D, D), np.nan))
         return self.start_system(i, point, np.zeros((D, D)) if info is None else info)
@@ -147,7 +148,7 @@ class LaggedChain:
         self._S = np.full((D, D), np.nan)  # no information of its own yet: a prior comes with frame i+1
         self._has_S = False
         if self.ok and self._F.any():
-            self.ok = self._has_S = K.spd_inverse(self._F, self._S)
+            self.ok = self._has_S = self.K.spd_inverse(self._F, self._S)
         return self.ok
 
     def add(self, j: int, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, point) -> bool:
@@ -173,7 +174,7 @@ class LaggedChain:
         self.newest = j
         if self.ok:
             nb, (bG, bQ, bc), (aG, aQ, ac) = self._nb, self._b, self._a
-            self.ok = self._has_S = K.push(A, b, self._F, self._h, self._S, bG[nb], bQ[nb], bc[nb], aG, aQ, ac, keep)
+            self.ok = self._has_S = self.K.push(A, b, self._F, self._h, self._S, bG[nb], bQ[nb], bc[nb], aG, aQ, ac, keep)
         if not keep:                       # the window had run empty (lag 0): j alone
             self.first = j
             self._lin.clear()
@@ -203,7 +204,7 @@ class LaggedChain:
             self._flip()
         f, a, k = self._f, self._a, self._f0
         self._f0 = k + 1
-        return K.oldest(f[0][k], f[1][k], f[2][k], a[0], a[1], a[2], self._S, self._h, self._nb > 0, ROWS)
+        return self.K.oldest(f[0][k], f[1][k], f[2][k], a[0], a[1], a[2], self._S, self._h, self._nb > 0, ROWS)
 
     def newest_covariance(self, i: int) -> np.ndarray | None:
         """The 9x9 covariance of the newest state i given every frame added (None when i is not
@@ -223,9 +224,9 @@ class LaggedChain:
             return []
         nb = self._nb
         mu_b, S_b = np.empty((nb + 1, D)), np.empty((nb + 1, D, D))
-        K.backward(*self._b, nb, self._S, self._h, mu_b, S_b)
+        self.K.backward(*self._b, nb, self._S, self._h, mu_b, S_b)
         f = self._f
-        front = [K.apply(f[0][k], f[1][k], f[2][k], S_b[0], mu_b[0], ROWS) for k in range(self._f0, self._nf)]
+        front = [self.K.apply(f[0][k], f[1][k], f[2][k], S_b[0], mu_b[0], ROWS) for k in range(self._f0, self._nf)]
         states = front + [(mu_b[k], S_b[k][:ROWS, :ROWS].copy()) for k in range(nb + 1)]
         return [(self.first + n, mu, cov) for n, (mu, cov) in enumerate(states)]
 
@@ -233,7 +234,7 @@ class LaggedChain:
         n = self._nb
         if len(self._f[0]) < n:
             self._f = [np.empty_like(x) for x in self._b]
-        K.suffix_scan(*self._b, n, *self._f)
+        self.K.suffix_scan(*self._b, n, *self._f)
         self._f0, self._nf, self._nb = 0, n, 0
         self._a = [np.eye(D), np.zeros((D, D)), np.zeros(D)]
 
@@ -241,9 +242,19 @@ class LaggedChain:
         self._b = [np.concatenate([x, np.empty_like(x)]) for x in self._b]
 
 
+def kernels():
+    """The lagged chain's kernels: the compiled ones when the frontends' are (``TAGSMOOTH_KERNELS``,
+    ``frontends.core.backend.select``), numpy otherwise."""
+    from frontends.core import backend
+    if backend.active() == "numba":
+        from graph.estimators.smoother import kernels_numba
+        return kernels_numba
+    return _numpy_kernels
+
+
 def _retract(lin: tuple, mu: np.ndarray, cov: np.ndarray) -> Lagged:
     """The state at its linearisation point moved by the tangent mu (gtsam's retractions)."""
-    return Lagged(*K.retract(*lin, mu), cov)
+    return Lagged(*_numpy_kernels.retract(*lin, mu), cov)
 
 
 class FrozenRows:
