@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph.config import Config
 from frontends.core.errors import FlightError
+from graph.config import Config
 from graph.estimators.base import feed
 from graph.evaluation.metrics import metrics
 
@@ -87,12 +87,21 @@ def _summary(est, truth) -> dict:
     return {k: m[k] for k in _KEYS if k in m}
 
 
+def _seeded(sm, plan):
+    if plan is None or not plan.active or plan.seed is None:
+        return sm
+    from graph.estimators.calibration.corrected import MountCorrected
+    return MountCorrected(sm, plan)
+
+
 def lag_sweep(frames, flight, config: Config | None = None, lags=(0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0),
-              known: dict | None = None, progress=None) -> LagSweep:
+              known: dict | None = None, progress=None, plan=None) -> LagSweep:
     """The lagged fixed-lag smoother once per lag on ``frames`` (the ``Frame`` values of a run),
     against ``flight.truth``. known: estimates already computed on these frames
     (``smoother_online``, ``smoother``) for the two ends; the missing ones are computed here.
-    progress: optional ``progress(stage, done, total)``."""
+    progress: optional ``progress(stage, done, total)``. plan: the run's online self-calibration
+    plan (``RunResult.calibration["online_plan"]``): the smoothers then see the frames corrected
+    by its start-up mount, as the run's online smoother did."""
     from graph.estimators.smoother.offline import smooth_offline
     from graph.estimators.smoother.online import Smoother
 
@@ -108,7 +117,7 @@ def lag_sweep(frames, flight, config: Config | None = None, lags=(0.0, 0.1, 0.25
     if progress is not None:
         progress("lag sweep", 0, total)
     if "smoother_online" not in known:
-        sm = Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode="online")
+        sm = _seeded(Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode="online"), plan)
         feed(sm, frames)
         known["smoother_online"] = sm.online_trajectory()
     if progress is not None:
@@ -120,7 +129,7 @@ def lag_sweep(frames, flight, config: Config | None = None, lags=(0.0, 0.1, 0.25
     rows = []
     for n, lag in enumerate(lags):
         cfg = dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, lag_s=lag))
-        sm = Smoother(cfg, calib=flight.calib, has_imu=flight.has_imu, mode="fixed_lag", lagged=True)
+        sm = _seeded(Smoother(cfg, calib=flight.calib, has_imu=flight.has_imu, mode="fixed_lag", lagged=True), plan)
         t0 = time.perf_counter()
         _, seconds = feed(sm, frames)
         est = sm.lagged_trajectory()

@@ -234,10 +234,11 @@ class _Calibrating:
         return self._start()
 
     def results(self, estimates: dict, online: dict) -> dict:
-        """{"plan", "estimates": {name: CalibEstimate}, "histories": {name: CalibHistory}}."""
+        """{"plan", "online_plan" (the online estimators', seeded by the start-up window), "estimates":
+        {name: CalibEstimate}, "histories": {name: CalibHistory}}."""
         plan = self.plan
         if plan is None or not plan.active:
-            return {"plan": plan, "estimates": {}, "histories": {}}
+            return {"plan": plan, "online_plan": self.online_plan, "estimates": {}, "histories": {}}
         est, hist = {}, {}
         for name, e in estimates.items():
             if getattr(e, "calibration", None) is not None:
@@ -246,4 +247,4 @@ class _Calibrating:
             if hasattr(o, "calibration") and callable(o.calibration):
                 est[name] = o.calibration()
                 hist[name] = o.calibration_history()
-        return {"plan": plan, "estimates": est, "histories": hist}
+        return {"plan": plan, "online_plan": self.online_plan, "estimates": est, "histories": hist}

@@ -28,8 +28,14 @@ def demo_sweep():
     from frontends.sim.demo import demo_flight
     from graph.runner import run
     flight = demo_flight()
-    result = run(flight, estimators=("smoother_online", "smoother"))
-    return lag_sweep(result.frames, flight, lags=LAGS, known=result.estimates)
+    # self-calibration off: the sweep compares one model at different delays (with it, the offline
+    # smoother estimates the mount from the whole flight, the lagged ones take the start-up window's)
+    import dataclasses
+    from graph.config import Config
+    c = Config()
+    config = dataclasses.replace(c, selfcal=dataclasses.replace(c.selfcal, mount=False, imu_offset=False))
+    result = run(flight, config, estimators=("smoother_online", "smoother"))
+    return lag_sweep(result.frames, flight, config, lags=LAGS, known=result.estimates)
 
 
 def test_accuracy_against_delay_falls_from_online_to_offline_on_the_demo_flight(demo_sweep):

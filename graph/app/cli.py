@@ -241,7 +241,8 @@ def _run_into(args, config, out) -> int:
     sweep = None
     if args.lag_sweep:
         from graph.lagsweep import lag_sweep
-        sweep = lag_sweep(result.frames, flight, config, args.lag_sweep, known=result.estimates, progress=progress)
+        sweep = lag_sweep(result.frames, flight, config, args.lag_sweep, known=result.estimates, progress=progress,
+                          plan=result.calibration.get("online_plan"))
     m = write_run(result, out, config, progress, lag_sweep=sweep)
     progress.close()
     if args.bag:

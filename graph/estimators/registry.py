@@ -30,12 +30,20 @@ class EstimatorSpec:
 def _ekf(variant: str, name: str):
     def make(config, flight, plan=None):
         cfg = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant=variant))
-        if plan is not None and plan.active:          # self-calibration: the augmented state
-            from graph.estimators.ekf.calibrated import CalibEkf
-            period = float(np.median(np.diff(flight.t))) if len(flight) > 1 else 0.02
-            return CalibEkf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name, plan=plan, frame_period_s=period)
         from graph.estimators.ekf.filter import Ekf
-        return Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name)
+        if plan is None or not plan.active:
+            return Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name)
+        # self-calibration: the augmented state; the mount in it only with [selfcal] ekf_mount,
+        # else the start-up window's mount as a constant correction (calibration.corrected)
+        from graph.estimators.ekf.calibrated import CalibEkf
+        own = plan if config.selfcal.ekf_mount else plan.without_mount()
+        period = float(np.median(np.diff(flight.t))) if len(flight) > 1 else 0.02
+        ekf = (CalibEkf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name, plan=own, frame_period_s=period)
+               if own.active else Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name))
+        if own is not plan and plan.seed is not None:
+            from graph.estimators.calibration.corrected import MountCorrected
+            return MountCorrected(ekf, plan)
+        return ekf
     return make
 
 

@@ -92,6 +92,10 @@ class SelfCalSettings:
     twist_offset_sigma: float = setting(0.05, 0, 1.0, lo_open=True)    # s: prior of time_offset_twist_s (no start-up)
     startup: bool = setting(True)                                      # seed the offsets by cross-correlation
     startup_s: float = setting(5.0, 0.5, 3600)                         # s of flight the start-up reads
+    ekf_mount: bool = setting(False)                                   # the mount in the EKF's state (else the
+    #   EKF takes the start-up window's mount as a constant correction, like the online smoother): off, as the
+    #   augmented mount is inconsistent on image-level flights with a fast IMU (aprilgrid flight, 200 Hz IMU,
+    #   25 Hz images: position 0.5 -> 33 mm; README, self-calibration)
     startup_mount: bool = setting(True)                                # the online estimators' mount prior from
     #   the offline smoother over the start-up window (its sigmas times startup_sigma_scale)
     startup_sigma_scale: float = setting(3.0, 1.0, 100)                # prior sigma / the start-up's own sigma

@@ -97,17 +97,16 @@ def test_noisy_flight_recovers_the_calibration_within_the_issue_bounds(case):
 def test_flight_without_errors_is_no_worse_with_calibration_on():
     """The same flight without calibration errors, calibration off and on: the smoothers' position
     and rotation errors within 1.1x (the parts that do not differ significantly from the given
-    calibration leave the trajectory alone: [selfcal] apply_p), NEES still within 2x its dof.
-    The EKF misses the 1.1x in rotation (measured 1.00x position, 1.15x rotation: its overconfident
-    mount estimate passes the gate), so it is held to 1.2x here."""
+    calibration leave the trajectory alone: [selfcal] apply_p), NEES still within 2x its dof
+    (measured 1.00x for all three; with the mount in the EKF's state, [selfcal] ekf_mount, the
+    EKF's rotation was 1.15x)."""
     sim, _ = _flight(np.zeros(6), 0.0)
     names = ("smoother", "smoother_online", "ekf")
     _, off = _run(sim, _config(on=False), names)
     _, on = _run(sim, _config(on=True), names)
     for name in names:
-        bound = 1.2 if name == "ekf" else 1.1
         assert on[name]["position_rmse_m"] <= 1.1 * off[name]["position_rmse_m"], name
-        assert on[name]["rotation_rmse_deg"] <= bound * off[name]["rotation_rmse_deg"], name
+        assert on[name]["rotation_rmse_deg"] <= 1.1 * off[name]["rotation_rmse_deg"], name
         assert on[name]["nees_mean"] < 2 * 9, name
 
 

@@ -1,17 +1,17 @@
-"""Self-calibration online (issue 14): the EKF with the augmented state and the online smoother
-fed measurements corrected by the start-up window's mount, on the same 30 s simulated flights as
-tests/flights/test_selfcal_offline.py (tag pose 2 mm / 0.002 rad, twist 0.01).
+"""Self-calibration online (issue 14) on the same 30 s simulated flights as
+tests/flights/test_selfcal_offline.py (tag pose 2 mm / 0.002 rad, twist 0.01): the online
+estimators start from the mount the offline smoother finds over the start-up window (5 s) and
+apply it as a constant correction (calibration.corrected); the EKF estimates the time offset in
+its augmented state (the mount too with [selfcal] ekf_mount, off by default: README).
 
 Measured on seed 1 (errors A / B; ratios to the same flight without errors, calibration off):
-- EKF: mount 0.05 / 0.12 deg, 0.9 / 1.3 mm, offset 0.05 / 0.20 ms; position 3.0x / 4.1x, rotation
-  4.4x / 6.8x; NEES 19 / 44 against 3182 / 2535 uncalibrated (the issue's 2x dof: not met -- the
-  EKF's mount estimate is overconfident in yaw while it converges; OpenVINS' first-estimate
-  Jacobians would be the next step);
-- online smoother: the start-up window's mount (5 s) 0.05 / 0.08 deg, 1.4 / 3.0 mm; rotation 1.5x /
-  1.8x, position 1.8x / 3.9x; NEES 22 / 69 (its covariance does not carry the mount's sigma)."""
+- the start-up window's mount 0.05 / 0.08 deg, 1.4 / 3.0 mm (mount NEES 0.8 / 2.1);
+- EKF: offset 0.09 / 0.01 ms; position 1.8x / 3.9x, rotation 1.4x / 1.6x; NEES 19 / 59 against
+  3182 / 2535 uncalibrated (the issue's 2x dof: not met -- the trajectory's covariance does not
+  carry the window mount's sigma);
+- online smoother: position 1.8x / 3.9x, rotation 1.5x / 1.8x; NEES 22 / 69."""
 import numpy as np
 import pytest
-
 from test_selfcal_offline import ERRORS, _config, _flight, _run
 
 pytestmark = pytest.mark.slow
@@ -60,3 +60,19 @@ def test_online_smoother_uses_the_start_up_window_mount(runs, case):
     assert on["smoother_online"]["rotation_rmse_deg"] < 2.0 * clean["smoother_online"]["rotation_rmse_deg"]
     assert on["smoother_online"]["rotation_rmse_deg"] < 0.1 * off["smoother_online"]["rotation_rmse_deg"]
     assert on["smoother_online"]["position_rmse_m"] < 0.5 * off["smoother_online"]["position_rmse_m"]
+
+
+def test_ekf_with_the_mount_in_its_state():
+    """[selfcal] ekf_mount: the mount in the EKF's augmented state (OpenVINS style) on flight A
+    (measured: mount 0.05 deg, 1.0 mm, offset 0.05 ms; position 3.0x, rotation 4.4x; NEES 19)."""
+    dm, d = ERRORS["A"]
+    sim, T_true = _flight(dm, d)
+    _, off = _run(sim, _config(on=False), ("ekf",))
+    res, on = _run(sim, _config(on=True, ekf_mount=True), ("ekf",))
+    est = res.calibration["estimates"]["ekf"]
+    err = est.errors_to(T_true, imu_true=d)
+    assert np.max(np.abs(err["rotation_deg"])) < 0.15
+    assert np.max(np.abs(err["translation_m"])) < 0.003
+    assert abs(err["time_offset_imu_s"]) < 0.001
+    assert on["ekf"]["nees_mean"] < 0.02 * off["ekf"]["nees_mean"]
+    assert on["ekf"]["rotation_rmse_deg"] < 0.3 * off["ekf"]["rotation_rmse_deg"]

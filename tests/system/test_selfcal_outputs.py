@@ -8,6 +8,7 @@ import pytest
 
 from frontends.core.calib import Calibration, resolve
 from frontends.core.geometry import se3_exp_batch
+from frontends.core.settings import load_toml
 from frontends.logs import calibration_patches
 from frontends.sim import trajectory as tr
 from frontends.sim.frames import simulate_frames
@@ -15,7 +16,6 @@ from graph.config import Config
 from graph.outputs.calibration import toml_dumps
 from graph.outputs.report import write_run
 from graph.runner import run
-from frontends.core.settings import load_toml
 
 SIGMA_KEYS = {"rotation_deg", "translation_m", "time_offset_imu_s", "time_offset_twist_s"}
 

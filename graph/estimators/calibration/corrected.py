@@ -67,13 +67,24 @@ class MountCorrected:
 
     def add(self, frame) -> None:
         self.inner.add(frame if self.S is None else corrected_frame(frame, self.S))
-        self._history.append(frame.t, self._estimate, self.plan.T0)
+        self._history.append(frame.t, self.calibration(), self.plan.T0)
 
     def estimate(self):
         return self.inner.estimate()
 
     def calibration(self):
-        return self._estimate
+        """The start-up window's mount; the time offset the inner estimator's own when it
+        estimates one (the EKF's augmented state), else the window's."""
+        own = getattr(self.inner, "calibration", None)
+        if own is None:
+            return self._estimate
+        e = own()
+        if e.time_offset_imu_s is None:
+            return self._estimate
+        return dataclasses.replace(self._estimate, time_offset_imu_s=e.time_offset_imu_s,
+                                   var_time_offset_imu=e.var_time_offset_imu,
+                                   applied={**self._estimate.applied, **{k: v for k, v in e.applied.items()
+                                                                          if k == "time_offset"}})
 
     def calibration_history(self) -> CalibHistory:
         return self._history

@@ -102,6 +102,16 @@ class CalibPlan:
         w = np.linalg.solve(C[np.ix_(b, b)], ref[b] - c[b])
         return c + C[:, b] @ w, b, w, used
 
+    def without_mount(self) -> "CalibPlan":
+        """This plan with the mount left out of the estimated vector (the offset kept)."""
+        if not self.layout.mount:
+            return self
+        import dataclasses
+        keep = np.arange(6, self.layout.dim)
+        ref = None if self.reference is None else self.reference[keep]
+        return dataclasses.replace(self, layout=CalibLayout(False, self.layout.offset),
+                                   prior_mean=self.prior_mean[keep], prior_sigma=self.prior_sigma[keep], reference=ref)
+
     def seeded(self, c, cov_c, scale: float) -> "CalibPlan":
         """This plan with the mount's prior from a start-up window's estimate (c, cov_c of the
         offline smoother over the window): mean c's mount part, sigmas ``scale`` times its own

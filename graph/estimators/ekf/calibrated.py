@@ -102,6 +102,17 @@ def _state_map(R, q) -> np.ndarray:
     return M
 
 
+def _mean_rate(imu, tw):
+    """The frame's gyro averaged over the twist's interval (None with one sample or no twist)."""
+    if imu is None or tw is None or imu.t.size < 2:
+        return None
+    ends = np.r_[imu.t[1:], imu.t1]
+    w = np.clip(np.minimum(ends, tw.t1) - np.maximum(imu.t, tw.t0), 0.0, None)
+    if w.sum() <= 0:
+        return None
+    return (w[:, None] * imu.gyro).sum(axis=0) / w.sum()
+
+
 class CalibEkf(Ekf):
     """``Ekf`` with the state augmented by the calibration of ``plan`` (see the module docstring).
 
@@ -135,6 +146,7 @@ class CalibEkf(Ekf):
         self._pending: list = []
         self._raw: list = []            # (t, c, P_c) per frame: the history, converted when asked
         self._S_cache = (None, None)
+        self._gyro_mean = None
 
     # --- the calibration at the current estimate ------------------------------------------
     def _S(self):
@@ -227,6 +239,7 @@ class CalibEkf(Ekf):
     # --- measurements -------------------------------------------------------------------------
     def _parts(self, frame: Frame, w_last, a_last) -> list:
         if self.kind != "twist":
+            self._gyro_mean = _mean_rate(frame.imu, frame.twist)
             return super()._parts(frame, w_last, a_last)
         parts = []
         if self.variant == "filter1" and frame.tag_pose is not None:
@@ -298,7 +311,12 @@ class CalibEkf(Ekf):
         lay, x = self.layout, self.x
         q, v = x[Q_], x[V_]
         R = euler_R(q)
-        om = self.last_sample[0] - x[BG]
+        # the twist is the motion averaged over its interval: its rate rows against the gyro
+        # averaged over the same interval (the last held sample alone, with several samples a
+        # frame, is the rate at the interval's end: it turned the mount by the angular
+        # acceleration times half the interval -- measured 0.09 -> 0.35 deg rotation RMSE at
+        # four samples a frame before this)
+        om = (self.last_sample[0] if self._gyro_mean is None else self._gyro_mean) - x[BG]
         a = np.asarray(a_last, float)
         dt = self._delta() - tau               # from the state (t_k - delta) to the twist (t_k - tau)
         E = so3_exp(-om * dt)
