@@ -153,3 +153,19 @@ def test_arrow_marginals_match_gtsam():
         np.testing.assert_allclose(cov9[i, :6, :6], M.marginalCovariance(X(i)), rtol=1e-5, atol=1e-12)
         J = M.jointMarginalCovariance(gtsam.KeyVector([X(i), sc.cf.KEY_C])).at(X(i), sc.cf.KEY_C)
         np.testing.assert_allclose(cross[i, :6], J, rtol=1e-5, atol=1e-12)
+
+
+def test_single_frame_shift_matches_the_batched_one():
+    from graph.estimators.calibration.fast import shift_state1
+    from graph.estimators.calibration.models import shift_state
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        T = g.se3_exp_batch(rng.normal(size=6))
+        v, om, a = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+        A = rng.normal(size=(9, 9))
+        cov = A @ A.T
+        cross = rng.normal(size=9) * 0.01
+        ref = shift_state(T, v, om, a, 0.004, cov, 1e-5, cross)
+        got = shift_state1(T, v, om, a, 0.004, cov, 1e-5, cross)
+        for r, x in zip(ref, got):
+            np.testing.assert_allclose(x, r, rtol=1e-9, atol=1e-9)   # J_r to second order: |d xi|^3

@@ -29,10 +29,11 @@ from graph.estimators.calibration.plan import CalibHistory
 __all__ = ["MountCorrected", "corrected_frame"]
 
 
-def corrected_frame(frame, S):
-    """The frame's tag pose and flow twist seen through the mount S (see the module docstring)."""
-    Si = inv4(S)
-    Ad = adj6(S)
+def corrected_frame(frame, S, Si=None, Ad=None):
+    """The frame's tag pose and flow twist seen through the mount S (see the module docstring);
+    Si, Ad: S^-1 and Ad(S) when the caller has them."""
+    Si = inv4(S) if Si is None else Si
+    Ad = adj6(S) if Ad is None else Ad
     tp, tw = frame.tag_pose, frame.twist
     changes = {}
     if tp is not None:
@@ -63,11 +64,12 @@ class MountCorrected:
             m = c_used[:6]
         T0 = np.asarray(plan.T0, float)
         self.S = T0 @ exp6(m) @ inv4(T0) if self.applied else None
-        self._history = CalibHistory()
+        self._Si_Ad = None if self.S is None else (inv4(self.S), adj6(self.S))
+        self._t: list = []
 
     def add(self, frame) -> None:
-        self.inner.add(frame if self.S is None else corrected_frame(frame, self.S))
-        self._history.append(frame.t, self.calibration(), self.plan.T0)
+        self.inner.add(frame if self.S is None else corrected_frame(frame, self.S, *self._Si_Ad))
+        self._t.append(float(frame.t))
 
     def estimate(self):
         return self.inner.estimate()
@@ -87,7 +89,18 @@ class MountCorrected:
                                                                           if k == "time_offset"}})
 
     def calibration_history(self) -> CalibHistory:
-        return self._history
+        """At every frame: the window's mount (constant) and the offset -- the inner estimator's
+        history of it where it has one, else the window's."""
+        h = CalibHistory()
+        for t in self._t:
+            h.append(t, self._estimate, self.plan.T0)
+        own = getattr(self.inner, "calibration_history", None)
+        if own is not None and self.calibration().time_offset_imu_s is not self._estimate.time_offset_imu_s:
+            ti, vi, si = own().arrays()
+            if len(ti) == len(h.t):
+                for k in range(len(h.t)):
+                    h.values[k][6], h.sigmas[k][6] = vi[k, 6], si[k, 6]
+        return h
 
     def __getattr__(self, name):
         return getattr(self.inner, name)

@@ -9,7 +9,7 @@ import numpy as np
 
 from frontends.core.geometry import rodrigues9
 
-__all__ = ["exp6", "log6", "adj6", "ad6", "inv4", "jr6_small"]
+__all__ = ["exp6", "log6", "adj6", "ad6", "inv4", "jr6_small", "shift_state1"]
 
 
 def exp6(xi) -> np.ndarray:
@@ -82,3 +82,35 @@ def jr6_small(xi) -> np.ndarray:
     2 degrees), for the Jacobians of a small calibration error."""
     A = ad6(xi)
     return np.eye(6) - 0.5 * A + (A @ A) / 6.0
+
+
+def shift_state1(T, v, omega, a_world, delta: float, cov=None, var_d=None, cross=None):
+    """``models.shift_state`` for one state (the EKF's every frame; a test holds it to the batched
+    form): T' = T Exp(delta [omega; R^T v]), v' = v + delta a_world, and the covariance."""
+    R = T[:3, :3]
+    xi = np.empty(6)
+    xi[:3] = omega
+    xi[3:] = R.T @ v
+    E = exp6(delta * xi)
+    T2 = T @ E
+    v2 = v + delta * np.asarray(a_world, float)
+    if cov is None:
+        return T2, v2, None
+    K = delta * jr6_small(delta * xi)
+    J = np.zeros((9, 10))
+    G = np.zeros((6, 6))
+    G[3:, :3] = _hat(*xi[3:])
+    J[:6, :6] = adj6(inv4(E)) + K @ G
+    J[:6, 6:9] = K[:, 3:] @ R.T
+    J[:6, 9] = xi
+    J[6:, 6:9] = np.eye(3)
+    J[6:, 9] = a_world
+    C = np.zeros((10, 10))
+    C[:9, :9] = cov
+    if var_d is not None:
+        C[9, 9] = var_d
+    if cross is not None:
+        C[:9, 9] = cross
+        C[9, :9] = cross
+    out = J @ C @ J.T
+    return T2, v2, 0.5 * (out + out.T)

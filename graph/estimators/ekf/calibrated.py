@@ -41,8 +41,7 @@ import numpy as np
 from frontends.core.geometry import R_to_euler, so3_exp
 from frontends.core.measurements import Frame
 from graph.estimators.base import State
-from graph.estimators.calibration.fast import ad6, adj6, exp6, inv4, jr6_small, log6
-from graph.estimators.calibration.models import shift_state
+from graph.estimators.calibration.fast import ad6, adj6, exp6, inv4, jr6_small, log6, shift_state1
 from graph.estimators.calibration.plan import CalibHistory
 from graph.estimators.ekf.filter import Ekf
 from graph.estimators.ekf.model import BA, BG, P_, Q_, V_, euler_dR, euler_G, euler_G_inv, euler_R
@@ -438,7 +437,7 @@ class CalibEkf(Ekf):
         accel = (self.last_sample[1] if self.last_sample is not None else -self.g) if accel is None else accel
         a_w = R @ (accel - x[BA]) + self.g
         cross = _state_map(R, x[Q_]) @ P[:9, lay.D]
-        T2, v2, cov2 = shift_state(st.T_world_body, st.v_world, gyro - x[BG], a_w, d, st.cov, P[lay.D, lay.D], cross)
+        T2, v2, cov2 = shift_state1(st.T_world_body, st.v_world, gyro - x[BG], a_w, d, st.cov, P[lay.D, lay.D], cross)
         return State(st.t, T2, v2, st.bias, cov2)
 
     def calibration(self):
