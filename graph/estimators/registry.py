@@ -40,7 +40,7 @@ def _ekf(variant: str, name: str):
         period = float(np.median(np.diff(flight.t))) if len(flight) > 1 else 0.02
         ekf = (CalibEkf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name, plan=own, frame_period_s=period)
                if own.active else Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name))
-        if own is not plan and plan.seed is not None:
+        if own is not plan and (plan.seed is not None or not own.active):
             from graph.estimators.calibration.corrected import MountCorrected
             return MountCorrected(ekf, plan)
         return ekf
@@ -51,7 +51,7 @@ def _smoother(mode: str, lagged: bool = False):
     def make(config, flight, plan=None):
         from graph.estimators.smoother.online import Smoother
         sm = Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
-        if plan is not None and plan.active and plan.seed is not None:   # the start-up window's mount
+        if plan is not None and plan.active and plan.kind == "imu":   # the start-up's offset (and window mount)
             from graph.estimators.calibration.corrected import MountCorrected
             return MountCorrected(sm, plan)
         return sm

@@ -71,9 +71,9 @@ class EkfSettings:
 class SelfCalSettings:
     """Self-calibration (issue 14): which parts of the calibration the estimators estimate, and
     the priors around the given calibration (``flight.calib``: the defaults, the log's own,
-    ``[calibration]``, ``--calib``). Each part is on by default where the log can tell it: the
-    mount ``T_body_cam`` and ``time_offset_imu_s`` need an IMU (the IMU is what sees the true
-    body), ``time_offset_twist_s`` a log of vision estimates (instantaneous twists, no IMU).
+    ``[calibration]``, ``--calib``). The time offsets are on by default where the log can tell them
+    (``time_offset_imu_s`` with an IMU, ``time_offset_twist_s`` for a log of vision estimates), the
+    mount ``T_body_cam`` (it needs an IMU: the IMU is what sees the true body) with ``mount = true``.
     The start-up estimate (cross-correlation over the first ``startup_s``; ``calibration.startup``)
     seeds the time offset and re-cuts the IMU samples with it, so the estimators refine a small
     residual; its prior is then ``startup_sigma_scale`` times its own sigma (at least
@@ -83,7 +83,9 @@ class SelfCalSettings:
     differs from the given value (``apply_p``): on a flight whose calibration is right, the
     estimators give today's trajectory, with covariances that still carry the calibration's
     uncertainty (``graph.estimators.calibration.plan``)."""
-    mount: bool = setting(True)                                        # estimate T_body_cam (IMU logs)
+    mount: bool = setting(False)                                       # estimate T_body_cam (IMU logs). Off by
+    #   default: on a flight that hardly rotates with one IMU sample a packet (12 s lawnmower, 25 Hz) the
+    #   estimate absorbed the IMU model's error (28 mm, 0.64 deg, mount NEES 19.5) and passed the gate
     imu_offset: bool = setting(True)                                   # estimate time_offset_imu_s (IMU logs)
     twist_offset: bool = setting(True)                                 # estimate time_offset_twist_s (vision logs)
     mount_rot_sigma: float = setting(0.02, 0, 1.0, lo_open=True)       # rad per axis: prior of the mount rotation
@@ -96,8 +98,10 @@ class SelfCalSettings:
     #   EKF takes the start-up window's mount as a constant correction, like the online smoother): off, as the
     #   augmented mount is inconsistent on image-level flights with a fast IMU (aprilgrid flight, 200 Hz IMU,
     #   25 Hz images: position 0.5 -> 33 mm; README, self-calibration)
-    startup_mount: bool = setting(True)                                # the online estimators' mount prior from
-    #   the offline smoother over the start-up window (its sigmas times startup_sigma_scale)
+    startup_mount: bool = setting(False)                               # the online estimators' mount from the
+    #   offline smoother over the start-up window (its sigmas times startup_sigma_scale), applied as a constant
+    #   correction. Off: on the demo flight (no mount error) the 5 s window's rotation passed the gate wrongly
+    #   (EKF 0.108 -> 0.494 deg, NEES 8 -> 774); on flights with a mount error it helps (README)
     startup_sigma_scale: float = setting(3.0, 1.0, 100)                # prior sigma / the start-up's own sigma
     startup_sigma_floor_s: float = setting(0.003, 0, 1.0, lo_open=True)  # s: least prior sigma after a start-up
     max_offset_s: float = setting(0.15, 0.001, 1.0)                    # s: the lags the start-up searches

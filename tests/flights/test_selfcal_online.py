@@ -1,8 +1,9 @@
 """Self-calibration online (issue 14) on the same 30 s simulated flights as
-tests/flights/test_selfcal_offline.py (tag pose 2 mm / 0.002 rad, twist 0.01): the online
-estimators start from the mount the offline smoother finds over the start-up window (5 s) and
-apply it as a constant correction (calibration.corrected); the EKF estimates the time offset in
-its augmented state (the mount too with [selfcal] ekf_mount, off by default: README).
+tests/flights/test_selfcal_offline.py (tag pose 2 mm / 0.002 rad, twist 0.01): with
+[selfcal] startup_mount (off by default: README) the online estimators start from the mount the
+offline smoother finds over the start-up window (5 s) and apply it as a constant correction
+(calibration.corrected); the EKF estimates the time offset in its augmented state (the mount
+too with [selfcal] ekf_mount, off by default).
 
 Measured on seed 1 (errors A / B; ratios to the same flight without errors, calibration off):
 - the start-up window's mount 0.05 / 0.08 deg, 1.4 / 3.0 mm (mount NEES 0.8 / 2.1);
@@ -27,7 +28,7 @@ def runs():
         dm, d = ERRORS[case]
         sim, T_true = _flight(dm, d)
         _, off = _run(sim, _config(on=False), NAMES)
-        res, on = _run(sim, _config(on=True), NAMES)
+        res, on = _run(sim, _config(on=True, startup_mount=True), NAMES)
         out[case] = (res, on, off, T_true, d)
     return clean, out
 
@@ -64,7 +65,7 @@ def test_online_smoother_uses_the_start_up_window_mount(runs, case):
 
 def test_ekf_with_the_mount_in_its_state():
     """[selfcal] ekf_mount: the mount in the EKF's augmented state (OpenVINS style) on flight A
-    (measured: mount 0.05 deg, 1.0 mm, offset 0.05 ms; position 3.0x, rotation 4.4x; NEES 19)."""
+    (measured: mount 0.05 deg, 0.9 mm, offset 0.05 ms; position 3.0x, rotation 4.4x; NEES 19)."""
     dm, d = ERRORS["A"]
     sim, T_true = _flight(dm, d)
     _, off = _run(sim, _config(on=False), ("ekf",))

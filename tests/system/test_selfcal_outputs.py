@@ -27,9 +27,12 @@ def written(tmp_path_factory):
     traj = tr.make("figure8", duration=12.0, period=5.0, yaw_rate=0.3)
     sim = simulate_frames(traj, cal, seed=4, T_body_cam_true=T_true, imu_time_offset_s=0.02,
                           tagpose_sigma=(0.002, 0.002), twist_sigma=(0.01, 0.01))
-    res = run(sim.flight(), Config(), estimators=["vision", "ekf", "smoother"], frames=sim.frames)
+    import dataclasses
+    c = Config()
+    cfg = dataclasses.replace(c, selfcal=dataclasses.replace(c.selfcal, mount=True))
+    res = run(sim.flight(), cfg, estimators=["vision", "ekf", "smoother"], frames=sim.frames)
     out = tmp_path_factory.mktemp("run")
-    write_run(res, out, Config())
+    write_run(res, out, cfg)
     return out, res, T_true
 
 
@@ -46,7 +49,10 @@ def test_metrics_json_calibration_has_the_contract_form(written):
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
         assert "time_offset_imu_s" in part and "time_offset_twist_s" not in part   # an IMU log
         assert set(part["sigma"]) == SIGMA_KEYS
+    for part in (c["given"], c["estimated"]["smoother"]):          # the EKF's mount: only with ekf_mount
         assert len(part["sigma"]["rotation_deg"]) == 3 and len(part["sigma"]["translation_m"]) == 3
+    assert c["estimated"]["ekf"]["sigma"]["rotation_deg"] is None
+    for part in [c["given"], *c["estimated"].values()]:
         assert part["sigma"]["time_offset_twist_s"] is None
     for part in c["estimated"].values():
         assert part["sigma"]["time_offset_imu_s"] > 0

@@ -45,15 +45,20 @@ def corrected_frame(frame, S, Si=None, Ad=None):
 
 
 class MountCorrected:
-    """``inner`` (an online estimator) fed frames corrected by the seeded plan's mount; every
-    other attribute is the inner estimator's."""
+    """``inner`` (an online estimator) fed frames corrected by the seeded plan's mount (none when
+    the plan has no seed: then only the calibration it reports, the given mount and the start-up's
+    offset with the prior's sigmas); every other attribute is the inner estimator's."""
 
     def __init__(self, inner, plan):
         self.inner = inner
         self.plan = plan
         seed = plan.seed or {}
         est = seed.get("estimate")
-        self._estimate = est if est is not None else plan.prior_estimate()
+        if est is None:                   # no window: the given mount and the start-up's offset (re-cut)
+            est = plan.prior_estimate()
+            used = abs(plan.applied_imu_offset_s - float(plan.given.get("time_offset_imu_s", 0.0))) > 0
+            est = dataclasses.replace(est, applied={"time_offset": bool(used)})
+        self._estimate = est
         c = np.asarray(seed.get("c", np.zeros(plan.layout.dim)), float)
         cov = seed.get("cov_c")
         sig = plan.significance(c, cov) if cov is not None else {}
