@@ -164,8 +164,10 @@ def calibration_html(m: dict) -> str:
 
 def convergence_figure(histories: dict):
     """The online estimates over the flight with +-3 sigma: mount rotation (deg), translation
-    (mm), offset (ms) against time; None when there is no history."""
-    hs = {n: h.arrays() for n, h in histories.items() if h is not None and len(h.t)}
+    (mm), offset (ms) against time; None when there is no history. histories: name ->
+    ``CalibHistory`` or its ``arrays()``."""
+    hs = {n: (h if isinstance(h, tuple) else h.arrays()) for n, h in histories.items() if h is not None}
+    hs = {n: a for n, a in hs.items() if len(a[0])}
     if not hs:
         return None
     import matplotlib.pyplot as plt
