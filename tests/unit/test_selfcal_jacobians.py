@@ -30,7 +30,7 @@ def _num(f, x0):
 def _ekf(seed, delta=0.003):
     rng = np.random.default_rng(seed)
     calib = Calibration.default()
-    plan = plan_for(SelfCalSettings(), calib, True, False, None)
+    plan = plan_for(SelfCalSettings(mount=True), calib, True, False, None)    # state: core, mount (6), offset
     ekf = CalibEkf(Config(), calib=calib, has_imu=True, plan=plan)
     x = np.zeros(ekf.layout.n)
     x[0:3] = rng.normal(size=3)
@@ -130,7 +130,7 @@ def test_arrow_marginals_match_gtsam():
     traj = tr.make("figure8", duration=2.0, period=5.0, yaw_rate=0.3)
     calib = Calibration.default()
     sim = simulate_frames(traj, calib, seed=2)
-    plan = plan_for(SelfCalSettings(), calib, True, False, None)
+    plan = plan_for(SelfCalSettings(mount=True), calib, True, False, None)
     frames = sim.frames
     graph, init, key, n, records = sc._batch(frames, Config(), True, plan.kind)
     prob = sc._Problem(frames, Config(), plan, True, np.array([f.t for f in frames])[key >= 0], records)
