@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class EstimatorSpec:
@@ -19,23 +21,40 @@ class EstimatorSpec:
     online: bool                  # fed frame by frame by the runner (else it smooths the whole flight)
     default: bool                 # run by ``tagsmooth run`` when no --estimators is given
     help: str
-    make: Callable | None = None  # (config, flight) -> Estimator, for the online ones (vision has none)
+    make: Callable | None = None  # (config, flight, plan=None) -> Estimator, for the online ones (vision has
+    #                               none); plan: the run's self-calibration (graph.estimators.calibration.plan)
     final: Callable | None = None  # estimator -> TrajectoryEstimate after the flight (None: its causal
     #                                estimates, one per frame as it came)
 
 
 def _ekf(variant: str, name: str):
-    def make(config, flight):
-        from graph.estimators.ekf.filter import Ekf
+    def make(config, flight, plan=None):
         cfg = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, variant=variant))
-        return Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name)
+        from graph.estimators.ekf.filter import Ekf
+        if plan is None or not plan.active:
+            return Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name)
+        # self-calibration: the augmented state; the mount in it only with [selfcal] ekf_mount,
+        # else the start-up window's mount as a constant correction (calibration.corrected)
+        from graph.estimators.ekf.calibrated import CalibEkf
+        own = plan if config.selfcal.ekf_mount else plan.without_mount()
+        period = float(np.median(np.diff(flight.t))) if len(flight) > 1 else 0.02
+        ekf = (CalibEkf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name, plan=own, frame_period_s=period)
+               if own.active else Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name))
+        if own is not plan and (plan.seed is not None or not own.active):
+            from graph.estimators.calibration.corrected import MountCorrected
+            return MountCorrected(ekf, plan)
+        return ekf
     return make
 
 
 def _smoother(mode: str, lagged: bool = False):
-    def make(config, flight):
+    def make(config, flight, plan=None):
         from graph.estimators.smoother.online import Smoother
-        return Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
+        sm = Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
+        if plan is not None and plan.active and plan.kind == "imu":   # the start-up's offset (and window mount)
+            from graph.estimators.calibration.corrected import MountCorrected
+            return MountCorrected(sm, plan)
+        return sm
     return make
 
 

@@ -178,6 +178,13 @@ def nees(errs: dict, dof: int = 6, p: float = 0.95):
     return fig
 
 
+def calibration_convergence(histories: dict):
+    """The online calibration estimates with +-3 sigma (``graph.outputs.calibration``; name ->
+    (t, values, sigmas) of a ``CalibHistory``)."""
+    from graph.outputs.calibration import convergence_figure
+    return convergence_figure(histories)
+
+
 def latency_hist(latencies: dict, period_s: float | None = None):
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for n, v in latencies.items():
