@@ -27,7 +27,7 @@ Cost: at tens of points the per-call overhead of numpy, not the arithmetic, is t
 one-frame path -- DLT, pose from H, the reprojection residual with its Jacobian and the
 Gauss-Newton loop -- is the tag kernels' (``frontends.core.backend.tags``): numpy in few calls
 per frame by default (``frontends.tags.kernels``), or compiled (``kernels_numba``, the [fast]
-extra: ~2.5x less time a frame, tests/bench_tagpose.py), the same formulas and results to ~1e-13;
+extra: ~2.5x less time a frame, tests/bench/bench_tagpose.py), the same formulas and results to ~1e-13;
 the consensus over pairs of tags for wrong ids stays batched numpy (~0.9 ms on such a frame).
 The Gauss-Newton schedule (steps, tolerance, halving) is the original one: the result it stops at
 differs from the fully converged optimum by ~1e-8 (up to ~5e-7), so fewer or other steps would

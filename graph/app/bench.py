@@ -34,7 +34,7 @@ numbers then mean little). ``--kernels`` picks the frontends' kernels it times
 compiled once per machine, behind the "kernels" stage), else numpy's; ``both`` times the
 pipeline with each, interleaved in the same run. Every part is a progress stage; stdout gets a
 summary table (``graph.app.bench_summary``), ``--out DIR`` the whole result as DIR/bench.json.
-The scripts tests/bench_frontends.py and tests/bench_estimators.py give more detail per module.
+The scripts tests/bench/bench_frontends.py and tests/bench/bench_estimators.py give more detail per module.
 """
 from __future__ import annotations
 

@@ -28,6 +28,7 @@ def restore():
     backend.select(before)
 
 
+@pytest.mark.slow
 def test_numpy_is_the_default_and_the_switch_says_what_it_chose(restore):
     assert backend.select("numpy") == "numpy" and backend.active() == "numpy"   # unset: numpy (below)
     from frontends.flow import kernels as flow_numpy
@@ -44,6 +45,8 @@ def test_numba_absent_is_refused_with_what_to_install(monkeypatch, restore):
     assert backend.select("auto") == "numpy"
 
 
+@pytest.mark.slow
+@pytest.mark.system
 @pytest.mark.parametrize("value, impl, note", [
     ("", "numpy", ""),
     ("bogus", "numpy", "not one of numpy, numba, auto"),

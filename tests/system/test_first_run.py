@@ -25,6 +25,7 @@ def short_flight(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["before", "after"])
 def test_quiet_works_before_and_after_the_subcommand(short_flight, tmp_path, capsys, where):
     argv = ["run", str(short_flight), "--out", str(tmp_path / "o"), "--estimators", "vision", "ekf"]
@@ -35,6 +36,7 @@ def test_quiet_works_before_and_after_the_subcommand(short_flight, tmp_path, cap
     assert (tmp_path / "o" / "metrics.json").is_file()
 
 
+@pytest.mark.slow
 def test_verbose_after_the_subcommand_gives_debug_lines_and_q_with_v_is_a_usage_error(short_flight, tmp_path, capsys):
     assert main(["run", str(short_flight), "--out", str(tmp_path / "o"), "--estimators", "vision", "-v"]) == 0
     assert logging.getLogger("tagsmooth").getEffectiveLevel() == logging.DEBUG
@@ -48,6 +50,7 @@ def test_verbose_after_the_subcommand_gives_debug_lines_and_q_with_v_is_a_usage_
     assert logging.getLogger("tagsmooth").getEffectiveLevel() == logging.WARNING
 
 
+@pytest.mark.slow
 def test_the_first_line_says_what_differs_from_the_defaults_not_the_whole_configuration(short_flight, tmp_path,
                                                                                         capsys):
     assert main(["run", str(short_flight), "--out", str(tmp_path / "a"), "--estimators", "vision"]) == 0
@@ -64,6 +67,7 @@ def test_the_first_line_says_what_differs_from_the_defaults_not_the_whole_config
     assert json.loads((tmp_path / "b" / "config.json").read_text())["prior"]["pos_sigma"] == 0.02
 
 
+@pytest.mark.slow
 def test_run_detect_detects_the_tags_even_when_the_log_has_corners(short_flight, tmp_path, capsys):
     for flag, out in (([], "given"), (["--detect"], "detected")):
         assert main(["-q", "run", str(short_flight), "--out", str(tmp_path / out), "--estimators", "vision"] + flag) == 0
@@ -92,6 +96,7 @@ def test_simulate_refuses_a_name_whose_suffix_is_no_format_it_writes(tmp_path, c
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_sweep_without_dask_runs_serially_and_says_what_to_install(tmp_path, capsys, monkeypatch):
     real_import = builtins.__import__
 
@@ -131,6 +136,7 @@ def test_help_texts_have_no_issue_numbers_and_every_option_has_help(capsys):
         assert "issue" not in text.lower(), name
 
 
+@pytest.mark.slow
 def test_figure_workers_draw_the_same_figures_as_the_main_process(short_flight, tmp_path, capsys, monkeypatch):
     """The report's figures drawn by two spawned workers (``graph.outputs.figworkers``, the
     default of ``tagsmooth run`` on a machine with two cores) are those of the main process, byte
@@ -151,6 +157,7 @@ def test_figure_workers_draw_the_same_figures_as_the_main_process(short_flight, 
     assert "TAGSMOOTH_FIGURE_WORKERS='two'" in err[-1] and not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_a_failing_figure_worker_fails_the_run_in_one_line_and_writes_nothing(short_flight, tmp_path, capsys):
     from graph.outputs.figworkers import FigureWorkers
     with FigureWorkers(2) as w:
@@ -161,6 +168,7 @@ def test_a_failing_figure_worker_fails_the_run_in_one_line_and_writes_nothing(sh
         assert got["n.png"][:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_sigint_with_figure_workers_prints_one_line_and_leaves_no_process(short_flight, tmp_path):
     import os
     import signal

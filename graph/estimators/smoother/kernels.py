@@ -8,7 +8,7 @@ velocity 3 (world), bias 6 (gtsam's order: accel, gyro)]`` at their linearisatio
 ``f = (G, Q, c)`` is the backward (Rauch-Tung-Striebel) step from a state's successor to the
 state: mean ``mu -> G mu + c``, covariance ``Sigma -> G Sigma G^T + Q``. Every function writes
 into the caller's arrays where the compiled one does, and every covariance it returns is exactly
-symmetric. ``tests/test_kernels.py`` checks both against plain numpy and against each other.
+symmetric. ``tests/unit/test_kernels.py`` checks both against plain numpy and against each other.
 """
 from __future__ import annotations
 

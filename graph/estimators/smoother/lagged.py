@@ -4,7 +4,7 @@ amortised O(1) per frame.
 
 Why not read them from gtsam. ``IncrementalFixedLagSmoother`` keeps the window in one iSAM2
 Bayes tree whose ordering eliminates the oldest states first, so the state about to leave is its
-deepest leaf (tests/bench_lagged.py measures both):
+deepest leaf (tests/bench/bench_lagged.py measures both):
 - its marginal needs the shortcut from the root down the whole window, and every update
   invalidates the cached shortcuts below the re-eliminated top: ``jointMarginalCovariance`` of
   the oldest state of a 2 s window (~100 states) costs 2.9 ms, 2.5x the smoother's whole step;
@@ -41,7 +41,7 @@ linearisation point, order [rotation, position, velocity, accel bias, gyro bias]
 That is the solution of the window's graph linearised at those points: what iSAM2 gives with a
 wildfire threshold of 0 where it has not relinearised (it relinearises a variable whose delta
 exceeds ``relinearize_threshold``, 0.05 here; the states' deltas from their predicted initial
-values are ~1e-3). tests/test_lagged.py compares both, estimate and covariance.
+values are ~1e-3). tests/flights/test_lagged.py compares both, estimate and covariance.
 """
 from __future__ import annotations
 

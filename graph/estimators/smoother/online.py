@@ -29,7 +29,7 @@ re-added (``stats['recovered']``). Offline: ``smooth_offline`` (``smoother.offli
 marginals by the O(n) recursion of the chain's block-tridiagonal information matrix, falling back
 on ``gtsam.Marginals``; or iSAM2 run to the end and converged). Fixed-lag: gtsam's ``IncrementalFixedLagSmoother``
 (or ``BatchFixedLagSmoother``) over ``lag_s``; ``trajectory()`` keeps each frame as it was last
-smoothed before it left the window (20,000 frames run without a failure: tests/bench_estimators.py).
+smoothed before it left the window (20,000 frames run without a failure: tests/bench/bench_estimators.py).
 With ``lagged=True`` each of those states also gets its marginal covariance at that moment
 (``graph.estimators.smoother.lagged``): ``lagged_trajectory()``, the ``smoother_lagged`` estimate.
 """
@@ -217,7 +217,7 @@ class Smoother:
         if self.online_cov:
             t_cov = time.perf_counter()
             # lagged: the chain holds the newest state's marginal already (what iSAM2's marginal
-            # query costs, ~0.1 ms, is saved; they agree to 1e-6: tests/test_lagged.py)
+            # query costs, ~0.1 ms, is saved; they agree to 1e-6: tests/flights/test_lagged.py)
             nav.cov = self._lag.newest_covariance(i) if self._lag is not None else None
             if nav.cov is None:
                 nav.cov = self._cov(i)
