@@ -160,12 +160,7 @@ def pipeline_bench(flight, config, label: str, use_detection="auto", repeat: int
 # ----------------------------------------------------------------------------------------------
 # Measurement level: incremental vs batch, scaling
 
-def _frames(minutes: float, seed: int = 0, rate_hz: float = 50.0):
-    from frontends.sim import trajectory
-    from frontends.sim.frames import simulate_frames
-
-    traj = trajectory.lawnmower(duration=60.0 * minutes)
-    return simulate_frames(traj, rate_hz=rate_hz, seed=seed).frames
+from graph.app.bench_lagged import bench_frames as _frames  # noqa: E402  (one flight for both)
 
 
 def incremental_vs_batch(config, sizes=(1000, 5000)) -> dict:

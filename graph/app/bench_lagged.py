@@ -38,9 +38,17 @@ def rss_mb() -> float:
     return float("nan")
 
 
-def _frames(minutes: float):
-    from graph.app.bench import _frames as frames
-    return frames(minutes)
+def bench_frames(minutes: float, seed: int = 0, rate_hz: float = 50.0):
+    """The measurement-level lawnmower flight of the bench's smoother runs (``graph.app.bench``
+    uses it too): ``minutes`` long, 50 Hz."""
+    from frontends.sim import trajectory
+    from frontends.sim.frames import simulate_frames
+
+    traj = trajectory.lawnmower(duration=60.0 * minutes)
+    return simulate_frames(traj, rate_hz=rate_hz, seed=seed).frames
+
+
+
 
 
 def _tenths(n: int) -> list:
@@ -93,7 +101,7 @@ def memory_child(minutes: float, lagged: bool) -> dict:
     from graph.config import Config
     from graph.estimators.smoother.online import Smoother
 
-    frames = _frames(minutes)
+    frames = bench_frames(minutes)
     sm = Smoother(Config(), mode="fixed_lag", lagged=lagged)
     marks, rss = set(_tenths(len(frames))), []
     rss0 = rss_mb()
@@ -117,7 +125,7 @@ def _memory_in_child(minutes: float, lagged: bool) -> dict:
 
 
 def lagged_bench(config, minutes: float) -> dict:
-    frames = _frames(minutes)
+    frames = bench_frames(minutes)
     out = {"minutes": minutes, "timing": timing(config, frames)}
     del frames
     plain, lag = _memory_in_child(minutes, False), _memory_in_child(minutes, True)

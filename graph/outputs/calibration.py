@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-__all__ = ["calibration_metrics", "calibration_toml", "calibration_html", "convergence_figure", "toml_dumps"]
+__all__ = ["calibration_metrics", "calibration_toml", "calibration_html", "toml_dumps"]
 
 PREFERRED = ("smoother", "smoother_online", "ekf")      # calibration.toml: the first that estimated
 
@@ -160,34 +160,3 @@ def calibration_html(m: dict) -> str:
             "uses the part (it differs significantly from the given value, [selfcal] apply_p).</p>"
             "<table><tr><th>estimate</th><th>rotation [deg]</th><th>translation [mm]</th><th>time offset [ms]</th>"
             "<th>applied</th></tr>" + "".join(rows) + "</table>" + note)
-
-
-def convergence_figure(histories: dict):
-    """The online estimates over the flight with +-3 sigma: mount rotation (deg), translation
-    (mm), offset (ms) against time; None when there is no history. histories: name ->
-    ``CalibHistory`` or its ``arrays()``."""
-    hs = {n: (h if isinstance(h, tuple) else h.arrays()) for n, h in histories.items() if h is not None}
-    hs = {n: a for n, a in hs.items() if len(a[0])}
-    if not hs:
-        return None
-    import matplotlib.pyplot as plt
-
-    from graph.outputs.plots import _color
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
-    for name, (t, v, s) in hs.items():
-        for ax, sl, scale, unit in ((axes[0], slice(0, 3), 180 / math.pi, "rotation [deg]"),
-                                    (axes[1], slice(3, 6), 1e3, "translation [mm]"),
-                                    (axes[2], slice(6, 7), 1e3, "time offset [ms]")):
-            for j in range(sl.start, sl.stop):
-                if not np.any(np.isfinite(v[:, j])):
-                    continue
-                ax.plot(t, scale * v[:, j], color=_color(name), lw=1, alpha=1.0 - 0.25 * (j - sl.start),
-                        label=f"{name} {'xyz'[j - sl.start] if sl.stop - sl.start > 1 else ''}")
-                ax.fill_between(t, scale * (v[:, j] - 3 * s[:, j]), scale * (v[:, j] + 3 * s[:, j]),
-                                color=_color(name), alpha=0.08)
-            ax.set_ylabel(unit)
-    axes[0].legend(fontsize=7, ncol=3)
-    axes[0].set_title("online calibration estimates (change from the given mount; offset) with ±3σ")
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    return fig

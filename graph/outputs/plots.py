@@ -179,10 +179,31 @@ def nees(errs: dict, dof: int = 6, p: float = 0.95):
 
 
 def calibration_convergence(histories: dict):
-    """The online calibration estimates with +-3 sigma (``graph.outputs.calibration``; name ->
-    (t, values, sigmas) of a ``CalibHistory``)."""
-    from graph.outputs.calibration import convergence_figure
-    return convergence_figure(histories)
+    """The online estimates over the flight with +-3 sigma: mount rotation (deg), translation
+    (mm), offset (ms) against time; None when there is no history. histories: name ->
+    ``CalibHistory`` or its ``arrays()``."""
+    hs = {n: (h if isinstance(h, tuple) else h.arrays()) for n, h in histories.items() if h is not None}
+    hs = {n: a for n, a in hs.items() if len(a[0])}
+    if not hs:
+        return None
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    for name, (t, v, s) in hs.items():
+        for ax, sl, scale, unit in ((axes[0], slice(0, 3), 180 / np.pi, "rotation [deg]"),
+                                    (axes[1], slice(3, 6), 1e3, "translation [mm]"),
+                                    (axes[2], slice(6, 7), 1e3, "time offset [ms]")):
+            for j in range(sl.start, sl.stop):
+                if not np.any(np.isfinite(v[:, j])):
+                    continue
+                ax.plot(t, scale * v[:, j], color=_color(name), lw=1, alpha=1.0 - 0.25 * (j - sl.start),
+                        label=f"{name} {'xyz'[j - sl.start] if sl.stop - sl.start > 1 else ''}")
+                ax.fill_between(t, scale * (v[:, j] - 3 * s[:, j]), scale * (v[:, j] + 3 * s[:, j]),
+                                color=_color(name), alpha=0.08)
+            ax.set_ylabel(unit)
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[0].set_title("online calibration estimates (change from the given mount; offset) with ±3σ")
+    axes[-1].set_xlabel("t [s]")
+    _margins(fig, left=0.1, top=0.94, hspace=0.12)
+    return fig
 
 
 def latency_hist(latencies: dict, period_s: float | None = None):

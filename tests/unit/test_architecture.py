@@ -25,20 +25,6 @@ from tests.conftest import ROOT
 
 PACKAGES = ("frontends", "graph")
 MAX_LINES = 500
-# Imports that close the circles found on main when this check came: the check runs without them
-# (so any other circle fails), and each is a strict xfail until the source breaks its circle.
-KNOWN_CIRCLE_EDGES = {
-    ("graph.app.bench_lagged", "graph.app.bench"):
-        "bench_lagged imports bench (_frames) while bench imports bench_lagged (lagged_bench; and "
-        "bench_summary, which bench imports, does too), all inside functions: a source fix (one "
-        "module for the bench flights), not a test's",
-    ("graph.estimators.smoother.offline", "graph.estimators.smoother.calibrated"):
-        "from branch calib (issue 14): offline.smooth_offline imports calibrated inside the "
-        "function while calibrated imports offline (_SLOT, _inv_spd) at its top: a source fix",
-    ("graph.outputs.plots", "graph.outputs.calibration"):
-        "from branch calib (issue 14): plots.calibration_convergence imports calibration while "
-        "calibration.convergence_figure imports plots (_color), both inside functions: a source fix",
-}
 GTSAM_HOME = "graph/estimators/smoother/"
 
 
@@ -155,21 +141,8 @@ def test_the_checker_sees_imports_inside_functions_relative_and_dynamic(tmp_path
 def test_no_import_circles():
     graph = import_graph()
     assert len(graph) > 50                       # the whole project was read
-    for a, b in KNOWN_CIRCLE_EDGES:
-        graph[a].pop(b, None)
     found = cycles(graph)
     assert not found, "import circles: " + " | ".join(_describe(c, graph) for c in found)
-
-
-@pytest.mark.parametrize("edge", [pytest.param(e, marks=pytest.mark.xfail(strict=True, reason=why), id="->".join(e))
-                                  for e, why in sorted(KNOWN_CIRCLE_EDGES.items())])
-def test_known_circle_is_broken(edge):
-    """Fails while the import ``edge`` closes a circle; once the circle is broken (that import
-    gone, or the way back) this XPASSes (strict: a failure) and its entry must go."""
-    graph = import_graph()
-    a, b = edge
-    assert not [c for c in cycles(graph) if a in c and b in c], \
-        " | ".join(_describe(c, graph) for c in cycles(graph) if a in c)
 
 
 def test_graph_imports_frontends_never_the_reverse():

@@ -34,7 +34,7 @@ from graph.estimators.calibration.models import shift_state
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.factors import _Builder
-from graph.estimators.smoother.offline import _SLOT, _inv_spd
+from graph.estimators.smoother.blocks import _SLOT, _inv_spd
 
 __all__ = ["smooth_offline_calib", "arrow_marginals", "rate_function"]
 

@@ -11,8 +11,8 @@ from graph.config import Config
 from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.smoother.factors import _Builder, _state_at, _try_joint_cov
 from graph.estimators.smoother.online import Smoother
+from graph.estimators.smoother.blocks import _SLOT, _inv_spd
 
-_SLOT = {ord("x"): (0, 6), ord("v"): (6, 3), ord("b"): (9, 6)}   # symbol -> (offset, dim) in a 15-dim state
 
 
 def _chain_marginals(graph, values, n: int) -> np.ndarray | None:
@@ -76,17 +76,6 @@ def _chain_marginals(graph, values, n: int) -> np.ndarray | None:
         Sig = Sinv[i] + G @ Sig @ G.T
         out[i] = Sig[:9, :9]
     return 0.5 * (out + np.swapaxes(out, 1, 2))
-
-
-def _inv_spd(S: np.ndarray):
-    """(ok, S^-1) of a symmetric positive definite matrix through its Cholesky factor (False
-    when S is not positive definite: the caller falls back on gtsam.Marginals)."""
-    try:
-        L = np.linalg.cholesky(0.5 * (S + S.T))
-    except np.linalg.LinAlgError:
-        return False, S
-    Li = np.linalg.solve(L, np.eye(len(S)))
-    return True, Li.T @ Li
 
 
 def batch_graph(frames, config: Config, has_imu: bool = True, progress=None):
