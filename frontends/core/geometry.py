@@ -72,8 +72,18 @@ def inv_T(T) -> np.ndarray:
 
 
 def so3_log(R) -> np.ndarray:
-    """Rotation matrix (or batch) -> rotation vector (rad)."""
-    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+    """Rotation matrix (or batch) -> rotation vector (rad). One matrix by the axis-angle formula
+    with atan2 (accurate at every angle up to near pi, ~5 us against scipy's ~60; OpenCV's
+    Rodrigues returns zero below ~1e-5 rad), near pi and batches through scipy."""
+    R = np.asarray(R, dtype=float)
+    if R.shape == (3, 3):
+        v = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+        if c > -0.9:
+            sn = math.sqrt(float(v @ v))
+            th = math.atan2(sn, c)
+            return v * (th / sn if sn > 1e-8 else 1.0 + th * th / 6.0)
+    return Rotation.from_matrix(R).as_rotvec()
 
 
 def so3_exp(w) -> np.ndarray:

@@ -37,13 +37,7 @@ TAG_FIELDS = ("p0", "p1", "p2", "p3", "p4")
 
 
 # ---- the clean flight and its files --------------------------------------------------------------
-@pytest.fixture(scope="module", autouse=True)
-def no_figures():
-    """The figures are not the point here and cost ~2 s a run: report.html without them."""
-    import graph.outputs.report
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
-        yield
+pytestmark = pytest.mark.usefixtures("no_figures")      # tests/system/conftest.py
 
 
 @pytest.fixture(scope="module")

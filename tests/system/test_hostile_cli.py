@@ -21,12 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 EST = ["--estimators", "vision", "ekf"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _no_figures():
-    import graph.outputs.report
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
-        yield
+pytestmark = pytest.mark.usefixtures("no_figures")      # tests/system/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -30,20 +30,11 @@ from frontends.sim.trajectory import figure_eight
 from graph.app.cli import main
 from graph.outputs.rundir import HOME, RunDir, check_run_dir, read_manifest
 
-pytestmark = pytest.mark.slow      # real tagsmooth run processes, interrupted (0.4-16 s each here)
+pytestmark = [pytest.mark.slow,     # real tagsmooth run processes, interrupted (0.4-16 s each here)
+              pytest.mark.usefixtures("no_figures")]
 
 NOTHING = "tagsmooth: interrupted: nothing was written (earlier outputs, if any, are untouched)"
 COMPLETE = re.compile(r"tagsmooth: interrupted: the outputs in (.+) are complete \(this run's\)")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def no_figures():
-    """In-process runs skip the figures (~2 s a run; they go through the same staging as every
-    other file). The ``tagsmooth run`` processes draw them."""
-    import graph.outputs.report
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
-        yield
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,6 @@ import ast
 import functools
 from pathlib import Path
 
-import pytest
 
 from tests.conftest import ROOT
 

@@ -325,7 +325,7 @@ class CalibEkf(Ekf):
         S, JS, Si = self._S()
         RSt, pS = Si[:3, :3], S[:3, 3]
         hw = RSt @ om
-        hv = RSt @ (nu + np.cross(om, pS))
+        hv = RSt @ (nu + _hat(om) @ pS)               # om x pS (np.cross: ~40 us a call)
         H = np.zeros((6, lay.n))
         dR = euler_dR(q)
         A = RSt @ E
@@ -339,7 +339,7 @@ class CalibEkf(Ekf):
         if lay.mount:
             H[:, lay.M] = ad6(h) @ JS          # Ad((S Exp(s))^-1) xi = h + ad(h) s
         if lay.offset:
-            H[3:, lay.D] = RSt @ (-np.cross(om, nu) + E @ (R.T @ a))
+            H[3:, lay.D] = RSt @ (-(_hat(om) @ nu) + E @ (R.T @ a))
         meas = np.r_[tw.omega_body, tw.v_body]
         Rm = tw.cov + self._gyro_R * (1.0 / max(self.last_hold, 1e-4))
         if not self.use_twist_omega:

@@ -1,7 +1,7 @@
 """The offline smoother with self-calibration: the camera mount and the time offset as one
 calibration vector ``C(0) = c`` (``graph.estimators.calibration``) in the whole flight's graph.
 
-The graph is today's (``offline.batch_graph``: priors, IMU / motion factors, initial values from
+The graph is today's (``factors.batch_graph``: priors, IMU / motion factors, initial values from
 each frame's tag pose) with the measurement factors replaced:
 
 - image + IMU logs: every frame's tag pose and flow twist become one linear factor on
@@ -33,7 +33,7 @@ from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.calibration.models import shift_state
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
-from graph.estimators.smoother.factors import _Builder
+from graph.estimators.smoother.factors import _Builder, batch_graph
 from graph.estimators.smoother.blocks import _SLOT, _inv_spd
 
 __all__ = ["smooth_offline_calib", "arrow_marginals", "rate_function"]
@@ -55,18 +55,9 @@ class _RecordingBuilder(_Builder):
 
 
 def _batch(frames, config, has_imu, kind):
+    """``factors.batch_graph`` with the recording builder: also each frame's tag / twist records."""
     b = _RecordingBuilder(config, has_imu, kind)
-    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    key = np.full(len(frames), -1)
-    n, prev, t_prev = 0, None, None
-    for row, f in enumerate(frames):
-        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
-        if built is None:
-            continue
-        g, vals, prev = built
-        graph.push_back(g)
-        init.insert(vals)
-        key[row], t_prev, n = n, f.t, n + 1
+    graph, init, key, n = batch_graph(frames, config, has_imu, builder=b)
     return graph, init, key, n, b.records
 
 

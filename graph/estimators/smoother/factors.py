@@ -199,3 +199,28 @@ def _state_at(values, i: int, t: float, has_imu: bool, cov=None) -> State:
     """Frame i's X/V/B out of a gtsam Values as a State."""
     bias = noise.from_gtsam_bias(values.atConstantBias(B(i))) if has_imu else None
     return State(t, values.atPose3(X(i)).matrix(), np.asarray(values.atVector(V(i)), float), bias, cov)
+
+
+def batch_graph(frames, config: Config, has_imu: bool = True, progress=None, builder=None):
+    """The whole flight's factor graph and initial values, as the online smoother would build
+    it frame by frame: ``(graph, initial, key, n)`` with ``key[row]`` the state index of each
+    frame (-1 before the first tag pose) and n states. builder: the factors' builder (default
+    ``factors._Builder(config, has_imu)``; the calibrated smoother passes its recording one). progress: ``progress(stage, done,
+    total)`` every 64 frames (``graph.app.progress``)."""
+    b = _Builder(config, has_imu) if builder is None else builder
+    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    key = np.full(len(frames), -1)
+    n, prev, t_prev = 0, None, None
+    for row, f in enumerate(frames):
+        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
+        if built is None:
+            continue
+        g, vals, prev = built
+        graph.push_back(g)
+        init.insert(vals)
+        key[row], t_prev, n = n, f.t, n + 1
+        if progress is not None and row % 64 == 63:
+            progress("offline graph", row + 1, len(frames))
+    if progress is not None:
+        progress("offline graph", len(frames), len(frames))
+    return graph, init, key, n

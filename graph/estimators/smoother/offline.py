@@ -9,9 +9,10 @@ import numpy as np
 from frontends.core.progress import stage
 from graph.config import Config
 from graph.estimators.base import TrajectoryEstimate
-from graph.estimators.smoother.factors import _Builder, _state_at, _try_joint_cov
+from graph.estimators.smoother.factors import _state_at, _try_joint_cov
 from graph.estimators.smoother.online import Smoother
 from graph.estimators.smoother.blocks import _SLOT, _inv_spd
+from graph.estimators.smoother.factors import batch_graph  # noqa: F401  (offline.batch_graph, as before)
 
 
 
@@ -76,30 +77,6 @@ def _chain_marginals(graph, values, n: int) -> np.ndarray | None:
         Sig = Sinv[i] + G @ Sig @ G.T
         out[i] = Sig[:9, :9]
     return 0.5 * (out + np.swapaxes(out, 1, 2))
-
-
-def batch_graph(frames, config: Config, has_imu: bool = True, progress=None):
-    """The whole flight's factor graph and initial values, as the online smoother would build
-    it frame by frame: ``(graph, initial, key, n)`` with ``key[row]`` the state index of each
-    frame (-1 before the first tag pose) and n states. progress: ``progress(stage, done,
-    total)`` every 64 frames (``graph.app.progress``)."""
-    b = _Builder(config, has_imu)
-    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    key = np.full(len(frames), -1)
-    n, prev, t_prev = 0, None, None
-    for row, f in enumerate(frames):
-        built = b.first(f) if n == 0 else b.next(n, f, t_prev, prev, init_from_tag=True)
-        if built is None:
-            continue
-        g, vals, prev = built
-        graph.push_back(g)
-        init.insert(vals)
-        key[row], t_prev, n = n, f.t, n + 1
-        if progress is not None and row % 64 == 63:
-            progress("offline graph", row + 1, len(frames))
-    if progress is not None:
-        progress("offline graph", len(frames), len(frames))
-    return graph, init, key, n
 
 
 def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bool = True,
