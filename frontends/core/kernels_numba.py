@@ -10,7 +10,7 @@ import numpy as np
 __all__ = ["all_finite", "covariance_status"]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _normal(A, b, mask, N, r):
     """N = A_m^T A_m, r = A_m^T b_m over the points with mask[i] (rows 2i, 2i + 1: the tracks of
     the twist, the points of the tag pose); returns their count."""
@@ -34,7 +34,7 @@ def _normal(A, b, mask, N, r):
     return m
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _cholesky(N, L):
     """Lower Cholesky factor of the square N (its lower triangle) into L; False when N is not
     positive definite (a pivot not above 0, NaN included, as LAPACK's dpotrf)."""
@@ -57,7 +57,7 @@ def _cholesky(N, L):
     return True
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _chol_solve(L, r, x):
     y = np.empty(6)
     for i in range(6):
@@ -72,7 +72,7 @@ def _chol_solve(L, r, x):
         x[i] = s / L[i, i]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def all_finite(a):
     """True when every entry of the array a is finite."""
     for x in a.flat:
@@ -81,7 +81,7 @@ def all_finite(a):
     return True
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def covariance_status(a):
     """Of a square matrix: 0 a covariance, 1 not finite, 2 not symmetric (some
     ``|a_ij - a_ji| > 1e-12 + 1e-6 |a_ji|``), 3 not positive definite (Cholesky of its lower

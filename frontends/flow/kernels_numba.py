@@ -14,7 +14,7 @@ __all__ = ["motion_rows", "predict_pixels", "klt_found", "ransac_batch", "sq_res
 DET_MIN = 1e-12      # |det| of a 3-track system at or below this: the sample is not solved
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def motion_rows(xy, rho):
     """The motion field of normalised points xy (N, 2) at inverse depths rho (N,) as rows
     (2N, 6): ``pdot_i = [B(p_i) A(p_i) rho_i] [omega; v]`` (``flow.motion_field_matrix``)."""
@@ -37,7 +37,7 @@ def motion_rows(xy, rho):
     return A
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def predict_pixels(p0, Kinv, K, T_wc, xi, dt, min_inv_depth):
     """Where pixels p0 (N, 2) of an undistorted camera (K, its inverse Kinv) should land after
     dt under the camera twist xi = [omega; v] (camera frame), the points on the mat plane
@@ -64,7 +64,7 @@ def predict_pixels(p0, Kinv, K, T_wc, xi, dt, min_inv_depth):
     return out
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def klt_found(p1, status, err, w, h):
     """The tracks KLT found (status 1) that end inside the w x h image, and the median of their
     patch differences err (inf when none): ``(ok (N,) bool, median)``."""
@@ -84,7 +84,7 @@ def klt_found(p1, status, err, w, h):
     return ok, np.median(vals[:m])
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _lu_solve6(H, g, x):
     """x = H^-1 g for a 6x6 H by Gaussian elimination with partial pivoting (H and g are
     overwritten); returns |det H| (0 when a pivot vanishes, x then undefined)."""
@@ -122,7 +122,7 @@ def _lu_solve6(H, g, x):
     return abs(det)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _sq_residual(A, b, x, i):
     """|A_i x - b_i|^2 of track i (rows 2i, 2i + 1)."""
     e0 = -b[2 * i]
@@ -133,7 +133,7 @@ def _sq_residual(A, b, x, i):
     return e0 * e0 + e1 * e1
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def sq_residuals(A, b, x):
     """|A_i x - b_i|^2 of every track (N,)."""
     n = A.shape[0] // 2
@@ -143,7 +143,7 @@ def sq_residuals(A, b, x):
     return out
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def ransac_batch(A, b, idx, th2, best_cost, best_x):
     """Score the hypotheses of the samples idx (k, 3) (track indices) by MSAC,
     ``sum_i min(|A_i x - b_i|^2, th2)``. Samples with a repeated track or |det| <= DET_MIN are
@@ -181,7 +181,7 @@ def ransac_batch(A, b, idx, th2, best_cost, best_x):
     return best_cost, improved, solved
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def lstsq_masked(A, b, mask, x):
     """``min |A_m x - b_m|`` over the tracks with mask[i], into x (6,), through the 6x6 normal
     equations (Cholesky). Returns False when they are not positive definite -- the masked
@@ -196,7 +196,7 @@ def lstsq_masked(A, b, mask, x):
     return True
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def refit_twist(A, b, inl, s2_min, chi2, max_rounds):
     """The compiled twin of ``frontends.flow.kernels.refit_twist``: the same contract (inputs,
     the inliers overwritten, status codes, outputs), the same results to rounding."""

@@ -14,7 +14,7 @@ __all__ = ["dlt", "pose_from_h", "so3_exp", "reproject", "gauss_newton", "tag_fi
 _SQRT2 = np.sqrt(2.0)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _hartley(P, out):
     """Centre the points P (N, 2) and scale them to a mean distance of sqrt(2) into out;
     returns (centroid x, centroid y, scale)."""
@@ -36,7 +36,7 @@ def _hartley(P, out):
     return cx, cy, k
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _flatness(P):
     """Smallest over largest eigenvalue of the 2x2 scatter of centred points P (N, 2)."""
     sxx = 0.0
@@ -51,7 +51,7 @@ def _flatness(P):
     return (half_tr - disc) / max(half_tr + disc, 1e-300)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _mm3(A, B):
     """A @ B of 3x3 matrices (by hand: numba's matmul goes through BLAS, with seconds of compile
     time and call overhead, for 27 multiplications)."""
@@ -62,7 +62,7 @@ def _mm3(A, B):
     return C
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _mv3(A, v):
     """A @ v of a 3x3 matrix and a 3-vector."""
     out = np.empty(3)
@@ -71,7 +71,7 @@ def _mv3(A, v):
     return out
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def dlt(src, dst):
     """DLT homography ``dst ~ H src`` of one point set (N, 2), N >= 4, with Hartley
     normalisation; h is the eigenvector of the smallest eigenvalue of the 9x9 ``A^T A``
@@ -120,7 +120,7 @@ def dlt(src, dst):
     return H, min(cond, _flatness(s), _flatness(d))
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def pose_from_h(H, src):
     """One homography (3, 3) from the mat plane to normalised image coordinates, fitted on the
     plane points src (N, 2) -> ``(R_cam_world, p_cam_world, ok)``: the sign of H puts the
@@ -161,7 +161,7 @@ def pose_from_h(H, src):
     return R, p, ok
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def so3_exp(d0, d1, d2):
     """Exp of a rotation vector (Rodrigues' formula; the identity below DBL_EPSILON)."""
     R = np.eye(3)
@@ -177,7 +177,7 @@ def so3_exp(d0, d1, d2):
     return R
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def reproject(R_wb, p_wb, X, xy, R_cb, t_cb, fx, fy, r, J, z, want_J):
     """Residuals ``r = f (pi(p_cam) - xy)`` (2N,: x, y of each point) of the world points X (N, 3)
     under the body pose (R_wb, p_wb), the camera at T_cam_body = (R_cb, t_cb), and with want_J
@@ -218,7 +218,7 @@ def reproject(R_wb, p_wb, X, xy, R_cb, t_cb, fx, fy, r, J, z, want_J):
     return zmin
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _normal_eq(J, r, all_rows, G, g):
     """G = J^T J (6, 6) and g = -J^T r (``_normal`` over every point: all_rows is all True);
     returns r^T r."""
@@ -231,7 +231,7 @@ def _normal_eq(J, r, all_rows, G, g):
     return cost
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
     """Gauss-Newton on the reprojection error over the right perturbation of the body pose
     (R, p), from the residual r and Jacobian J (2N,), (2N, 6) already evaluated there. A step
@@ -293,7 +293,7 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
     return R, p
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
     """The compiled twin of ``frontends.tags.kernels.tag_fit``: the same contract (status codes,
     outputs), the same results to rounding."""

@@ -333,6 +333,24 @@ def test_tag_pose_on_garbage_gives_a_pose_or_a_reason(det):
         assert np.all(np.isfinite(pose.T_world_body)) and np.all(np.isfinite(pose.cov))
 
 
+@pytest.mark.parametrize("impl", ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    not __import__("frontends.core.backend", fromlist=["x"]).numba_available(), reason="numba not installed"))])
+def test_tag_pose_on_corners_that_overflow_is_a_reason_in_both_kernels(impl):
+    """The example the property above found in CI: one tag whose corners overflow the homography
+    (1e26 px). The compiled kernels raised ZeroDivisionError (numba's default error model); with
+    numpy's error model both implementations give a reason, never an exception."""
+    from frontends.core import backend
+    was = backend.active() or "numpy"
+    backend.select(impl)
+    try:
+        flat = [0.0] * 7 + [9.284549925004623e+26, 9.284549925004625e+26, 1.475739490228696e+21]
+        with np.errstate(all="ignore"):
+            pose, why = estimate_tag_pose(0.0, np.array([0.0]), np.array(flat).reshape(1, 5, 2), CALIB)
+    finally:
+        backend.select(was)
+    assert pose is None and isinstance(why, Skip) and why.stage == "tagpose" and why.reason
+
+
 @pytest.mark.slow
 @FAST
 @given(st.integers(1, 30).flatmap(lambda n: st.tuples(

@@ -24,7 +24,7 @@ D = 15      # state tangent dimension (X 6, V 3, B 6)
 _WARM = False
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _mm(a, b, out):
     """out = a @ b (out must not alias a or b)."""
     n, m = a.shape[0], b.shape[1]
@@ -40,7 +40,7 @@ def _mm(a, b, out):
                 oi[j] += aik * bk[j]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _mv(a, x, y, out):
     """out = a @ x + y (out must not alias x)."""
     for i in range(a.shape[0]):
@@ -51,7 +51,7 @@ def _mv(a, x, y, out):
         out[i] = s
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _sandwich(g, s, q, rows, tmp, out):
     """out[:rows, :rows] = (g s g^T + q)[:rows, :rows], exactly symmetric; tmp (rows, n)
     scratch; out must not alias g or s (it may alias q)."""
@@ -78,7 +78,7 @@ def _sandwich(g, s, q, rows, tmp, out):
             out[j, i] = v
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def spd_inverse(M, out):
     """out = M^-1 of a symmetric positive definite M (its lower triangle) through its Cholesky
     factor, exactly symmetric; False when M is not positive definite (out then undefined)."""
@@ -104,7 +104,7 @@ def spd_inverse(M, out):
     return True
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def information(A, b):
     """(A^T A, A^T b) of a whitened linear system ``A x ~ b`` (m, n): the information matrix
     (exactly symmetric) and vector. Rows are summed as rank-one updates skipping zero entries
@@ -131,7 +131,7 @@ def information(A, b):
     return P, r
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def condition(A, b, F, h, G, Q, c, F_next, h_next, S_next):
     """One frame of the chain. ``A x ~ b`` (m, 30): frame j's factors, whitened, linearised,
     over (s_{j-1}, s_j); (F, h): the information matrix and vector on s_{j-1} of every factor of
@@ -174,7 +174,7 @@ def condition(A, b, F, h, G, Q, c, F_next, h_next, S_next):
     return spd_inverse(F_next, S_next)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def compose(G1, Q1, c1, G2, Q2, c2, G_out, Q_out, c_out):
     """(f1 o f2) -- f2 the map of the later state: ``G = G1 G2``, ``Q = Q1 + G1 Q2 G1^T``,
     ``c = G1 c2 + c1``. The outputs may alias f1 (not f2)."""
@@ -187,7 +187,7 @@ def compose(G1, Q1, c1, G2, Q2, c2, G_out, Q_out, c_out):
     c_out[:] = cc
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def push(A, b, F, h, S, G, Q, c, aG, aQ, ac, keep):
     """``condition`` in place: (F, h, S) become the newest state's, (G, Q, c) the map of the state
     before it; with keep, that map is composed onto the back aggregate (aG, aQ, ac) in place.
@@ -203,7 +203,7 @@ def push(A, b, F, h, S, G, Q, c, aG, aQ, ac, keep):
     return True
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def apply(G, Q, c, S, mu, rows):
     """The map applied to (mu, S): ``(G mu + c, (G S G^T + Q)[:rows, :rows])``, the covariance
     exactly symmetric."""
@@ -214,7 +214,7 @@ def apply(G, Q, c, S, mu, rows):
     return m, out
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def oldest(fG, fQ, fc, aG, aQ, ac, S, h, has_back, rows):
     """The oldest state's mean (15) and covariance [:rows, :rows]: its front suffix map applied
     to the back aggregate applied to the newest state's (S h, S) (without a back: to those)."""
@@ -226,7 +226,7 @@ def oldest(fG, fQ, fc, aG, aQ, ac, S, h, has_back, rows):
     return apply(fG, fQ, fc, S, mu, rows)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def suffix_scan(G, Q, c, n, G_out, Q_out, c_out):
     """Suffix compositions of the maps [:n] (oldest first): ``out[i] = f_i o ... o f_{n-1}``,
     computed from the newest back."""
@@ -237,7 +237,7 @@ def suffix_scan(G, Q, c, n, G_out, Q_out, c_out):
         compose(G[i], Q[i], c[i], G_out[i + 1], Q_out[i + 1], c_out[i + 1], G_out[i], Q_out[i], c_out[i])
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def backward(G, Q, c, n, S_last, h_last, mu_out, S_out):
     """Means and covariances of a chain of n + 1 states from its newest one's information
     vector and covariance and the maps of the n older ones (oldest first): ``out[i] =
@@ -251,7 +251,7 @@ def backward(G, Q, c, n, S_last, h_last, mu_out, S_out):
         S_out[i] = C
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def retract(T, v, b, mu):
     """A state at its linearisation point (T_world_body 4x4, v_world, bias [gyro, accel]) moved
     by the tangent mu (15): gtsam's retractions -- ``T Exp(mu[:6])`` (Pose3's chart is its
