@@ -167,17 +167,9 @@ def test_lagged_nees_inside_chi2_interval(monte_carlo):
 
 # --- failures, other models, memory -----------------------------------------------------------
 
-def test_failed_update_is_recovered_with_the_lagged_output(flight12, monkeypatch):
+def test_failed_update_is_recovered_with_the_lagged_output(flight12, fail_smoother_update):
     frames = flight12.frames[:400]
-    calls = {"n": 0}
-    real = Smoother._update
-
-    def flaky(self, g, vals, stamps):
-        calls["n"] += 1
-        if calls["n"] == 200:
-            raise RuntimeError("Indeterminate linear system detected (injected)")
-        return real(self, g, vals, stamps)
-    monkeypatch.setattr(Smoother, "_update", flaky)
+    fail_smoother_update(200)
     sm = _lagged(frames, 1.0)
     assert sm.stats["recovered"] == 1 and sm.stats["lagged_early"] > 0
     est = sm.lagged_trajectory()

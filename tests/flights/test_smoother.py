@@ -121,19 +121,10 @@ def test_off_the_mat_dropped_frames_and_late_start(has_imu):
 
 
 @pytest.mark.slow
-def test_failed_update_is_recovered_and_counted(monkeypatch):
+def test_failed_update_is_recovered_and_counted(fail_smoother_update):
     sim = simulate_frames(tr.figure_eight(duration=8.0), seed=5)
     sm = Smoother(Config())
-    calls = {"n": 0}
-    real = Smoother._update
-
-    def flaky(self, g, vals, stamps):
-        calls["n"] += 1
-        if calls["n"] == 200:
-            raise RuntimeError("Indeterminate linear system detected (injected)")
-        return real(self, g, vals, stamps)
-
-    monkeypatch.setattr(Smoother, "_update", flaky)
+    fail_smoother_update(200)
     for f in sim.frames:
         sm.add(f)
     assert sm.stats["recovered"] == 1

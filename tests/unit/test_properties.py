@@ -38,6 +38,7 @@ from frontends.sim.studentdata import studentdata_dict, write_studentdata
 from frontends.sim.trajectory import figure_eight
 from frontends.tags.pose import estimate_tag_pose
 from tests.conftest import ROOT
+from tests.unit.same_flight import assert_same_packets
 
 CALIB = Calibration.default()
 W, H = CALIB.camera.width_px, CALIB.camera.height_px
@@ -103,25 +104,7 @@ def flights(draw, images=True):
 
 
 def _same_flight(a: Flight, b: Flight, accel_rtol=0.0):
-    np.testing.assert_array_equal(a.t, b.t)
-    assert len(a.tags) == len(b.tags)
-    for x, y in zip(a.tags, b.tags):
-        np.testing.assert_array_equal(x.ids, y.ids)
-        np.testing.assert_array_equal(x.corners_px.reshape(-1, 5, 2), y.corners_px.reshape(-1, 5, 2))
-    assert (a.rpy is None) == (b.rpy is None) and (a.imu is None) == (b.imu is None)
-    if a.rpy is not None:
-        np.testing.assert_array_equal(a.rpy, b.rpy)
-    if a.imu is not None:
-        np.testing.assert_array_equal(a.imu.t, b.imu.t)
-        np.testing.assert_array_equal(a.imu.gyro, b.imu.gyro)
-        np.testing.assert_allclose(b.imu.accel, a.imu.accel, rtol=accel_rtol, atol=1e-300 if accel_rtol else 0)   # subnormals: g round trip
-    assert a.has_images == b.has_images
-    if a.has_images:
-        for x, y in zip(a.images, b.images):
-            assert (x is None) == (y is None)
-            if x is not None:
-                np.testing.assert_array_equal(x, y)
-    assert a.skipped == b.skipped
+    assert_same_packets(a, b, accel_rtol=accel_rtol)
 
 
 @pytest.mark.slow

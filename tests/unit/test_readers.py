@@ -18,6 +18,7 @@ from frontends.sim.simulate import SimOptions, simulate
 from frontends.sim.studentdata import studentdata_dict, write_studentdata
 from frontends.sim.trajectory import figure_eight, hover
 from graph.config import Config
+from tests.unit.same_flight import assert_same_packets
 
 
 # ---- generated files ---------------------------------------------------------------------------
@@ -338,18 +339,8 @@ def test_broken_packet(tmp_path, base, k, field, value, problem):
 
 # ---- own format ----------------------------------------------------------------------------------
 def _same(a, b):
-    np.testing.assert_array_equal(a.t, b.t)
-    for x, y in zip(a.tags, b.tags):
-        np.testing.assert_array_equal(x.ids, y.ids)
-        np.testing.assert_array_equal(x.corners_px, y.corners_px)
-    assert (a.rpy is None) == (b.rpy is None) and (a.imu is None) == (b.imu is None)
-    if a.rpy is not None:
-        np.testing.assert_array_equal(a.rpy, b.rpy)
-    if a.imu is not None:
-        for k in ("t", "gyro", "accel"):
-            np.testing.assert_array_equal(getattr(a.imu, k), getattr(b.imu, k))
-    assert a.calib.to_dict() == b.calib.to_dict()
-    assert a.skipped == b.skipped and a.name == b.name
+    assert_same_packets(a, b, images=False)          # the images: compared by each test
+    assert a.calib.to_dict() == b.calib.to_dict() and a.name == b.name
 
 
 def test_own_format_round_trip(tmp_path, with_images):

@@ -22,6 +22,7 @@ from frontends.sim.simulate import SimOptions, packet_times, simulate
 from frontends.sim.studentdata import write_studentdata
 from frontends.sim.trajectory import figure_eight, hover, lawnmower
 from frontends.sim.trajectory_spec import parse_trajectory
+from tests.unit.same_flight import assert_same_packets
 
 DATA_MD_FIELDS = ("is_ready", "t", "img", "id", "p0", "p1", "p2", "p3", "p4", "rpy", "omg", "acc")
 NOISELESS_IMU = ImuNoise(gyro_sigma=0.0, accel_sigma=0.0, gyro_bias_walk=0.0, accel_bias_walk=0.0)
@@ -195,26 +196,7 @@ def test_render_is_deterministic_and_noisy_as_asked():
 
 # ---- round trips ------------------------------------------------------------------------------
 def _assert_same_flight(a, b, *, accel_rtol=1e-12, images=True):
-    np.testing.assert_array_equal(a.t, b.t)
-    assert len(a.tags) == len(b.tags)
-    for x, y in zip(a.tags, b.tags):
-        np.testing.assert_array_equal(x.ids, y.ids)
-        np.testing.assert_array_equal(x.corners_px, y.corners_px)
-    assert (a.rpy is None) == (b.rpy is None) and (a.imu is None) == (b.imu is None)
-    if a.rpy is not None:
-        np.testing.assert_array_equal(a.rpy, b.rpy)
-    if a.imu is not None:
-        np.testing.assert_array_equal(a.imu.t, b.imu.t)
-        np.testing.assert_array_equal(a.imu.gyro, b.imu.gyro)
-        np.testing.assert_allclose(a.imu.accel, b.imu.accel, rtol=accel_rtol)
-    if images:
-        assert (a.images is None) == (b.images is None)
-        if a.images is not None:
-            for x, y in zip(a.images, b.images):
-                assert (x is None) == (y is None)
-                if x is not None:
-                    np.testing.assert_array_equal(x, y)
-    assert a.skipped == b.skipped
+    assert_same_packets(a, b, accel_rtol=accel_rtol, images=images)
     ta, tb = a.truth, b.truth
     np.testing.assert_allclose(ta.t, tb.t)
     np.testing.assert_allclose(ta.p_world_body, tb.p_world_body, atol=1e-12)

@@ -133,9 +133,9 @@ def _kabsch(a, b) -> np.ndarray:
     return U @ D @ Vt
 
 
-def _gyro_stream(frames):
-    """The frames' held IMU samples: (midpoint times, gyro) -- a held sample is the rate averaged
-    over its interval, so it stands at its midpoint."""
+def held_stream(frames, field: str = "gyro"):
+    """The frames' held IMU samples of ``field`` ("gyro" or "accel"): (midpoint times, values)
+    -- a held sample is the rate averaged over its interval, so it stands at its midpoint."""
     t, g = [], []
     for f in frames:
         imu = f.imu
@@ -143,7 +143,7 @@ def _gyro_stream(frames):
             continue
         ends = np.r_[imu.t[1:], imu.t1]
         t.append(0.5 * (imu.t + ends))
-        g.append(imu.gyro)
+        g.append(getattr(imu, field))
     if not t:
         return np.zeros(0), np.zeros((0, 3))
     return np.concatenate(t), np.concatenate(g)
@@ -153,7 +153,7 @@ def imu_offset_from_frames(frames, max_lag_s: float = 0.15) -> LagEstimate | Non
     """time_offset_imu_s (the residual after the offset the frames' IMU was cut with) from the
     flow twists' body rates, stamped at their intervals' midpoints, against the gyro:
     ``omega_twist(t) = R^T gyro_frames(t + d)``, so the twist lags the gyro by -d."""
-    tg, g = _gyro_stream(frames)
+    tg, g = held_stream(frames)
     tw = [f.twist for f in frames if f.twist is not None]
     if len(tg) < 10 or len(tw) < 10:
         return None

@@ -31,6 +31,7 @@ from frontends.core.geometry import se3_exp_batch
 from graph.config import Config
 from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.calibration.models import shift_state
+from graph.estimators.calibration.startup import held_stream
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.factors import _Builder, batch_graph
@@ -71,17 +72,9 @@ def rate_function(frames, field: str = "gyro", half_window: int = 3):
     18.3 / 3.8 / 2.3 / 1.8 (the mount's 8.9 / 6.6 / 6.2 / 6.2 for 6 dof), and the same flights
     without the flow twist 0.63: seven samples make the offset's sigma honest. The line's own lag
     on a curved rate stays below 0.03 ms on noiseless flights (one or four samples a frame)."""
-    tm, val = [], []
-    for f in frames:
-        imu = f.imu
-        if imu is None:
-            continue
-        ends = np.r_[imu.t[1:], imu.t1]
-        tm.append(0.5 * (imu.t + ends))
-        val.append(getattr(imu, field))
-    if not tm:
+    tm, val = held_stream(frames, field)
+    if not len(tm):
         return None
-    tm, val = np.concatenate(tm), np.concatenate(val)
     if half_window > 0 and len(tm) > 2 * half_window + 1:
         val = _moving_line(val, half_window)
     return lambda t: np.column_stack([np.interp(t, tm, val[:, j]) for j in range(3)])
