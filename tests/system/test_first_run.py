@@ -194,3 +194,21 @@ def test_sigint_with_figure_workers_prints_one_line_and_leaves_no_process(short_
     for k in kids:                               # the workers went with it
         assert not os.path.exists(f"/proc/{k}") or open(f"/proc/{k}/stat").read().split()[2] == "Z"
     assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+@pytest.mark.slow
+def test_a_whole_run_with_self_calibration_never_imports_scipy_stats(short_flight, tmp_path):
+    """scipy.stats costs ~1 s of every run to import; the χ² and normal quantiles of the report
+    and of the self-calibration's significance tests come from scipy.special (a 3 s flight is
+    shorter than the start-up window: its estimate and plan run at the end, the same code)."""
+    import subprocess
+    import sys
+    code = ("import sys; from graph.app.cli import main; "
+            f"rc = main(['-q', 'run', {str(short_flight)!r}, '--out', {str(tmp_path / 'o')!r}]); "
+            "print(rc, sorted(m for m in sys.modules if m.startswith('scipy.stats')))")
+    env = {**__import__("os").environ, "TAGSMOOTH_FIGURE_WORKERS": "0"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "0 []", out.stdout[-2000:]
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["calibration"]["estimated"], "self-calibration ran"

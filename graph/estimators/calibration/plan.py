@@ -80,8 +80,8 @@ class CalibPlan:
     def _limits(self):
         lim = self.__dict__.get("_lims")
         if lim is None:
-            from scipy.stats import chi2
-            lim = [(name, idx, np.inf if self.apply_p <= 0 else float(chi2.ppf(1.0 - self.apply_p, len(idx))))
+            from graph.evaluation.stats import chi2_ppf
+            lim = [(name, idx, np.inf if self.apply_p <= 0 else float(chi2_ppf(1.0 - self.apply_p, len(idx))))
                    for name, idx in self.blocks()]
             object.__setattr__(self, "_lims", lim)
         return lim
@@ -277,8 +277,8 @@ def _significant_startup(startup: dict, p: float, given: float = 0.0) -> bool:
     at the significance p (two-sided normal); with p = 0 always."""
     if p <= 0:
         return True
-    from scipy.stats import norm
-    return abs(float(startup["offset_s"]) - given) > float(norm.ppf(1.0 - 0.5 * p)) * float(startup["sigma_s"])
+    from scipy.special import ndtri       # scipy.stats.norm.ppf's formula, without importing scipy.stats
+    return abs(float(startup["offset_s"]) - given) > float(ndtri(1.0 - 0.5 * p)) * float(startup["sigma_s"])
 
 
 def plan_for(settings, calib, has_imu: bool, vision: bool, startup: dict | None = None) -> CalibPlan:
