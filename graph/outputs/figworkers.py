@@ -31,7 +31,10 @@ def _serve(conn) -> None:
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # the main process reports Ctrl-C
     from graph.outputs import plots
-    plots.png_bytes(plots.plt.figure(figsize=(2, 2)))     # fonts, text and Agg caches warm
+    fig, ax = plots._subplots(figsize=(2, 2))             # fonts, text and Agg caches warm
+    ax.plot([0, 1], [0, 1], label="warm")
+    ax.legend(loc="upper right")
+    plots.png_bytes(fig)
     while True:
         try:
             jobs = conn.recv()

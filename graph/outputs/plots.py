@@ -4,39 +4,112 @@ Every function takes plain arrays/containers, draws one figure and returns it; `
 renders one as PNG (``graph.outputs.report`` stages them with the run). No plotting happens inside
 estimation loops.
 
-Cost (issue 16): the report's figures are laid out with fixed margins (``_margins``) instead of
-``tight_layout``, which draws every figure once more to measure its texts (a third of the
-figures' time), and their legends sit in a fixed corner (``loc="best"`` tests every data point
-against every candidate place). Long flights are thinned to at most ``MAX_POINTS`` samples per
-line (``_thin``): a 20-minute flight has 60,000 frames, far more than a figure has pixels.
+Cost (issue 16): the figures are ``matplotlib.figure.Figure`` objects on an Agg canvas, without
+pyplot (its import and figure manager are not needed to render a PNG). The report's figures are
+laid out with fixed margins (``_margins``) instead of ``tight_layout``, which draws every figure
+once more to measure its texts, and their legends sit in a fixed corner (``loc="best"`` tests
+every data point against every candidate place). Most of what is left of a figure's time is its
+ticks (every tick is two lines, a grid line and two texts, made, laid out and drawn): ``_margins``
+also sets a few nice ticks per axis, by its length (``_few_ticks``: at most 2 intervals per inch,
+4 to 6, and only those inside the view), decades (with 2 and 5 when there is room
+for them) and no minor ticks on log axes, labelled as plain numbers (no mathtext).
+Long flights are thinned to at most ``MAX_POINTS`` samples per line (``_thin``): a 20-minute
+flight has 60,000 frames, far more than a figure has pixels. The PNGs are RGB (the figures are
+opaque: matplotlib writes RGBA) with zlib level ``PNG_COMPRESS_LEVEL``: about 2.5x faster to
+encode than matplotlib's RGBA at PIL's default level 6, for files about as large.
 """
 from __future__ import annotations
 
 import io
+import math
 
 import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PolyCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+from matplotlib.ticker import AutoLocator, FixedLocator, FuncFormatter, LogLocator, MaxNLocator, NullLocator
+from PIL import Image
+from PIL.PngImagePlugin import PngInfo
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
-
-from frontends.core.geometry import R_to_euler  # noqa: E402
-from graph.evaluation.metrics import rmse_windows  # noqa: E402
-from graph.evaluation.stats import chi2_ppf  # noqa: E402
-from graph.outputs.tables import metrics_table, nees_text  # noqa: E402,F401  (the notebooks' helpers)
+from frontends.core.geometry import R_to_euler
+from graph.evaluation.metrics import rmse_windows
+from graph.evaluation.stats import chi2_ppf
+from graph.outputs.tables import metrics_table, nees_text  # noqa: F401  (the notebooks' helpers)
 
 COLORS = {"truth": "k", "vision": "#999999", "ekf": "#d62728", "ekf_twist": "#ff9896",
           "smoother_online": "#1f77b4", "smoother_fixed_lag": "#17becf", "smoother_lagged": "#9467bd",
           "smoother": "#2ca02c"}
 STYLE = {"vision": dict(marker=".", ms=2, lw=0, alpha=0.6)}
 MAX_POINTS = 4000        # samples per line at most in the report's time-series figures
+TICKS_PER_INCH = 2.0     # the report's linear axes: at most this many tick intervals per inch (4 to 6)
+PNG_COMPRESS_LEVEL = 2
+
+
+def new_figure(**kw) -> Figure:
+    """A figure on an Agg canvas (no pyplot): ``Figure`` keywords (figsize, dpi, ...)."""
+    fig = Figure(**kw)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _subplots(nrows=1, ncols=1, figsize=None, **kw):
+    """``pyplot.subplots`` without pyplot: (figure, axes)."""
+    fig = new_figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def _margins(fig, left=0.06, right=0.99, bottom=0.08, top=0.92, wspace=0.25, hspace=0.15):
-    """Fixed margins (fractions of the figure) instead of ``tight_layout``'s measured ones."""
+    """Fixed margins (fractions of the figure) instead of ``tight_layout``'s measured ones; then
+    the few ticks of ``_few_ticks`` (the report's figures call this last)."""
     fig.subplots_adjust(left=left, right=right, bottom=bottom, top=top, wspace=wspace, hspace=hspace)
+    _few_ticks(fig)
+
+
+def _plain(v, _pos=None) -> str:
+    return f"{v:g}"
+
+
+class _InView(MaxNLocator):
+    """``MaxNLocator``'s ticks inside the view limits only: matplotlib makes a tick (two lines, a
+    grid line, two texts) for every location a locator returns, in the view or not, and
+    ``MaxNLocator`` returns one beyond each end."""
+
+    def __call__(self):
+        locs = super().__call__()
+        lo, hi = sorted(self.axis.get_view_interval())
+        tol = 1e-9 * (hi - lo)
+        inside = locs[(locs >= lo - tol) & (locs <= hi + tol)]
+        return inside if len(inside) >= 2 else locs
+
+
+def _few_ticks(fig) -> None:
+    """Every axis of ``fig`` left on matplotlib's automatic ticks gets fewer of them: linear axes
+    at most ``TICKS_PER_INCH`` nice intervals per inch of their length (4 to 6), those inside the
+    view only; log axes their decades, with 2 and 5 within each when the axis has room for them at
+    that density, labelled as plain numbers, without minor ticks. Axes given their own ticks
+    (``set_xticks``) keep them. Call it when the data and limits are in: a log axis's ticks are
+    chosen from its view limits."""
+    w, h = fig.get_size_inches()
+    for ax in fig.axes:
+        pos = ax.get_position()
+        for axis, length in ((ax.xaxis, pos.width * w), (ax.yaxis, pos.height * h)):
+            loc = axis.get_major_locator()
+            if axis.get_scale() == "linear" and type(loc) is AutoLocator:
+                nbins = int(min(6, max(4, round(TICKS_PER_INCH * length))))
+                axis.set_major_locator(_InView(nbins=nbins, steps=[1, 2, 2.5, 5, 10]))
+            elif axis.get_scale() == "log" and type(loc) is LogLocator:
+                lo, hi = sorted(axis.get_view_interval())
+                if not (lo > 0 and math.isfinite(hi) and hi > lo):
+                    continue
+                e0, e1 = math.floor(math.log10(lo)), math.ceil(math.log10(hi))
+                step = max(1, math.ceil((e1 - e0) / max(2, round(TICKS_PER_INCH * length))))
+                subs = (1, 2, 5) if 3 * (e1 - e0) <= TICKS_PER_INCH * length else (1,)
+                locs = [s * 10.0 ** e for e in range(e0, e1 + 1, step) for s in subs]
+                axis.set_major_locator(FixedLocator([v for v in locs if lo <= v <= hi] or locs))
+                axis.set_major_formatter(FuncFormatter(_plain))
+                axis.set_minor_locator(NullLocator())
 
 
 def _thin(n: int) -> slice:
@@ -58,7 +131,7 @@ def _euler(R):
 
 def states(estimates: dict, truth, title: str = ""):
     """x, y, z / roll, pitch, yaw / vx, vy, vz against time, truth and every estimate overlaid."""
-    fig, axes = plt.subplots(3, 3, figsize=(14, 9), sharex=True)
+    fig, axes = _subplots(3, 3, figsize=(14, 9), sharex=True)
     labels = [["x [m]", "y [m]", "z [m]"], ["roll [deg]", "pitch [deg]", "yaw [deg]"], ["vx [m/s]", "vy [m/s]", "vz [m/s]"]]
     series = []
     if truth is not None:
@@ -88,7 +161,7 @@ def states(estimates: dict, truth, title: str = ""):
 
 def angular_rates(t, omega_meas, truth, title: str = "angular rates"):
     """Body angular rates of the vision twist against the truth's (when it has them)."""
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2), sharex=True)
+    fig, axes = _subplots(1, 3, figsize=(14, 3.2), sharex=True)
     k = _thin(len(t))
     kt = None if truth is None else _thin(len(truth.t))
     for i, ax in enumerate(axes):
@@ -106,7 +179,7 @@ def angular_rates(t, omega_meas, truth, title: str = "angular rates"):
 
 def top_view(estimates: dict, truth, tagmap):
     """The trajectory from above, over the mat (x down the mat, y to the right, as in the course)."""
-    fig, ax = plt.subplots(figsize=(7, 8))
+    fig, ax = _subplots(figsize=(7, 8))
     # every tag of the board (the course mat or any other: frontends.core.board), as (y, x) quads
     ax.add_collection(PolyCollection(tagmap.corners[:, 1:, 1::-1], facecolors="0.85", edgecolors="none"))
     ax.autoscale_view()
@@ -133,7 +206,7 @@ def errors_3sigma(errs: dict, estimates: dict):
     names = [n for n in errs if estimates[n].cov is not None]
     if not names:
         names = list(errs)
-    fig, axes = plt.subplots(len(names), 2, figsize=(14, 2.6 * len(names)), squeeze=False, sharex=True)
+    fig, axes = _subplots(len(names), 2, figsize=(14, 2.6 * len(names)), squeeze=False, sharex=True)
     for r, n in enumerate(names):
         e, est = errs[n], estimates[n]
         k = _thin(len(e.t))
@@ -147,7 +220,7 @@ def errors_3sigma(errs: dict, estimates: dict):
                     ax.fill_between(t, -3 * scale * sig, 3 * scale * sig, alpha=0.12, color=f"C{i}")
             ax.set_ylabel(f"{n}\n{'position' if c == 0 else 'rotation'} err [{unit}]", fontsize=8)
             ax.grid(alpha=0.3)
-        axes[r, 0].legend(fontsize=7, ncol=3, loc="upper right")
+    axes[0, 0].legend(fontsize=7, ncol=3, loc="upper right")     # the same x, y, z colours in every row
     for c in range(2):
         axes[-1, c].set_xlabel("t [s]")
     fig.suptitle("errors (body frame) with ±3σ from the estimators' covariances")
@@ -158,7 +231,7 @@ def errors_3sigma(errs: dict, estimates: dict):
 
 def nees(errs: dict, dof: int = 6, p: float = 0.95):
     """Pose NEES against time with the per-frame chi-square bounds."""
-    fig, ax = plt.subplots(figsize=(14, 3.5))
+    fig, ax = _subplots(figsize=(14, 3.5))
     lo, hi = chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof)
     any_line = False
     for n, e in errs.items():
@@ -186,7 +259,7 @@ def calibration_convergence(histories: dict):
     hs = {n: a for n, a in hs.items() if len(a[0])}
     if not hs:
         return None
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    fig, axes = _subplots(3, 1, figsize=(9, 7), sharex=True)
     for name, (t, v, s) in hs.items():
         for ax, sl, scale, unit in ((axes[0], slice(0, 3), 180 / np.pi, "rotation [deg]"),
                                     (axes[1], slice(3, 6), 1e3, "translation [mm]"),
@@ -207,12 +280,13 @@ def calibration_convergence(histories: dict):
 
 
 def latency_hist(latencies: dict, period_s: float | None = None):
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = _subplots(figsize=(7, 3.5))
     for n, v in latencies.items():
         v = 1e3 * np.asarray(v)
         if v.size:
             ax.hist(v, bins=np.logspace(np.log10(max(v.min(), 1e-3)), np.log10(v.max() + 1e-3), 50), alpha=0.6,
-                    color=_color(n), label=f"{n}: median {np.median(v):.2f} ms, p99 {np.percentile(v, 99):.2f} ms")
+                    histtype="stepfilled", color=_color(n),        # one polygon, not 50 bars
+                    label=f"{n}: median {np.median(v):.2f} ms, p99 {np.percentile(v, 99):.2f} ms")
     if period_s:
         ax.axvline(1e3 * period_s, color="k", ls="--", lw=0.8, label=f"frame period {1e3 * period_s:.0f} ms")
     ax.set_xscale("log")
@@ -230,7 +304,7 @@ def lag_sweep(sweep: dict):
     offline smoother (delay infinity) as the two ends. Symmetric-log delay axis (0 included)."""
     lags = np.asarray(sweep["lags_s"], float)
     rows = sweep["rows"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    fig, axes = _subplots(1, 2, figsize=(12, 4))
     for ax, (key, label, scale) in zip(axes, (("position_rmse_m", "position RMSE [mm]", 1e3),
                                               ("rotation_rmse_deg", "rotation RMSE [deg]", 1.0))):
         y = scale * np.array([r.get(key, np.nan) for r in rows], float)
@@ -249,14 +323,33 @@ def lag_sweep(sweep: dict):
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
     fig.suptitle(f"{sweep.get('flight', '')}: accuracy against delay")
-    fig.tight_layout()
+    _margins(fig, left=0.07, right=0.99, bottom=0.13, top=0.88, wspace=0.22)
     return fig
 
 
 def png_bytes(fig, dpi: int = 90) -> bytes:
+    """The figure rendered by Agg at ``dpi`` as PNG bytes: RGB when every pixel is opaque (the
+    report's figures: a quarter less to filter and compress than matplotlib's RGBA), zlib level
+    ``PNG_COMPRESS_LEVEL``, matplotlib's Software tag. A pyplot figure (e.g.
+    ``graph.outputs.sweep_report``'s) is closed after."""
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    old = fig.dpi
+    fig.dpi = dpi
+    try:
+        canvas.draw()
+        rgba = np.asarray(canvas.buffer_rgba())
+    finally:
+        fig.dpi = old
+    img = Image.fromarray(rgba, "RGBA")
+    if rgba[..., 3].min() == 255:
+        img = img.convert("RGB")
+    info = PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    plt.close(fig)
+    img.save(buf, format="png", compress_level=PNG_COMPRESS_LEVEL, pnginfo=info, dpi=(dpi, dpi))
+    if getattr(canvas, "manager", None) is not None:
+        import matplotlib.pyplot as plt
+        plt.close(fig)
     return buf.getvalue()
 
 
@@ -268,7 +361,7 @@ def window_rmse_figure(errs: dict, width_s: float = 1.0):
     """Per-window RMSE (``rmse_windows``) of every estimate against time: position, rotation,
     velocity side by side (log scale)."""
     t0, per = rmse_windows(errs, width_s)
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.4), sharex=True)
+    fig, axes = _subplots(1, 3, figsize=(14, 3.4), sharex=True)
     for c, (label, scale) in enumerate((("position RMSE [mm]", 1e3), ("rotation RMSE [deg]", 1.0),
                                         ("velocity RMSE [mm/s]", 1e3))):
         for name, v in per.items():
@@ -300,7 +393,7 @@ def image_points(image, points: dict, texts=None, zoom_px=None, title: str = "")
     (x, y, half_width) adds a second panel magnified around (x, y), where sub-pixel offsets show.
     """
     panels = 1 if zoom_px is None else 2
-    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 4.4), squeeze=False)
+    fig, axes = _subplots(1, panels, figsize=(6.5 * panels, 4.4), squeeze=False)
     for j, ax in enumerate(axes[0]):
         ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
         for (label, px), st in zip(points.items(), _POINT_STYLES * 4):
@@ -333,7 +426,7 @@ def flow_tracks(image, p0_px, p1_px, inliers=None, scale: float = 1.0, title: st
     times their length. inliers: optional (N,) bool, inliers green, outliers red."""
     p0 = np.asarray(p0_px, float).reshape(-1, 2)
     d = np.asarray(p1_px, float).reshape(-1, 2) - p0
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    fig, ax = _subplots(figsize=(7.5, 5))
     ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
     groups = [(np.ones(len(p0), bool), "#ffdd00", f"tracks ({len(p0)})")] if inliers is None else [
         (np.asarray(inliers, bool), "#2ca02c", f"inliers ({int(np.sum(inliers))})"),
@@ -356,7 +449,7 @@ def imu_samples(samples, frame_times=(), reference=None, reference_label: str = 
     estimators integrate: gyro and accelerometer, each sample held to the next (the last to t1).
     frame_times: camera frame times drawn as vertical lines. reference: optional (t (M,),
     gyro (M, 3), accel (M, 3)) drawn as dots, e.g. the true rate and specific force plus bias."""
-    fig, axes = plt.subplots(2, 3, figsize=(14, 5.5), sharex=True)
+    fig, axes = _subplots(2, 3, figsize=(14, 5.5), sharex=True)
     t = np.append(samples.t, samples.t1)
     for r, (vals, unit, name) in enumerate(((samples.gyro, "rad/s", "gyro"), (samples.accel, "m/s²", "accel"))):
         for i in range(3):
