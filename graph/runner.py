@@ -5,6 +5,7 @@ The estimates and their names: ``graph.estimators.registry``.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -52,13 +53,15 @@ def vision_state(frame) -> State | None:
 
 
 def run(flight: Flight, config: Config | None = None, estimators=None, mode: str = "both",
-        progress=None, frames=None, use_detection="auto") -> RunResult:
+        progress=None, frames=None, use_detection="auto", frontend_process=None) -> RunResult:
     """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
 
     progress: optional callable ``progress(stage, done, total)``.
     frames: ready-made ``Frame`` values (measurement-level simulation, ``frontends.sim.frames``):
     the frontends are skipped and these are fed instead; ``flight`` then supplies the truth,
     the calibration and whether there is an IMU.
+    frontend_process: run the frontends in a forked process beside the estimators
+    (``frontends.forked``; the same frames); None: ``frontends.forked.wanted`` decides.
     """
     given = None if frames is None else list(frames)
     config = config or Config()
@@ -83,10 +86,14 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     t_start = time.perf_counter()
     if given is None:
         from frontends.pipeline import FramePipeline
+        from frontends import forked
         pipe = FramePipeline(flight, config, use_detection=use_detection)
-        it = iter(pipe.frames())
+        if forked.wanted(flight) if frontend_process is None else frontend_process:
+            it = forked.forked_frames(pipe)
+        else:
+            it = _timed(pipe.frames())
     else:
-        pipe, it = None, iter(given)
+        pipe, it = None, _timed(given)
     n_total = len(flight) if given is None else len(given)
     front_s = []
     def feed(frame):
@@ -99,19 +106,16 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         if progress is not None:
             progress("online", len(frames), n_total)
 
-    while True:
-        t0 = time.perf_counter()
-        try:
-            frame = next(it)
-        except StopIteration:
-            break
-        ready = cal.take(frame)           # the start-up window's frames wait for its estimate
-        front_s.append(time.perf_counter() - t0)
-        if ready is not None:
-            if not online and makers:
-                online = {n: _make(mk, config, flight, cal.online_plan) for n, mk in makers.items()}
-            for f in ready:
-                feed(f)
+    with contextlib.closing(it):          # a forked frontends process ends with the loop, however it ends
+        for frame, dt in it:
+            t0 = time.perf_counter()
+            ready = cal.take(frame)       # the start-up window's frames wait for its estimate
+            front_s.append(dt + time.perf_counter() - t0)
+            if ready is not None:
+                if not online and makers:
+                    online = {n: _make(mk, config, flight, cal.online_plan) for n, mk in makers.items()}
+                for f in ready:
+                    feed(f)
     if cal.plan is None:                  # a flight shorter than the start-up window
         ready = cal.finish()
         online = {n: _make(mk, config, flight, cal.online_plan) for n, mk in makers.items()}
@@ -148,6 +152,18 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
                      {k: list(v) for k, v in getattr(pipe, "timings", {}).items()},
                      front_s, bool(getattr(pipe, "use_detection", False)),
                      calibration=cal.results(ordered, online))
+
+
+def _timed(frames):
+    """(frame, seconds it took to make) of an iterable of frames."""
+    it = iter(frames)
+    while True:
+        t0 = time.perf_counter()
+        try:
+            frame = next(it)
+        except StopIteration:
+            return
+        yield frame, time.perf_counter() - t0
 
 
 def _make(make, config, flight, plan):

@@ -127,8 +127,9 @@ def pipeline_bench(flight, config, label: str, use_detection="auto", repeat: int
         name = f"{label} {i + 1}/{n_runs}"
         stage_progress = None if progress is None else (
             lambda s, done, total, name=name: progress(name if s == "online" else s, done, total))
+        # one process ("one core": the per-stage figures and the floor are single-core ones)
         r = run(flight, config, estimators=("ekf", "smoother_online"), mode="online", use_detection=use_detection,
-                progress=stage_progress)
+                progress=stage_progress, frontend_process=False)
         tot = float(np.sum(r.frontend_frame_s) + np.sum(r.latencies["ekf"]) + np.sum(r.latencies["smoother_online"]))
         totals.append(tot)
         if best is None or tot < best[0]:
