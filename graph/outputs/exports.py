@@ -51,6 +51,17 @@ def _f(v: float) -> str:
     return f"{v:.9f}" if abs(v) < 1e6 else repr(float(v))
 
 
+_ROW8 = " ".join(["%.9f"] * 8) + "\n"
+
+
+def _rows_text(rows: np.ndarray) -> str:
+    """Rows of 8 numbers, each as ``_f`` writes it: one format a row where every value is below
+    1e6 (the usual case: ~5x faster than a format a value), ``_f`` value by value elsewhere."""
+    small = np.all(np.abs(rows) < 1e6, axis=1)
+    return "".join(_ROW8 % tuple(r) if s else " ".join(_f(v) for v in r) + "\n"
+                   for r, s in zip(rows.tolist(), small.tolist()))
+
+
 def tum_text(t, p_world_body, R_world_body) -> str:
     """TUM rows of the poses that exist ("" when none does)."""
     t, p, R = np.asarray(t, float), np.asarray(p_world_body, float), np.asarray(R_world_body, float)
@@ -58,8 +69,7 @@ def tum_text(t, p_world_body, R_world_body) -> str:
     if not np.any(ok):
         return ""
     q = R_to_quat_wxyz(R[ok])
-    rows = np.column_stack([p[ok], q[:, 1:], q[:, :1]])
-    return "".join(_f(tt) + " " + " ".join(_f(v) for v in r) + "\n" for tt, r in zip(t[ok], rows))
+    return _rows_text(np.column_stack([t[ok], p[ok], q[:, 1:], q[:, :1]]))
 
 
 def ov_eval_text(t, p_world_body, R_world_body, cov) -> str:
@@ -81,12 +91,15 @@ def ov_eval_text(t, p_world_body, R_world_body, cov) -> str:
         Rk = R[ok]
         Pr = C[:, 0:3, 0:3][:, iu[0], iu[1]]
         Pt = (Rk @ C[:, 3:6, 3:6] @ np.swapaxes(Rk, 1, 2))[:, iu[0], iu[1]]
-    for n, k in enumerate(ok):
-        w, x, y, z = q[n]
-        fields = [_f(t[k])] + [_f(v) for v in (*p[k], x, y, z, w)]
-        if has[n]:
-            fields += [repr(float(v)) for v in (*Pr[n], *Pt[n])]
-        out.write(" ".join(fields) + "\n")
+    pose = np.column_stack([t[ok], p[ok], q[:, 1:], q[:, :1]])
+    if Pr is None:
+        out.write(_rows_text(pose))
+        return out.getvalue()
+    small = np.all(np.abs(pose) < 1e6, axis=1).tolist()
+    covs = np.column_stack([Pr, Pt]).tolist()
+    for r, c, s, h in zip(pose.tolist(), covs, small, has.tolist()):
+        head = _ROW8[:-1] % tuple(r) if s else " ".join(_f(v) for v in r)
+        out.write(head + (" " + " ".join(map(repr, c)) if h else "") + "\n")
     return out.getvalue()
 
 

@@ -229,3 +229,53 @@ def test_truth_offset_from_an_estimates_velocity():
 def test_offset_needs_an_overlap():
     with pytest.raises(ValueError, match="too short"):
         estimate_offset(np.arange(10) * 0.1, np.arange(10.0), np.arange(10) * 0.1, np.arange(10.0), max_lag_s=0.2)
+
+
+def test_tum_rows_are_written_value_by_value_as_f_writes_them_also_past_1e6():
+    """The row-at-a-time format of tum_text is ``_f`` of each value (9 decimals below 1e6, the
+    shortest round trip above), row for row, on rows mixing both."""
+    from frontends.core.geometry import so3_exp
+    from graph.outputs import exports
+    rng = np.random.default_rng(3)
+    n = 300
+    t = np.cumsum(rng.uniform(0.01, 0.03, n))
+    t[::50] += 2e6                                       # stamps past 1e6 (epoch-like seconds)
+    p = rng.normal(0, 2, (n, 3))
+    p[::37] *= 1e7
+    R = np.array([so3_exp(w) for w in rng.normal(0, 1, (n, 3))])
+    q = exports.R_to_quat_wxyz(R)
+    want = "".join(" ".join(exports._f(v) for v in (tt, *pp, *qq[1:], qq[0])) + "\n" for tt, pp, qq in zip(t, p, q))
+    got = exports.tum_text(t, p, R)
+    assert got == want
+    assert any("e+" in ln or len(ln.split()[0].split(".")[1]) != 9 for ln in got.splitlines()[::50])
+
+
+def test_ov_eval_rows_are_the_value_by_value_format_with_and_without_covariances():
+    from frontends.core.geometry import so3_exp
+    from graph.outputs import exports
+    rng = np.random.default_rng(4)
+    n = 200
+    t = np.cumsum(rng.uniform(0.01, 0.03, n))
+    t[::40] += 3e6
+    p = rng.normal(0, 1, (n, 3))
+    p[::33] *= 1e7
+    R = np.array([so3_exp(w) for w in rng.normal(0, 1, (n, 3))])
+    C = rng.normal(0, 1e-3, (n, 9, 9))
+    C = C @ np.swapaxes(C, 1, 2)
+    C[::7, 0, 0] = np.nan                               # rows without a pose covariance: 8 columns
+    q = exports.R_to_quat_wxyz(R)
+    iu = np.triu_indices(3)
+    for cov in (C, None):
+        want = [exports.OV_EVAL_HEADER]
+        for k in range(n):
+            row = [exports._f(v) for v in (t[k], *p[k], *q[k, 1:], q[k, 0])]
+            if cov is not None and np.all(np.isfinite(cov[k, :6, :6])):
+                Pt = R[k] @ cov[k, 3:6, 3:6] @ R[k].T
+                row += [repr(float(v)) for v in (*cov[k, :3, :3][iu], *Pt[iu])]
+            want.append(" ".join(row))
+        got = exports.ov_eval_text(t, p, R, cov).splitlines()
+        assert got[0] == want[0] and len(got) == len(want)
+        for g, w in zip(got[1:], want[1:]):              # the batched world covariance: to 1e-15
+            g, w = g.split(), w.split()
+            assert g[:8] == w[:8] and len(g) == len(w)
+            np.testing.assert_allclose(np.array(g[8:], float), np.array(w[8:], float), rtol=1e-12, atol=1e-20)
