@@ -169,3 +169,35 @@ def test_single_frame_shift_matches_the_batched_one():
         got = shift_state1(T, v, om, a, 0.004, cov, 1e-5, cross)
         for r, x in zip(ref, got):
             np.testing.assert_allclose(x, r, rtol=1e-9, atol=1e-9)   # J_r to second order: |d xi|^3
+
+
+@pytest.mark.parametrize("applied", [True, False])
+def test_the_mount_consider_covariance_is_the_pose_jacobian_of_the_mount(applied):
+    """``corrected.consider_pose_cov``: the body pose through the mount, X = z S(m)^-1, moves by
+    the right perturbation xi(dm) = Log(X(m)^-1 X(m + dm)); its Jacobian (central differences)
+    carries the window's mount covariance into the pose's, J C J^T; with the given mount used
+    (not applied) the covariance is the second moment about it."""
+    import dataclasses
+
+    from graph.estimators.calibration.corrected import consider_pose_cov
+    from graph.estimators.calibration.fast import exp6, inv4, log6
+    rng = np.random.default_rng(7)
+    calib = Calibration.default()
+    plan = plan_for(SelfCalSettings(mount=True, imu_offset=True), calib, True, False, None)
+    T0 = np.asarray(plan.T0, float)
+    c = np.r_[np.radians([0.8, -0.5, 1.1]), 0.004, -0.006, 0.003, 0.0]
+    A = rng.normal(size=(7, 7)) * 1e-3
+    cov_c = A @ A.T + np.diag([1e-6] * 6 + [1e-8])
+    m = c[:6] if applied else np.zeros(6)
+    S = T0 @ exp6(m) @ inv4(T0)
+    z = exp6(rng.normal(size=6))
+    X = z @ inv4(S)
+
+    def xi(dm):
+        S2 = T0 @ exp6(m + dm) @ inv4(T0)
+        return log6(inv4(X) @ z @ inv4(S2))
+    J = _num(xi, np.zeros(6))
+    C = cov_c[:6, :6] if applied else cov_c[:6, :6] + np.outer(c[:6], c[:6])
+    want = J @ C @ J.T
+    got = consider_pose_cov(dataclasses.replace(plan, reference=None), c, cov_c, m, S if applied else None, applied)
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-12)
