@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from frontends.core.errors import FlightError, OutputError
+from frontends.core.errors import FlightError, OutputError, UsageError
 from frontends.core.geometry import R_to_quat_wxyz
 
-__all__ = ["Messages", "BagWriter", "open_reader", "stamp_ns", "STORAGES", "ROS1_MAGIC", "one_line"]
+__all__ = ["Messages", "BagWriter", "open_reader", "stamp_ns", "STORAGES", "ROS1_MAGIC", "one_line", "require_rosbags"]
 
 STORAGES = ("mcap", "sqlite3")
 ROS1_MAGIC = b"#ROSBAG V2.0"
@@ -40,7 +40,16 @@ def one_line(e) -> str:
     return (s[0] if s else type(e).__name__)[:300]
 
 
+def require_rosbags() -> None:
+    """rosbags is an extra (``pip install -e '.[ros]'``: five packages a user without bags never
+    needs): without it, one line saying what to install, before anything is read or written."""
+    import importlib.util
+    if importlib.util.find_spec("rosbags") is None:
+        raise UsageError("ROS bags need the rosbags package: pip install -e '.[ros]' (or pip install 'rosbags>=0.11')")
+
+
 def typestore(ros1: bool):
+    require_rosbags()
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     if "tf2_msgs/msg/TFMessage" not in ts.types:
@@ -157,6 +166,7 @@ class BagWriter:
     by renames (the caller has checked that it may)."""
 
     def __init__(self, path, version: int = 2, storage: str = "mcap", replace: bool = False):
+        require_rosbags()
         self.path = Path(path)
         if version not in (1, 2):
             raise OutputError(f"{self.path}: ROS version must be 1 or 2, got {version}")
@@ -211,6 +221,7 @@ class BagWriter:
 def open_reader(path: Path):
     """(an open AnyReader, the bag's path): a ROS 1 .bag file, a ROS 2 bag folder, or a ROS 2
     storage file (.db3 / .mcap) inside its folder. One-line FlightError otherwise."""
+    require_rosbags()
     from rosbags.highlevel import AnyReader
     path = Path(path)
     if not path.exists():

@@ -25,7 +25,7 @@ import numpy as np
 
 from frontends.core.errors import OutputError
 from frontends.core.geometry import quat_wxyz_to_R, skew
-from frontends.logs.bagio import BagWriter, open_reader, stamp_ns
+from frontends.logs.bagio import BagWriter, open_reader, require_rosbags, stamp_ns
 from frontends.logs.euroc import ns_to_s, s_to_ns
 
 __all__ = ["pose_cov_to_ros", "twist_cov_to_ros", "ros_pose_cov_to_project", "write_odometry_bag", "write_run_bag",
@@ -79,7 +79,8 @@ def _ours(path: Path) -> bool:
 
 def check_bag_target(path, out_dir=None) -> Path:
     """Refuse, before any work, a --bag path tagsmooth may not write: inside the run folder, or an
-    existing file or folder that is not a bag of tagsmooth's own."""
+    existing file or folder that is not a bag of tagsmooth's own; without rosbags, what to install."""
+    require_rosbags()
     path = Path(path)
     if out_dir is not None and path.resolve().is_relative_to(Path(out_dir).resolve()):
         raise OutputError(f"{path}: --bag inside --out {out_dir} (the run folder owns only its own files): "

@@ -212,3 +212,25 @@ def test_a_whole_run_with_self_calibration_never_imports_scipy_stats(short_fligh
     assert out.stdout.strip().splitlines()[-1] == "0 []", out.stdout[-2000:]
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert metrics["calibration"]["estimated"], "self-calibration ran"
+
+
+@pytest.fixture
+def no_rosbags(monkeypatch):
+    """This process as a fresh install without the [ros] extra: rosbags cannot be found."""
+    import importlib.util
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a, **k: None if name == "rosbags" else real(name, *a, **k))
+
+
+@pytest.mark.parametrize("argv", [["run", "{bag}", "--out", "{tmp}/o"],
+                                  ["run", "{flight}", "--out", "{tmp}/o", "--bag", "{tmp}/odom.bag"],
+                                  ["simulate", "{tmp}/new.bag", "--duration", "1"]])
+def test_bags_without_the_ros_extra_say_what_to_install_in_one_line(no_rosbags, short_flight, tmp_path, capsys, argv):
+    bag = tmp_path / "in.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 64)
+    args = [a.format(bag=bag, tmp=tmp_path, flight=short_flight) for a in argv]
+    assert main(["-q", *args]) == 2
+    lines = _err_lines(capsys)
+    assert len(lines) == 1 and "pip install -e '.[ros]'" in lines[0], lines
+    assert not (tmp_path / "o").exists() and not (tmp_path / "new.bag").exists() and not (tmp_path / "odom.bag").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["in.bag"]          # nothing half-written
