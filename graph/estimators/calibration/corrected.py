@@ -20,8 +20,8 @@ every frame. The trajectory's covariance carries the mount's uncertainty as a co
 mount covariance ``Sigma_m`` adds ``Ad(S) J Sigma_m J^T Ad(S)^T`` to each state's pose block (one
 constant 6x6; when the window's mount was not significant and the given one is used, its second
 moment about the given one, ``Sigma_m + (m - m0)(m - m0)^T``). Measured on the 30 s flights of
-tests/flights/test_selfcal_online.py (mount errors 1.5-2 deg, 1 cm): the online smoother's pose
-NEES 22 / 69 -> 3.8 / 5.2, the EKF's 19 / 59 -> 4.6 / 6.0 (6 dof), the estimates unchanged.
+tests/flights/test_selfcal_online.py (mount errors 1.5-2 deg, 1 cm): the online smoother's NEES
+22 / 69 -> 3.8 / 5.2, the EKF's 19 / 59 -> 4.6 / 6.0 (9 dof), the estimates unchanged.
 """
 from __future__ import annotations
 
