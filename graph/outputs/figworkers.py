@@ -31,7 +31,8 @@ def _serve(conn) -> None:
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # the main process reports Ctrl-C
     from graph.outputs import plots
-    fig, ax = plots._subplots(figsize=(2, 2))             # fonts, text and Agg caches warm
+    fig = plots.new_figure(figsize=(2, 2))                # fonts, text and Agg caches warm
+    ax = fig.subplots()
     ax.plot([0, 1], [0, 1], label="warm")
     ax.legend(loc="upper right")
     plots.png_bytes(fig)
