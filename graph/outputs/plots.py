@@ -88,9 +88,9 @@ def _few_ticks(fig) -> None:
     """Every axis of ``fig`` left on matplotlib's automatic ticks gets fewer of them: linear axes
     at most ``TICKS_PER_INCH`` nice intervals per inch of their length (4 to 6), those inside the
     view only; log axes their decades, with 2 and 5 within each when the axis has room for them at
-    that density, labelled as plain numbers, without minor ticks. Axes given their own ticks
-    (``set_xticks``) keep them. Call it when the data and limits are in: a log axis's ticks are
-    chosen from its view limits."""
+    that density (nice linear steps when fewer than two of those fall inside), labelled as plain
+    numbers, without minor ticks. Axes given their own ticks (``set_xticks``) keep them. Call it
+    when the data and limits are in: a log axis's ticks are chosen from its view limits."""
     w, h = fig.get_size_inches()
     for ax in fig.axes:
         pos = ax.get_position()
@@ -106,8 +106,9 @@ def _few_ticks(fig) -> None:
                 e0, e1 = math.floor(math.log10(lo)), math.ceil(math.log10(hi))
                 step = max(1, math.ceil((e1 - e0) / max(2, round(TICKS_PER_INCH * length))))
                 subs = (1, 2, 5) if 3 * (e1 - e0) <= TICKS_PER_INCH * length else (1,)
-                locs = [s * 10.0 ** e for e in range(e0, e1 + 1, step) for s in subs]
-                axis.set_major_locator(FixedLocator([v for v in locs if lo <= v <= hi] or locs))
+                locs = [v for v in (s * 10.0 ** e for e in range(e0, e1 + 1, step) for s in subs) if lo <= v <= hi]
+                # a narrow span (fewer than two of those inside): nice linear steps, as on a linear axis
+                axis.set_major_locator(FixedLocator(locs) if len(locs) >= 2 else _InView(nbins=4))
                 axis.set_major_formatter(FuncFormatter(_plain))
                 axis.set_minor_locator(NullLocator())
 

@@ -76,3 +76,13 @@ def test_linear_ticks_keep_their_nice_steps():
     locs = fig.axes[0].xaxis.get_majorticklocs()              # 0 .. 12 s
     steps = np.diff(locs)
     assert np.allclose(steps, steps[0]) and steps[0] in (1.0, 2.0, 2.5, 5.0)
+
+
+def test_a_log_axis_within_one_decade_still_has_ticks_inside_its_view():
+    fig = plots.latency_hist({"ekf": np.linspace(3.0e-3, 4.0e-3, 200)})      # 3 .. 4 ms
+    plots.png_bytes(fig)
+    axis = fig.axes[0].xaxis
+    lo, hi = sorted(axis.get_view_interval())
+    locs = axis.get_majorticklocs()
+    assert len(locs) >= 2 and np.all((locs >= lo) & (locs <= hi)), (locs, lo, hi)
+    assert all("$" not in t.get_text() for t in fig.axes[0].get_xticklabels())
