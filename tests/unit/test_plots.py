@@ -15,7 +15,8 @@ from graph.outputs import plots
 def _errs(n=300, seed=0):
     rng = np.random.default_rng(seed)
     t = np.linspace(0.0, 12.0, n)
-    return {name: SimpleNamespace(t=t, nees_pose=rng.chisquare(6, n) * s) for name, s in (("ekf", 1.0), ("smoother", 3.0))}
+    return {name: SimpleNamespace(t=t, nees_pose=rng.chisquare(6, n) * s)
+            for name, s in (("ekf", 1.0), ("smoother", 3.0))}
 
 
 def _png(data: bytes) -> Image.Image:
