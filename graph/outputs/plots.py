@@ -33,9 +33,7 @@ from matplotlib.ticker import AutoLocator, FixedLocator, FuncFormatter, LogLocat
 from PIL import Image
 from PIL.PngImagePlugin import PngInfo
 
-from frontends.core.geometry import R_to_euler
-from graph.evaluation.metrics import rmse_windows
-from graph.evaluation.stats import chi2_ppf
+from graph.outputs.figdata import euler_of
 from graph.outputs.tables import metrics_table, nees_text  # noqa: F401  (the notebooks' helpers)
 
 COLORS = {"truth": "k", "vision": "#999999", "ekf": "#d62728", "ekf_twist": "#ff9896",
@@ -122,23 +120,15 @@ def _color(name):
     return COLORS.get(name, None)
 
 
-def _euler(R):
-    out = np.full((len(R), 3), np.nan)
-    ok = np.all(np.isfinite(R), axis=(1, 2))
-    if ok.any():
-        out[ok] = np.unwrap(R_to_euler(R[ok]), axis=0)
-    return out
-
-
 def states(estimates: dict, truth, title: str = ""):
     """x, y, z / roll, pitch, yaw / vx, vy, vz against time, truth and every estimate overlaid."""
     fig, axes = _subplots(3, 3, figsize=(14, 9), sharex=True)
     labels = [["x [m]", "y [m]", "z [m]"], ["roll [deg]", "pitch [deg]", "yaw [deg]"], ["vx [m/s]", "vy [m/s]", "vz [m/s]"]]
     series = []
     if truth is not None:
-        series.append(("truth", truth.t, truth.p_world_body, _euler(truth.R_world_body), truth.v_world))
+        series.append(("truth", truth.t, truth.p_world_body, euler_of(truth), truth.v_world))
     for name, e in estimates.items():
-        series.append((name, e.t, e.p_world_body, _euler(e.R_world_body), e.v_world))
+        series.append((name, e.t, e.p_world_body, euler_of(e), e.v_world))
     for name, t, p, eul, v in series:
         kw = dict(color=_color(name), label=name, lw=1.0 if name != "truth" else 1.6)
         kw.update(STYLE.get(name, {}))
@@ -230,10 +220,14 @@ def errors_3sigma(errs: dict, estimates: dict):
     return fig
 
 
-def nees(errs: dict, dof: int = 6, p: float = 0.95):
-    """Pose NEES against time with the per-frame chi-square bounds."""
+def nees(errs: dict, dof: int = 6, p: float = 0.95, bounds=None):
+    """Pose NEES against time with the per-frame chi-square bounds (``bounds``: the p interval of
+    chi2(dof) when the caller has it, as ``graph.outputs.report`` does)."""
     fig, ax = _subplots(figsize=(14, 3.5))
-    lo, hi = chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof)
+    if bounds is None:
+        from graph.evaluation.stats import chi2_ppf
+        bounds = chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof)
+    lo, hi = bounds
     any_line = False
     for n, e in errs.items():
         if np.any(np.isfinite(e.nees_pose)):
@@ -361,6 +355,7 @@ def png_bytes(fig, dpi: int = 90) -> bytes:
 def window_rmse_figure(errs: dict, width_s: float = 1.0):
     """Per-window RMSE (``rmse_windows``) of every estimate against time: position, rotation,
     velocity side by side (log scale)."""
+    from graph.evaluation.metrics import rmse_windows
     t0, per = rmse_windows(errs, width_s)
     fig, axes = _subplots(1, 3, figsize=(14, 3.4), sharex=True)
     for c, (label, scale) in enumerate((("position RMSE [mm]", 1e3), ("rotation RMSE [deg]", 1.0),

@@ -70,26 +70,34 @@ def measurement_skips(frames) -> dict:
 
 def figure_jobs(result, errs: dict) -> list:
     """The report's figures as ``[(png name, graph.outputs.plots function name, args)]``, the
-    heaviest first (what ``graph.outputs.figworkers`` draws)."""
-    est = result.estimates
+    heaviest first (what ``graph.outputs.figworkers`` draws); the args as plain data
+    (``graph.outputs.figdata``: numpy arrays, the Euler angles and chi-square bounds computed
+    here), which a figure worker unpickles without importing the project, scipy or OpenCV."""
+    from graph.evaluation.stats import chi2_ppf
+    from graph.outputs import figdata
+
+    est = {n: figdata.trajectory(e) for n, e in result.estimates.items()}
+    perr = {n: figdata.errors(e) for n, e in errs.items()}
     truth_full = result.flight.truth
     if truth_full is not None:
         t0, t1 = result.flight.t[0], result.flight.t[-1]
         keep = (truth_full.t >= t0) & (truth_full.t <= t1)
-        truth_plot = truth_full.at(truth_full.t[keep])
+        truth_plot = figdata.truth(truth_full.at(truth_full.t[keep]))
     else:
         truth_plot = None
     jobs = [("states.png", "states", (est, truth_plot, f"{result.flight.name}: estimates against truth"))]
     if errs:
-        jobs.append(("errors_3sigma.png", "errors_3sigma", (errs, est)))
+        jobs.append(("errors_3sigma.png", "errors_3sigma", (perr, est)))
     tw = [f.twist for f in result.frames]
     if any(x is not None for x in tw):
         om = np.array([x.omega_body if x is not None else [np.nan] * 3 for x in tw])
         tt = np.array([f.t for f in result.frames])
         jobs.append(("angular_rates.png", "angular_rates", (tt, om, truth_plot)))
-    jobs.append(("top_view.png", "top_view", (est, truth_plot, result.flight.calib.tagmap)))
+    jobs.append(("top_view.png", "top_view", (est, truth_plot, figdata.tagmap(result.flight.calib.tagmap))))
     if errs:
-        jobs.append(("nees.png", "nees", (errs,)))
+        dof, p = 6, 0.95
+        bounds = tuple(float(b) for b in chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof))
+        jobs.append(("nees.png", "nees", (perr, dof, p, bounds)))
     if result.latencies:
         period = float(np.median(np.diff(result.flight.t))) if len(result.flight) > 1 else None
         jobs.append(("latency.png", "latency_hist", (result.latencies, period)))
