@@ -1,9 +1,7 @@
-"""The report's figures drawn cheaply (issue 16; graph.outputs.plots): without pyplot, a few
-ticks inside the view on every axis, plain-number labels on log axes, opaque PNGs as RGB of the
-figure's size at the given dpi."""
+"""The report's figures drawn cheaply (issue 16; graph.outputs.plots): a few ticks inside the
+view on every axis, plain-number labels on log axes, opaque PNGs as RGB of the figure's size at
+the given dpi (tests/system/test_figure_imports.py: what drawing them imports)."""
 import io
-import subprocess
-import sys
 from types import SimpleNamespace
 
 import numpy as np
@@ -23,12 +21,6 @@ def _png(data: bytes) -> Image.Image:
     img = Image.open(io.BytesIO(data))
     img.load()
     return img
-
-
-def test_importing_the_figures_does_not_import_pyplot():
-    code = "import sys, graph.outputs.plots as p; p.png_bytes(p.nees({})); print('matplotlib.pyplot' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.split()[-1] == "False"
 
 
 def test_png_is_rgb_of_the_figure_size_at_the_dpi_and_keeps_the_pixels():
