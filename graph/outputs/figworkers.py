@@ -9,7 +9,9 @@ README's "The whole run".
 
 ``FigureWorkers(n)`` starts them (spawned: a fresh interpreter, no inherited threads or locks of
 gtsam, OpenCV or BLAS); ``draw(jobs)`` takes ``[(png name, plots function name, args)]`` (the
-heaviest first), deals them out in turn, and returns ``{png name: bytes}`` in the order given;
+heaviest first; ``graph.outputs.report.figure_jobs`` gives the args as plain data, so a worker
+imports numpy and matplotlib only: no scipy, OpenCV or estimator modules), deals them out in
+turn, and returns ``{png name: bytes}`` in the order given;
 ``close()`` ends them. A worker that fails makes ``draw`` raise RuntimeError with its message (the
 run then fails as it would in one process: exit 3); an interrupted main process takes its
 daemonic workers with it, and a worker ignores SIGINT, so Ctrl-C prints one message, the main
