@@ -9,7 +9,7 @@ import numpy as np
 
 from frontends.core.geometry import rodrigues9
 
-__all__ = ["exp6", "log6", "adj6", "ad6", "inv4", "jr6_small", "shift_state1"]
+__all__ = ["exp6", "log6", "log6_9", "adj6", "ad6", "inv4", "jr6_small", "shift_state1"]
 
 
 def exp6(xi) -> np.ndarray:
@@ -27,21 +27,26 @@ def exp6(xi) -> np.ndarray:
 
 def log6(T) -> np.ndarray:
     """gtsam's Pose3.Logmap of one 4x4 (rotation angle below pi - 1e-3)."""
-    R = T[:3, :3]
-    wx, wy, wz = 0.5 * (R[2, 1] - R[1, 2]), 0.5 * (R[0, 2] - R[2, 0]), 0.5 * (R[1, 0] - R[0, 1])
+    R = T[:3, :3].tolist()
+    return np.array(log6_9((*R[0], *R[1], *R[2]), (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]))))
+
+
+def log6_9(R, p) -> tuple:
+    """``log6`` of the pose (R: 9 floats row-major, p: 3 floats) as 6 floats."""
+    wx, wy, wz = 0.5 * (R[7] - R[5]), 0.5 * (R[2] - R[6]), 0.5 * (R[3] - R[1])
     s = math.sqrt(wx * wx + wy * wy + wz * wz)
-    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = 0.5 * (R[0] + R[4] + R[8] - 1.0)
     th = math.atan2(s, c)
     k = 1.0 + th * th / 6.0 + 7.0 * th**4 / 360.0 if th < 0.03 else th / s
     a, b, cc = wx * k, wy * k, wz * k
     # J_l^-1 = I - K/2 + beta K², K = hat(phi), K² = phi phi^T - th² I
     t2 = a * a + b * b + cc * cc
     beta = 1.0 / 12.0 + t2 / 720.0 if th < 0.03 else 1.0 / t2 - (1.0 + math.cos(th)) / (2.0 * th * math.sin(th))
-    x, y, z = float(T[0, 3]), float(T[1, 3]), float(T[2, 3])
+    x, y, z = p
     pd = a * x + b * y + cc * z
     kx, ky, kz = b * z - cc * y, cc * x - a * z, a * y - b * x          # phi x p
-    return np.array([a, b, cc, x - 0.5 * kx + beta * (a * pd - t2 * x), y - 0.5 * ky + beta * (b * pd - t2 * y),
-                     z - 0.5 * kz + beta * (cc * pd - t2 * z)])
+    return (a, b, cc, x - 0.5 * kx + beta * (a * pd - t2 * x), y - 0.5 * ky + beta * (b * pd - t2 * y),
+            z - 0.5 * kz + beta * (cc * pd - t2 * z))
 
 
 def inv4(T) -> np.ndarray:

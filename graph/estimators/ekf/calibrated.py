@@ -43,6 +43,7 @@ from frontends.core.measurements import Frame
 from graph.estimators.base import State
 from graph.estimators.calibration.fast import ad6, adj6, exp6, inv4, jr6_small, log6, shift_state1
 from graph.estimators.calibration.plan import CalibHistory
+from graph.estimators.ekf.calibrated_fast import OffsetFastPath, mean_rate
 from graph.estimators.ekf.filter import Ekf
 from graph.estimators.ekf.model import BA, BG, P_, Q_, V_, euler_dR, euler_G, euler_G_inv, euler_R
 
@@ -112,12 +113,18 @@ def _mean_rate(imu, tw):
     return (w[:, None] * imu.gyro).sum(axis=0) / w.sum()
 
 
-class CalibEkf(Ekf):
+class CalibEkf(OffsetFastPath, Ekf):
     """``Ekf`` with the state augmented by the calibration of ``plan`` (see the module docstring).
 
     frame_period_s: the log's frame period (the vision clones must span the twist's delay).
     ``calibration()`` -> the CalibEstimate at the latest frame; ``calibration_history()`` -> the
-    ``CalibHistory`` of every frame."""
+    ``CalibHistory`` of every frame.
+
+    The default layout (image + IMU, the offset alone) runs its rows in scalar Python
+    (``calibrated_fast``); ``_fast = False`` (class or instance, before the first frame) runs the
+    generic ones below, the reference the tests hold the fast path to."""
+
+    _fast = True
 
     def __init__(self, config=None, calib=None, has_imu: bool = True, name: str | None = None,
                  track_nis: bool = False, plan=None, frame_period_s: float = 0.02):
@@ -146,6 +153,9 @@ class CalibEkf(Ekf):
         self._raw: list = []            # (t, c, P_c) per frame: the history, converted when asked
         self._S_cache = (None, None)
         self._gyro_mean = None
+        self._offset_only = self.kind == "imu" and lay.offset and not lay.mount
+        if self._offset_only:
+            self._fast_setup()
 
     # --- the calibration at the current estimate ------------------------------------------
     def _S(self):
@@ -238,7 +248,7 @@ class CalibEkf(Ekf):
     # --- measurements -------------------------------------------------------------------------
     def _parts(self, frame: Frame, w_last, a_last) -> list:
         if self.kind != "twist":
-            self._gyro_mean = _mean_rate(frame.imu, frame.twist)
+            self._gyro_mean = (mean_rate if self._offset_only and self._fast else _mean_rate)(frame.imu, frame.twist)
             return super()._parts(frame, w_last, a_last)
         parts = []
         if self.variant == "filter1" and frame.tag_pose is not None:
@@ -272,6 +282,8 @@ class CalibEkf(Ekf):
             Hn = np.zeros((6, self.layout.n))
             Hn[:, :15] = H
             return kind, r, Hn, Rm, m
+        if self._offset_only and self._fast:
+            return self._pose_part_d(tp)
         lay, x = self.layout, self.x
         q = x[Q_]
         R = euler_R(q)
@@ -307,6 +319,8 @@ class CalibEkf(Ekf):
             Hn = np.zeros((len(r), self.layout.n))
             Hn[:, :15] = H
             return kind, r, Hn, Rm, m
+        if self._offset_only and self._fast and self.last_sample is not None:
+            return self._twist_part_d(tw, tau, a_last)
         lay, x = self.layout, self.x
         q, v = x[Q_], x[V_]
         R = euler_R(q)
@@ -418,6 +432,8 @@ class CalibEkf(Ekf):
     def _state(self, t: float, x=None, P=None, gyro=None, accel=None) -> State:
         x = self.x if x is None else x
         P = self.P if P is None else P
+        if self._offset_only and self._fast:
+            return self._state_d(t, x, P, gyro, accel)
         st = super()._state(t, x, P)
         lay = self.layout
         cs = lay.calib

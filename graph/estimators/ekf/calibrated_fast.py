@@ -1,0 +1,254 @@
+"""The calibrated EKF's default layout in scalar Python: image + IMU logs with the IMU time-offset
+residual ``delta`` as the only calibration state (``StateLayout(mount=False, offset=True)``, the
+16-state filter every run with an IMU gets by default). numpy only.
+
+With no mount in the state the mount map is the identity (``S = I``), so the generic rows of
+``calibrated.CalibEkf`` (4x4 and 6x6 products of ``exp6``, ``log6``, ``adj6``, ``inv4``) reduce
+to a few 3x3 products of Python floats, done here as ``filter.Ekf`` does its own (``rodrigues9``,
+``mm9``, ``mv9``: numpy's per-call overhead, not the arithmetic, was the cost). The same
+equations, term for term:
+
+- tag pose: ``h = X Exp(delta xi)``, xi = [omega_m - b_g; R^T v]; ``H_X = Ad(Exp(delta xi)^-1)``
+  plus ``delta [0; hat(nu)]`` on the rotation columns; ``H_delta = xi``;
+- flow twist: ``h = [omega; Exp(-omega dt) R^T (v + a dt)]``, dt = delta - tau;
+- the state handed out: the Gaussian conditional when delta is not significant (the 1x1 chi-square
+  test of ``CalibPlan.significance`` as z^2 against its limit), then ``shift_state1`` to the
+  frame stamp with ``J_r(delta xi)`` to second order (its rotation block vanishes here).
+
+``CalibEkf`` takes these when ``_fast`` is true and the layout is this one; the tests hold them
+to the generic rows to round-off and their Jacobians to central differences.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from frontends.core.geometry import mm9, mv9, rodrigues9
+from graph.estimators.base import State
+from graph.estimators.calibration.fast import log6_9
+from graph.estimators.ekf.model import _R9, _trig
+
+__all__ = ["OffsetFastPath", "mean_rate"]
+
+
+def _hat9(x, y, z):
+    return (0.0, -z, y, z, 0.0, -x, -y, x, 0.0)
+
+
+def _t9(A):
+    return (A[0], A[3], A[6], A[1], A[4], A[7], A[2], A[5], A[8])
+
+
+def _idx(n: int, cells) -> np.ndarray:
+    """Flat indices into an (rows, n) matrix of the (row, col) cells."""
+    return np.array([r * n + c for r, c in cells])
+
+
+def _block(r0: int, c0: int):
+    return [(r0 + i, c0 + j) for i in range(3) for j in range(3)]
+
+
+def mean_rate(imu, tw):
+    """``calibrated._mean_rate`` in floats: the gyro averaged over the twist's interval as a
+    triple (None with one sample or no twist)."""
+    if imu is None or tw is None or imu.t.size < 2:
+        return None
+    t = imu.t.tolist()
+    g = imu.gyro.tolist()
+    a, b = tw.t0, tw.t1
+    ends = t[1:] + [imu.t1]
+    sw = s0 = s1 = s2 = 0.0
+    for ti, ei, gi in zip(t, ends, g):
+        w = min(ei, b) - max(ti, a)
+        if w > 0.0:
+            sw += w
+            s0 += w * gi[0]
+            s1 += w * gi[1]
+            s2 += w * gi[2]
+    if sw <= 0:
+        return None
+    return (s0 / sw, s1 / sw, s2 / sw)
+
+
+class OffsetFastPath:
+    """The scalar rows of ``CalibEkf`` for the offset-only layout (a mixin of it: x, P, layout,
+    plan, last_sample, last_hold, g, use_twist_omega, _gyro_R, _gyro_mean)."""
+
+    def _fast_setup(self) -> None:
+        n = self.layout.n
+        D = self.layout.D
+        self._fn = n
+        # tag pose H (6 x n): rows 3-5 on p; rows 0-5 on q; rows 3-5 on v; -delta on b_g rows 0-2;
+        # the offset column
+        self._fidx_pose = _idx(n, _block(3, 0) + _block(0, 3) + _block(3, 3) + _block(3, 6)
+                               + [(i, 9 + i) for i in range(3)] + [(i, D) for i in range(6)])
+        # twist H (6 x n): rows 3-5 on q, v, b_g; -I on b_g rows 0-2; the offset column rows 3-5
+        self._fidx_tw = _idx(n, _block(3, 3) + _block(3, 6) + _block(3, 9) + [(3 + i, D) for i in range(3)])
+        H = np.zeros((6, n))
+        H[0, 9] = H[1, 10] = H[2, 11] = -1.0
+        self._H_tw0 = H
+        # the state conversion: the 10 x 10 of [p, q, v, delta] from P, its map to [phi, rho, v,
+        # delta], and J (9 x 10) of the shift to the frame stamp
+        sel = list(range(9)) + [D]
+        self._fidx_P10 = np.array([[r * n + c for c in sel] for r in sel])
+        M = np.zeros((10, 10))
+        M[6:, 6:] = np.eye(4)
+        self._M10_0 = M
+        self._fidx_M10 = _idx(10, _block(0, 3) + _block(3, 0))
+        J = np.zeros((9, 10))
+        J[6, 6] = J[7, 7] = J[8, 8] = 1.0
+        self._J0 = J
+        self._fidx_J = _idx(10, _block(0, 0) + _block(3, 0) + _block(3, 3) + _block(3, 6)
+                            + [(i, 9) for i in range(9)])
+        lims = self.plan._limits()
+        self._d_lim = lims[0][2]
+        self._d_ref = float((self.plan.prior_mean if self.plan.reference is None else self.plan.reference)[0])
+
+    # --- tag pose --------------------------------------------------------------------------
+    def _pose_part_d(self, tp):
+        xs = self.x.tolist()
+        cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
+        R = _R9(cr, sr, cp, sp, cy, sy)
+        Rt = _t9(R)
+        d = xs[self.layout.D]
+        if self.last_sample is not None:
+            g0, g1, g2 = self.last_sample[0].tolist()
+            om = (g0 - xs[9], g1 - xs[10], g2 - xs[11])
+        else:
+            om = (0.0, 0.0, 0.0)
+        nu = mv9(Rt, xs[6], xs[7], xs[8])
+        ER, Jl = rodrigues9(d * om[0], d * om[1], d * om[2], True)
+        Et = mv9(Jl, d * nu[0], d * nu[1], d * nu[2])
+        # e = Log(z^-1 X E)
+        Tz = tp.T_world_body.tolist()
+        Rz = (*Tz[0][:3], *Tz[1][:3], *Tz[2][:3])
+        Rzt = _t9(Rz)
+        RA = mm9(R, ER)
+        pa = mv9(R, *Et)
+        pa = (pa[0] + xs[0] - Tz[0][3], pa[1] + xs[1] - Tz[1][3], pa[2] + xs[2] - Tz[2][3])
+        e = log6_9(mm9(Rzt, RA), mv9(Rzt, *pa))
+        # H_X = Ad(E^-1) = [[Ri, 0], [hat(ti) Ri, Ri]], its rotation columns + delta [0; hat(nu)]
+        Ri = _t9(ER)
+        ti = mv9(Ri, *Et)
+        ti = (-ti[0], -ti[1], -ti[2])
+        L = mm9(_hat9(*ti), Ri)
+        hn = _hat9(*nu)
+        L = tuple(L[i] + d * hn[i] for i in range(9))
+        G = (1.0, 0.0, -sp, 0.0, cr, sr * cp, 0.0, -sr, cr * cp)
+        H = np.zeros((6, self._fn))
+        md = -d
+        H.flat[self._fidx_pose] = (*mm9(Ri, Rt), *mm9(Ri, G), *mm9(L, G), *(d * r for r in Rt),
+                                   md, md, md, *om, *nu)
+        r = np.array([-e[0], -e[1], -e[2], -e[3], -e[4], -e[5]])
+        return "pose", r, H, tp.cov, tp
+
+    # --- flow twist ------------------------------------------------------------------------
+    def _twist_part_d(self, tw, tau: float, a_last):
+        xs = self.x.tolist()
+        cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
+        R = _R9(cr, sr, cp, sp, cy, sy)
+        Rt = _t9(R)
+        gm = self._gyro_mean if self._gyro_mean is not None else self.last_sample[0].tolist()
+        om = (gm[0] - xs[9], gm[1] - xs[10], gm[2] - xs[11])
+        a0, a1, a2 = (float(a) for a in a_last)
+        dt = xs[self.layout.D] - tau
+        E = rodrigues9(-om[0] * dt, -om[1] * dt, -om[2] * dt, False)[0]
+        ux, uy, uz = xs[6] + a0 * dt, xs[7] + a1 * dt, xs[8] + a2 * dt
+        y = mv9(Rt, ux, uy, uz)
+        Mt = mm9(E, Rt)                                    # E R^T
+        nu = mv9(E, *y)
+        # d(E R^T u)/dq = E [(R^T u) x e_x, R^T (u x Rz e_y), R^T (u x e_z)]; E (a x b) = Ea x Eb
+        e0, e1, e2 = E[0], E[3], E[6]
+        c1 = (nu[1] * e2 - nu[2] * e1, nu[2] * e0 - nu[0] * e2, nu[0] * e1 - nu[1] * e0)
+        c2 = mv9(Mt, -uz * cy, -uz * sy, ux * cy + uy * sy)
+        c3 = mv9(Mt, uy, -ux, 0.0)
+        # d nu / d omega = E [y]x (I + [omega dt]x / 2) dt; omega = gyro - b_g
+        hw = _hat9(0.5 * om[0] * dt, 0.5 * om[1] * dt, 0.5 * om[2] * dt)
+        Jr = (1.0 + hw[0], hw[1], hw[2], hw[3], 1.0 + hw[4], hw[5], hw[6], hw[7], 1.0 + hw[8])
+        dnu = mm9(mm9(E, _hat9(*y)), Jr)
+        ea = mv9(Mt, a0, a1, a2)
+        hd = (-(om[1] * nu[2] - om[2] * nu[1]) + ea[0], -(om[2] * nu[0] - om[0] * nu[2]) + ea[1],
+              -(om[0] * nu[1] - om[1] * nu[0]) + ea[2])
+        H = self._H_tw0.copy()
+        H.flat[self._fidx_tw] = (c1[0], c2[0], c3[0], c1[1], c2[1], c3[1], c1[2], c2[2], c3[2], *Mt,
+                                 *(-dt * v for v in dnu), *hd)
+        ow = tw.omega_body.tolist()
+        ov = tw.v_body.tolist()
+        if not self.use_twist_omega:
+            r = np.array([ov[0] - nu[0], ov[1] - nu[1], ov[2] - nu[2]])
+            return "twist", r, H[3:], tw.cov[3:, 3:], tw
+        r = np.array([ow[0] - om[0], ow[1] - om[1], ow[2] - om[2], ov[0] - nu[0], ov[1] - nu[1], ov[2] - nu[2]])
+        Rm = tw.cov + self._gyro_R * (1.0 / max(self.last_hold, 1e-4))
+        return "twist", r, H, Rm, tw
+
+    # --- the state handed out --------------------------------------------------------------
+    def _state_d(self, t: float, x, P, gyro=None, accel=None) -> State:
+        D = self.layout.D
+        xs = x.tolist()
+        cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
+        R = _R9(cr, sr, cp, sp, cy, sy)
+        G = (1.0, 0.0, -sp, 0.0, cr, sr * cp, 0.0, -sr, cr * cp)
+        M10 = self._M10_0.copy()
+        M10.flat[self._fidx_M10] = (*G, *_t9(R))
+        C = M10 @ P.take(self._fidx_P10) @ M10.T        # [cov9, cross; cross, var] at the filter's state
+        px, py, pz = xs[0], xs[1], xs[2]
+        vx, vy, vz = xs[6], xs[7], xs[8]
+        d = xs[D]
+        var = float(P[D, D])
+        dev = d - self._d_ref
+        stat = dev * (dev / var)                        # CalibPlan.significance of the 1x1 block
+        if not (self.plan.apply_p <= 0 or stat > self._d_lim):
+            # not significant: the state conditioned on the given offset (plan.conditioned)
+            w = (self._d_ref - d) / var
+            d = d + var * w
+            col = P[:9, D].tolist()
+            dq = mv9(G, col[3], col[4], col[5])         # dx = M P[:9, D] w: [G dq, R^T dp, dv] w
+            rho = mv9(_t9(R), col[0], col[1], col[2])
+            dx = (dq[0] * w, dq[1] * w, dq[2] * w, rho[0] * w, rho[1] * w, rho[2] * w)
+            E, Jl = rodrigues9(dx[0], dx[1], dx[2], True)
+            tt = mv9(Jl, dx[3], dx[4], dx[5])
+            tw_ = mv9(R, *tt)
+            px, py, pz = px + tw_[0], py + tw_[1], pz + tw_[2]
+            R = mm9(R, E)
+            vx, vy, vz = vx + col[6] * w, vy + col[7] * w, vz + col[8] * w
+            cr_ = mv9(_t9(R), col[0], col[1], col[2])   # the cross through the conditioned R
+            cross = (*dq, *cr_, col[6], col[7], col[8])
+            C[:9, 9] = cross
+            C[9, :9] = cross
+        Rt = _t9(R)
+        if gyro is None:
+            gyro = self.last_sample[0] if self.last_sample is not None else np.zeros(3)
+        if accel is None:
+            accel = self.last_sample[1] if self.last_sample is not None else -self.g
+        g0, g1, g2 = gyro.tolist()
+        f0, f1, f2 = accel.tolist()
+        om = (g0 - xs[9], g1 - xs[10], g2 - xs[11])
+        aw = mv9(R, f0 - xs[12], f1 - xs[13], f2 - xs[14])
+        gx, gy, gz = self._g3
+        aw = (aw[0] + gx, aw[1] + gy, aw[2] + gz)
+        # shift_state1: T' = T Exp(d xi), xi = [om; R^T v]; v' = v + d a_w
+        nu = mv9(Rt, vx, vy, vz)
+        ER, Jl = rodrigues9(d * om[0], d * om[1], d * om[2], True)
+        Et = mv9(Jl, d * nu[0], d * nu[1], d * nu[2])
+        R2 = mm9(R, ER)
+        p2 = mv9(R, *Et)
+        T2 = np.array([[R2[0], R2[1], R2[2], px + p2[0]], [R2[3], R2[4], R2[5], py + p2[1]],
+                       [R2[6], R2[7], R2[8], pz + p2[2]], [0.0, 0.0, 0.0, 1.0]])
+        v2 = np.array([vx + d * aw[0], vy + d * aw[1], vz + d * aw[2]])
+        # J: [[Ad(E^-1) + K G, K_v R^T, xi]; [0, I, a_w]]: K = d J_r(d xi) to second order, of
+        # which only its translation columns d [0; I - W/2 + W^2/6] (W = hat(d om)) are read
+        Ri = _t9(ER)
+        ti = mv9(Ri, *Et)
+        Lt = mm9(_hat9(-ti[0], -ti[1], -ti[2]), Ri)
+        W = _hat9(d * om[0], d * om[1], d * om[2])
+        W2 = mm9(W, W)
+        N = tuple(d * ((i % 4 == 0) - 0.5 * W[i] + W2[i] / 6.0) for i in range(9))
+        NG = mm9(N, _hat9(*nu))
+        J = self._J0.copy()
+        J.flat[self._fidx_J] = (*Ri, *(Lt[i] + NG[i] for i in range(9)), *Ri, *mm9(N, Rt),
+                                *om, *nu, *aw)
+        out = J @ C @ J.T
+        cov2 = out + out.T
+        cov2 *= 0.5
+        return State(t, T2, v2, x[9:15].copy(), cov2)
