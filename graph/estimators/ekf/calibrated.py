@@ -147,6 +147,9 @@ class CalibEkf(OffsetFastPath, Ekf):
         r, c = np.divmod(self._qg_idx, 15)
         self._qg_idx = r * n + c
         self._In = np.eye(n)
+        if n <= 24:                 # a small state: F n x n (the calibration's rows the identity), one F P F^T
+            r, c = np.divmod(self._F_idx, 15)
+            self._F0, self._F_idx = self._In, r * n + c
         self._started = False
         self.clone_t: list[float] = []
         self._pending: list = []
@@ -237,7 +240,7 @@ class CalibEkf(OffsetFastPath, Ekf):
 
     # --- propagation: the core's F on the core and on its cross-covariance -------------------
     def _covariance_step(self, P, F):
-        if P.shape[0] == 15:
+        if P.shape[0] == F.shape[0]:
             return F @ P @ F.T
         P[:15, :15] = F @ P[:15, :15] @ F.T
         Pca = F @ P[:15, 15:]

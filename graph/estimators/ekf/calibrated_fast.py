@@ -101,6 +101,8 @@ class OffsetFastPath:
         self._J0 = J
         self._fidx_J = _idx(10, _block(0, 0) + _block(3, 0) + _block(3, 3) + _block(3, 6)
                             + [(i, 9) for i in range(9)])
+        self._fidx_JM = _idx(10, _block(0, 3) + _block(3, 0) + _block(3, 3) + _block(3, 6)
+                             + [(i, 9) for i in range(9)])
         lims = self.plan._limits()
         self._d_lim = lims[0][2]
         self._d_ref = float((self.plan.prior_mean if self.plan.reference is None else self.plan.reference)[0])
@@ -188,32 +190,34 @@ class OffsetFastPath:
         xs = x.tolist()
         cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
         R = _R9(cr, sr, cp, sp, cy, sy)
+        Rt0 = _t9(R)
         G = (1.0, 0.0, -sp, 0.0, cr, sr * cp, 0.0, -sr, cr * cp)
-        M10 = self._M10_0.copy()
-        M10.flat[self._fidx_M10] = (*G, *_t9(R))
-        C = M10 @ P.take(self._fidx_P10) @ M10.T        # [cov9, cross; cross, var] at the filter's state
+        P10 = P.take(self._fidx_P10)                    # [p, q, v, delta] of P
         px, py, pz = xs[0], xs[1], xs[2]
         vx, vy, vz = xs[6], xs[7], xs[8]
         d = xs[D]
-        var = float(P[D, D])
+        var = P10[9, 9]
         dev = d - self._d_ref
         stat = dev * (dev / var)                        # CalibPlan.significance of the 1x1 block
+        C = None
         if not (self.plan.apply_p <= 0 or stat > self._d_lim):
-            # not significant: the state conditioned on the given offset (plan.conditioned)
+            # not significant: the state conditioned on the given offset (plan.conditioned); the
+            # covariance at the filter's state, its cross with delta through the moved attitude
             w = (self._d_ref - d) / var
             d = d + var * w
-            col = P[:9, D].tolist()
+            col = P10[:9, 9].tolist()
             dq = mv9(G, col[3], col[4], col[5])         # dx = M P[:9, D] w: [G dq, R^T dp, dv] w
-            rho = mv9(_t9(R), col[0], col[1], col[2])
+            rho = mv9(Rt0, col[0], col[1], col[2])
             dx = (dq[0] * w, dq[1] * w, dq[2] * w, rho[0] * w, rho[1] * w, rho[2] * w)
             E, Jl = rodrigues9(dx[0], dx[1], dx[2], True)
-            tt = mv9(Jl, dx[3], dx[4], dx[5])
-            tw_ = mv9(R, *tt)
-            px, py, pz = px + tw_[0], py + tw_[1], pz + tw_[2]
+            tt = mv9(R, *mv9(Jl, dx[3], dx[4], dx[5]))
+            px, py, pz = px + tt[0], py + tt[1], pz + tt[2]
             R = mm9(R, E)
             vx, vy, vz = vx + col[6] * w, vy + col[7] * w, vz + col[8] * w
-            cr_ = mv9(_t9(R), col[0], col[1], col[2])   # the cross through the conditioned R
-            cross = (*dq, *cr_, col[6], col[7], col[8])
+            M10 = self._M10_0.copy()
+            M10.flat[self._fidx_M10] = (*G, *Rt0)
+            C = M10.dot(P10).dot(M10.T)
+            cross = (*dq, *mv9(_t9(R), col[0], col[1], col[2]), col[6], col[7], col[8])
             C[:9, 9] = cross
             C[9, :9] = cross
         Rt = _t9(R)
@@ -229,26 +233,35 @@ class OffsetFastPath:
         aw = (aw[0] + gx, aw[1] + gy, aw[2] + gz)
         # shift_state1: T' = T Exp(d xi), xi = [om; R^T v]; v' = v + d a_w
         nu = mv9(Rt, vx, vy, vz)
-        ER, Jl = rodrigues9(d * om[0], d * om[1], d * om[2], True)
+        w0, w1, w2 = d * om[0], d * om[1], d * om[2]
+        ER, Jl = rodrigues9(w0, w1, w2, True)
         Et = mv9(Jl, d * nu[0], d * nu[1], d * nu[2])
         R2 = mm9(R, ER)
         p2 = mv9(R, *Et)
-        T2 = np.array([[R2[0], R2[1], R2[2], px + p2[0]], [R2[3], R2[4], R2[5], py + p2[1]],
-                       [R2[6], R2[7], R2[8], pz + p2[2]], [0.0, 0.0, 0.0, 1.0]])
-        v2 = np.array([vx + d * aw[0], vy + d * aw[1], vz + d * aw[2]])
-        # J: [[Ad(E^-1) + K G, K_v R^T, xi]; [0, I, a_w]]: K = d J_r(d xi) to second order, of
-        # which only its translation columns d [0; I - W/2 + W^2/6] (W = hat(d om)) are read
+        T2 = np.array((R2[0], R2[1], R2[2], px + p2[0], R2[3], R2[4], R2[5], py + p2[1],
+                       R2[6], R2[7], R2[8], pz + p2[2], 0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+        v2 = np.array((vx + d * aw[0], vy + d * aw[1], vz + d * aw[2]))
+        # J = [[Ad(E^-1) + K G, K_v R^T, xi]; [0, I, a_w]] (9 x 10, of [phi, rho, v, delta]): K =
+        # d J_r(d xi) to second order, of which only its translation columns d [0; N] are read,
+        # N = I - W/2 + W^2/6 (W = hat(d om), W^2 = w w^T - |w|^2 I)
         Ri = _t9(ER)
-        ti = mv9(Ri, *Et)
-        Lt = mm9(_hat9(-ti[0], -ti[1], -ti[2]), Ri)
-        W = _hat9(d * om[0], d * om[1], d * om[2])
-        W2 = mm9(W, W)
-        N = tuple(d * ((i % 4 == 0) - 0.5 * W[i] + W2[i] / 6.0) for i in range(9))
+        Lt = mm9(Ri, _hat9(-Et[0], -Et[1], -Et[2]))     # hat(-E^-1 t) E^-1 = -E^-1 hat(t)
+        q6 = (w0 * w0 + w1 * w1 + w2 * w2) / 6.0
+        h0, h1, h2 = 0.5 * w0, 0.5 * w1, 0.5 * w2
+        a01, a02, a12 = w0 * w1 / 6.0, w0 * w2 / 6.0, w1 * w2 / 6.0
+        N = (d * (1.0 + w0 * w0 / 6.0 - q6), d * (h2 + a01), d * (-h1 + a02),
+             d * (-h2 + a01), d * (1.0 + w1 * w1 / 6.0 - q6), d * (h0 + a12),
+             d * (h1 + a02), d * (-h0 + a12), d * (1.0 + w2 * w2 / 6.0 - q6))
         NG = mm9(N, _hat9(*nu))
+        Lt = (Lt[0] + NG[0], Lt[1] + NG[1], Lt[2] + NG[2], Lt[3] + NG[3], Lt[4] + NG[4], Lt[5] + NG[5],
+              Lt[6] + NG[6], Lt[7] + NG[7], Lt[8] + NG[8])
+        NR = mm9(N, Rt)
         J = self._J0.copy()
-        J.flat[self._fidx_J] = (*Ri, *(Lt[i] + NG[i] for i in range(9)), *Ri, *mm9(N, Rt),
-                                *om, *nu, *aw)
-        out = J @ C @ J.T
-        cov2 = out + out.T
-        cov2 *= 0.5
-        return State(t, T2, v2, x[9:15].copy(), cov2)
+        if C is None:
+            # J M10 (M10: [p, q, v, delta] -> [phi, rho, v, delta] at the filter's state) in one:
+            # the rho columns of J through R^T onto p, its phi columns through G onto q
+            J.flat[self._fidx_JM] = (*mm9(Ri, G), *_t9(R2), *mm9(Lt, G), *NR, *om, *nu, *aw)
+            C = P10
+        else:
+            J.flat[self._fidx_J] = (*Ri, *Lt, *Ri, *NR, *om, *nu, *aw)
+        return State(t, T2, v2, x[9:15].copy(), J.dot(C).dot(J.T))

@@ -143,6 +143,7 @@ class Ekf(UpdateMixin):
                       "frames": 0, "waiting": 0}
         # Constants of the hot path.
         self._I15 = np.eye(15)
+        self._F0, self._F_idx = self._I15, _F_IDX   # F's identity and where A dt goes (n x n: ekf.calibrated)
         self._H_pose = np.eye(6, 15)  # z = [p, q] picks the first six states (never written to)
         self._M0 = np.zeros((6, 6))
         self._masks = {}
@@ -353,8 +354,8 @@ class Ekf(UpdateMixin):
         u0, u1, u2 = _mv(R, 0.0, -f2, f1)
         rx, ry, rz = _mv(R, f0, f1, f2)
         m = -dt
-        F = self._I15.copy()
-        F.flat[_F_IDX] = (
+        F = self._F0.copy()
+        F.flat[self._F_idx] = (
             # I + dt d(G^-1 w)/dq (columns roll, pitch, yaw)
             1.0 + dt * b * tp, dt * a / (cp * cp), 0.0, -dt * a, 1.0, 0.0, dt * b / cp, dt * a * tp / cp, 1.0,
             # -dt G^-1 (gyro bias)

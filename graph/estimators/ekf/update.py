@@ -15,7 +15,7 @@ __all__ = ["UpdateMixin"]
 
 class UpdateMixin:
     """``_update(parts, frame)`` and the gate's bookkeeping; the filter holds x, P, gate,
-    track_nis, nis, stats, config, t, ``_I15``, ``_stacks``, ``_masks``, ``_run`` and
+    track_nis, nis, stats, config, t, ``_I15`` (and ``_In`` for n > 15), ``_stacks``, ``_masks``, ``_run`` and
     ``_initialise``."""
 
     def _update(self, parts, frame: Frame) -> None:
@@ -81,7 +81,7 @@ class UpdateMixin:
         x[3:6] = [_wrap1(a) for a in x[3:6].tolist()]
         # Joseph form: (I - KH) P (I - KH)^T + K R K^T stays symmetric positive definite under
         # round-off (and for any gain), unlike (I - KH) P.
-        IKH = (self._I15 if n == 15 else np.eye(n)) - K @ H
+        IKH = (self._I15 if n == 15 else self._In) - K @ H
         P = IKH @ P @ IKH.T + (K @ Rm) @ K.T
         P = P + P.T  # (not P += P.T: the overlap makes numpy copy anyway)
         P *= 0.5
