@@ -40,6 +40,13 @@ def _t9(A):
     return (A[0], A[3], A[6], A[1], A[4], A[7], A[2], A[5], A[8])
 
 
+def _mG(A, cr, sr, sp, srcp, crcp):
+    """A G(q) of a 9-tuple A, G = [[1, 0, -sin p], [0, cos r, sin r cos p], [0, -sin r, cos r cos p]]."""
+    return (A[0], A[1] * cr - A[2] * sr, -A[0] * sp + A[1] * srcp + A[2] * crcp,
+            A[3], A[4] * cr - A[5] * sr, -A[3] * sp + A[4] * srcp + A[5] * crcp,
+            A[6], A[7] * cr - A[8] * sr, -A[6] * sp + A[7] * srcp + A[8] * crcp)
+
+
 def _idx(n: int, cells) -> np.ndarray:
     """Flat indices into an (rows, n) matrix of the (row, col) cells."""
     return np.array([r * n + c for r, c in cells])
@@ -130,19 +137,19 @@ class OffsetFastPath:
         pa = mv9(R, *Et)
         pa = (pa[0] + xs[0] - Tz[0][3], pa[1] + xs[1] - Tz[1][3], pa[2] + xs[2] - Tz[2][3])
         e = log6_9(mm9(Rzt, RA), mv9(Rzt, *pa))
-        # H_X = Ad(E^-1) = [[Ri, 0], [hat(ti) Ri, Ri]], its rotation columns + delta [0; hat(nu)]
+        # H_X = Ad(E^-1) = [[Ri, 0], [hat(ti) Ri, Ri]] (ti = -Ri Et: hat(ti) Ri = Ri hat(-Et)), its
+        # rotation columns + delta [0; hat(nu)]; p and q through R^T and G
         Ri = _t9(ER)
-        ti = mv9(Ri, *Et)
-        ti = (-ti[0], -ti[1], -ti[2])
-        L = mm9(_hat9(*ti), Ri)
-        hn = _hat9(*nu)
-        L = tuple(L[i] + d * hn[i] for i in range(9))
-        G = (1.0, 0.0, -sp, 0.0, cr, sr * cp, 0.0, -sr, cr * cp)
+        L = mm9(Ri, _hat9(-Et[0], -Et[1], -Et[2]))
+        n0, n1, n2 = d * nu[0], d * nu[1], d * nu[2]
+        L = (L[0], L[1] - n2, L[2] + n1, L[3] + n2, L[4], L[5] - n0, L[6] - n1, L[7] + n0, L[8])
+        srcp, crcp = sr * cp, cr * cp
         H = np.zeros((6, self._fn))
         md = -d
-        H.flat[self._fidx_pose] = (*mm9(Ri, Rt), *mm9(Ri, G), *mm9(L, G), *(d * r for r in Rt),
-                                   md, md, md, *om, *nu)
-        r = np.array([-e[0], -e[1], -e[2], -e[3], -e[4], -e[5]])
+        H.flat[self._fidx_pose] = (*_t9(RA), *_mG(Ri, cr, sr, sp, srcp, crcp), *_mG(L, cr, sr, sp, srcp, crcp),
+                                   d * Rt[0], d * Rt[1], d * Rt[2], d * Rt[3], d * Rt[4], d * Rt[5], d * Rt[6],
+                                   d * Rt[7], d * Rt[8], md, md, md, *om, *nu)
+        r = np.array((-e[0], -e[1], -e[2], -e[3], -e[4], -e[5]))
         return "pose", r, H, tp.cov, tp
 
     # --- flow twist ------------------------------------------------------------------------
@@ -165,16 +172,20 @@ class OffsetFastPath:
         c1 = (nu[1] * e2 - nu[2] * e1, nu[2] * e0 - nu[0] * e2, nu[0] * e1 - nu[1] * e0)
         c2 = mv9(Mt, -uz * cy, -uz * sy, ux * cy + uy * sy)
         c3 = mv9(Mt, uy, -ux, 0.0)
-        # d nu / d omega = E [y]x (I + [omega dt]x / 2) dt; omega = gyro - b_g
-        hw = _hat9(0.5 * om[0] * dt, 0.5 * om[1] * dt, 0.5 * om[2] * dt)
-        Jr = (1.0 + hw[0], hw[1], hw[2], hw[3], 1.0 + hw[4], hw[5], hw[6], hw[7], 1.0 + hw[8])
-        dnu = mm9(mm9(E, _hat9(*y)), Jr)
+        # d nu / d omega = E [y]x (I + [w]x / 2) dt, w = omega dt; [y]x [w]x = w y^T - (y . w) I
+        w0, w1, w2 = 0.5 * om[0] * dt, 0.5 * om[1] * dt, 0.5 * om[2] * dt
+        y0, y1, y2 = y
+        yw = y0 * w0 + y1 * w1 + y2 * w2
+        dnu = mm9(E, (w0 * y0 - yw, -y2 + w0 * y1, y1 + w0 * y2,
+                      y2 + w1 * y0, w1 * y1 - yw, -y0 + w1 * y2,
+                      -y1 + w2 * y0, y0 + w2 * y1, w2 * y2 - yw))
         ea = mv9(Mt, a0, a1, a2)
         hd = (-(om[1] * nu[2] - om[2] * nu[1]) + ea[0], -(om[2] * nu[0] - om[0] * nu[2]) + ea[1],
               -(om[0] * nu[1] - om[1] * nu[0]) + ea[2])
         H = self._H_tw0.copy()
         H.flat[self._fidx_tw] = (c1[0], c2[0], c3[0], c1[1], c2[1], c3[1], c1[2], c2[2], c3[2], *Mt,
-                                 *(-dt * v for v in dnu), *hd)
+                                 -dt * dnu[0], -dt * dnu[1], -dt * dnu[2], -dt * dnu[3], -dt * dnu[4],
+                                 -dt * dnu[5], -dt * dnu[6], -dt * dnu[7], -dt * dnu[8], *hd)
         ow = tw.omega_body.tolist()
         ov = tw.v_body.tolist()
         if not self.use_twist_omega:

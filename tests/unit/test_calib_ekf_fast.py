@@ -1,0 +1,178 @@
+"""The calibrated EKF's scalar fast path for its default layout (image + IMU, the IMU offset
+alone; graph/estimators/ekf/calibrated_fast.py) against the generic rows it replaces
+(``CalibEkf._fast = False``): the tag-pose and twist rows and the state handed out at random
+states, their Jacobians against central differences, and a whole simulated flight with an IMU
+time offset -- states, covariances and the calibration's estimates and history equal to
+round-off."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from frontends.core import geometry as g
+from frontends.core.calib import Calibration
+from frontends.core.measurements import TagPose, Twist
+from frontends.sim import trajectory as tr
+from frontends.sim.frames import simulate_frames
+from graph.config import Config
+from graph.estimators.calibration.plan import plan_for
+from graph.estimators.ekf.calibrated import CalibEkf
+from graph.estimators.settings import SelfCalSettings
+
+EPS = 1e-6
+TOL = 1e-12            # relative to the largest entry of each compared quantity
+
+
+def _close(a, b, tol=TOL):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    assert a.shape == b.shape
+    np.testing.assert_allclose(a, b, rtol=0, atol=tol * max(np.max(np.abs(b)), 1e-300))
+
+
+def _pair(config=None, apply_p=0.2, sigma=0.05):
+    calib = Calibration.default()
+    plan = plan_for(SelfCalSettings(apply_p=apply_p, imu_offset_sigma=sigma), calib, True, False, None)
+    fast = CalibEkf(config or Config(), calib=calib, has_imu=True, plan=plan)
+    generic = CalibEkf(config or Config(), calib=calib, has_imu=True, plan=plan)
+    generic._fast = False
+    assert fast.layout == generic.layout and fast.layout.n == 16 and fast._offset_only
+    return fast, generic
+
+
+def _random_state(ekfs, rng, delta):
+    x = np.zeros(16)
+    x[0:3] = rng.normal(size=3)
+    x[3:6] = rng.uniform(-0.6, 0.6, 3)
+    x[6:9] = rng.normal(size=3)
+    x[9:12] = rng.normal(size=3) * 0.02
+    x[12:15] = rng.normal(size=3) * 0.1
+    x[15] = delta
+    A = rng.normal(size=(16, 16)) * 0.05
+    A[15] *= 0.01                       # delta's sigma ~4 ms: 4 ms is not significant, 30 ms is
+    P = A @ A.T + np.diag(np.r_[np.full(15, 1e-4), 1e-5])
+    sample = (rng.normal(size=3), rng.normal(size=3) + [0, 0, 9.81])
+    for e in ekfs:
+        e.x, e.P = x.copy(), P.copy()
+        e.last_sample = sample
+        e.last_hold = 0.02
+        e._gyro_mean = None
+    return x
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("omega", [True, False])
+def test_fast_rows_equal_the_generic_ones(seed, omega):
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, use_twist_omega=omega))
+    fast, generic = _pair(cfg)
+    rng = np.random.default_rng(seed)
+    _random_state((fast, generic), rng, delta=rng.normal() * 0.02)
+    tp = TagPose(0.0, g.se3_exp_batch(rng.normal(size=6)), np.eye(6) * 1e-4)
+    tw = Twist(0.0, 0.02, rng.normal(size=3), rng.normal(size=3), np.eye(6) * 1e-3, n_inliers=50)
+    a_last = tuple(rng.normal(size=3).tolist())
+    gm = tuple(rng.normal(size=3).tolist())
+    for mean in (None, gm):
+        fast._gyro_mean, generic._gyro_mean = mean, None if mean is None else np.array(mean)
+        for part in (lambda e: e._pose_part(tp), lambda e: e._twist_part(tw, 0.01, None, a_last)):
+            a, b = part(fast), part(generic)
+            assert a[0] == b[0] and a[4] is b[4]
+            for u, v in zip(a[1:4], b[1:4]):
+                _close(u, v)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("delta", [0.0, 0.004, 0.03])
+def test_fast_state_equals_the_generic_one(seed, delta):
+    """Both branches: delta significant (shifted by it) or not (conditioned on the given one)."""
+    fast, generic = _pair()
+    rng = np.random.default_rng(seed)
+    x = _random_state((fast, generic), rng, delta)
+    gyro, accel = rng.normal(size=3), rng.normal(size=3)
+    for args in ((), (gyro, accel)):
+        a, b = fast._state(0.5, x, fast.P, *args), generic._state(0.5, x, generic.P, *args)
+        assert a.t == b.t
+        for u, v in ((a.T_world_body, b.T_world_body), (a.v_world, b.v_world), (a.bias, b.bias), (a.cov, b.cov)):
+            _close(u, v)
+    # the significance test is the plan's: both branches are reached over these deltas
+    sig = generic.plan.significance(x[15:], fast.P[15:, 15:])["time_offset"][1]
+    assert sig == (delta == 0.03)
+
+
+def _num(f, x0):
+    cols = []
+    for i in range(x0.size):
+        d = np.zeros(x0.size)
+        d[i] = EPS
+        cols.append((f(x0 + d) - f(x0 - d)) / (2 * EPS))
+    return np.stack(cols, axis=-1)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fast_tag_pose_rows_against_central_differences(seed):
+    fast, _ = _pair()
+    rng = np.random.default_rng(seed)
+    x0 = _random_state((fast,), rng, delta=0.003)
+
+    def e_of(x):
+        fast.x = x
+        return -fast._pose_part(tp)[1]
+
+    tp = TagPose(0.0, np.eye(4), np.eye(6) * 1e-4)
+    tp = TagPose(0.0, g.se3_exp_batch(e_of(x0)), np.eye(6) * 1e-4)   # at the model's own prediction
+    fast.x = x0
+    _, r, H, _, _ = fast._pose_part(tp)
+    assert np.max(np.abs(r)) < 1e-9
+    num = _num(e_of, x0)
+    np.testing.assert_allclose(H, num, atol=1e-4 * np.max(np.abs(num)))   # J_r(delta xi) ~ I: |delta xi|^2
+    np.testing.assert_allclose(H[:, 15], num[:, 15], rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fast_twist_rows_against_central_differences(seed):
+    fast, _ = _pair()
+    rng = np.random.default_rng(seed)
+    x0 = _random_state((fast,), rng, delta=0.004)
+    tw = Twist(0.0, 0.02, rng.normal(size=3), rng.normal(size=3), np.eye(6) * 1e-3, n_inliers=50)
+    a_last = rng.normal(size=3)
+
+    def h_of(x):
+        fast.x = x
+        return np.r_[tw.omega_body, tw.v_body] - fast._twist_part(tw, 0.01, None, a_last)[1]
+
+    fast.x = x0
+    H = fast._twist_part(tw, 0.01, None, a_last)[2]
+    num = _num(h_of, x0)
+    np.testing.assert_allclose(H, num, atol=1e-5 * np.max(np.abs(num)))
+
+
+def test_fast_path_equals_the_generic_one_on_a_flight():
+    """8 s figure-eight, two IMU samples a frame, the IMU 20 ms late: every frame's filter state
+    and covariance, the state handed out, and the calibration's estimate and history."""
+    calib = Calibration.default()
+    traj = tr.make("figure8", duration=8.0, period=4.0, yaw_rate=0.3)
+    sim = simulate_frames(traj, calib, seed=3, imu_per_frame=2, imu_time_offset_s=0.02)
+    fast, generic = _pair()
+    applied = set()
+    for f in sim.frames:
+        fast.add(f)
+        generic.add(f)
+        a, b = fast.estimate(), generic.estimate()
+        assert (a is None) == (b is None)
+        if a is None:
+            continue
+        _close(fast.x, generic.x)
+        _close(fast.P, generic.P)
+        for u, v in ((a.T_world_body, b.T_world_body), (a.v_world, b.v_world), (a.bias, b.bias), (a.cov, b.cov)):
+            _close(u, v)
+        applied.add(generic.plan.significance(generic.x[15:], generic.P[15:, 15:])["time_offset"][1])
+    assert applied == {False, True}             # both branches of the state handed out ran
+    ca, cb = fast.calibration(), generic.calibration()
+    assert ca.applied == cb.applied
+    _close(ca.time_offset_imu_s, cb.time_offset_imu_s)
+    _close(ca.var_time_offset_imu, cb.var_time_offset_imu)
+    assert abs(cb.time_offset_imu_s - 0.02) < 0.002          # and it is an estimate of the offset
+    for u, v in zip(fast.calibration_history().arrays(), generic.calibration_history().arrays()):
+        _close(np.nan_to_num(u), np.nan_to_num(v))
+    ta, tb = fast.trajectory(), generic.trajectory()
+    for name in ("p_world_body", "R_world_body", "v_world", "cov", "bias"):
+        _close(getattr(ta, name), getattr(tb, name))
