@@ -176,3 +176,20 @@ def test_fast_path_equals_the_generic_one_on_a_flight():
     ta, tb = fast.trajectory(), generic.trajectory()
     for name in ("p_world_body", "R_world_body", "v_world", "cov", "bias"):
         _close(getattr(ta, name), getattr(tb, name))
+
+
+@pytest.mark.parametrize("n, m", [(16, 12), (94, 6), (94, 12)])
+def test_low_rank_joseph_form_is_the_product_form(n, m):
+    """The large-state update's (I - KH) P (I - KH)^T + K R K^T through its rank-m factors, for
+    the optimal gain and for any other."""
+    from graph.estimators.ekf.update import joseph_lowrank
+    rng = np.random.default_rng(n + m)
+    A = rng.normal(size=(n, n))
+    P = A @ A.T / n
+    H = rng.normal(size=(m, n))
+    B = rng.normal(size=(m, m))
+    Rm = B @ B.T / m + np.eye(m) * 0.1
+    PHt = P @ H.T
+    for K in (np.linalg.solve(H @ PHt + Rm, PHt.T).T, rng.normal(size=(n, m)) * 0.1):
+        IKH = np.eye(n) - K @ H
+        _close(joseph_lowrank(P, PHt, K, H, Rm), IKH @ P @ IKH.T + K @ Rm @ K.T)

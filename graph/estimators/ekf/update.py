@@ -10,7 +10,21 @@ from scipy.linalg.lapack import dposv as _dposv  # (Cholesky solve with little c
 from frontends.core.measurements import Frame
 from graph.estimators.ekf.model import Q_, V_, _wrap1, euler_R
 
-__all__ = ["UpdateMixin"]
+__all__ = ["UpdateMixin", "joseph_lowrank", "JOSEPH_PRODUCT_MAX_N"]
+
+# Above this state size the Joseph form goes through its rank-m factors (``joseph_lowrank``):
+# the n x n x n products of (I - KH) P (I - KH)^T cost n^3 and, past OpenBLAS's threading
+# threshold (n^3 > 262144, n > 64), start its threads -- on a shared two-core machine measured
+# 8-80 ms a frame at n = 94 (the vision logs' clones) against 1.2 ms single-threaded.
+JOSEPH_PRODUCT_MAX_N = 24
+
+
+def joseph_lowrank(P, PHt, K, H, Rm):
+    """(I - KH) P (I - KH)^T + K R K^T through the m columns of K and H: with B = (I - KH) P =
+    P - K (P H^T)^T, the product is B - (B H^T) K^T (the same product, associated so every
+    factor is n x m: O(n^2 m) and no BLAS call past its threading threshold)."""
+    B = P - K.dot(PHt.T)
+    return B - B.dot(H.T).dot(K.T) + K.dot(Rm).dot(K.T)
 
 
 class UpdateMixin:
@@ -81,8 +95,11 @@ class UpdateMixin:
         x[3:6] = [_wrap1(a) for a in x[3:6].tolist()]
         # Joseph form: (I - KH) P (I - KH)^T + K R K^T stays symmetric positive definite under
         # round-off (and for any gain), unlike (I - KH) P.
-        IKH = (self._I15 if n == 15 else self._In) - K @ H
-        P = IKH @ P @ IKH.T + (K @ Rm) @ K.T
+        if n <= JOSEPH_PRODUCT_MAX_N:
+            IKH = (self._I15 if n == 15 else self._In) - K @ H
+            P = IKH @ P @ IKH.T + (K @ Rm) @ K.T
+        else:
+            P = joseph_lowrank(P, PHt, K, H, Rm)
         P = P + P.T  # (not P += P.T: the overlap makes numpy copy anyway)
         P *= 0.5
         self.P = P
