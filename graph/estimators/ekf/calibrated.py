@@ -43,7 +43,7 @@ from frontends.core.measurements import Frame
 from graph.estimators.base import State
 from graph.estimators.calibration.fast import ad6, adj6, exp6, inv4, jr6_small, log6, shift_state1
 from graph.estimators.calibration.plan import CalibHistory
-from graph.estimators.ekf.calibrated_fast import OffsetFastPath, mean_rate
+from graph.estimators.ekf.calibrated_fast import OffsetFastPath
 from graph.estimators.ekf.filter import Ekf
 from graph.estimators.ekf.model import BA, BG, P_, Q_, V_, euler_dR, euler_G, euler_G_inv, euler_R
 
@@ -251,7 +251,9 @@ class CalibEkf(OffsetFastPath, Ekf):
     # --- measurements -------------------------------------------------------------------------
     def _parts(self, frame: Frame, w_last, a_last) -> list:
         if self.kind != "twist":
-            self._gyro_mean = (mean_rate if self._offset_only and self._fast else _mean_rate)(frame.imu, frame.twist)
+            if self._offset_only and self._fast:
+                return self._parts_d(frame, w_last, a_last)
+            self._gyro_mean = _mean_rate(frame.imu, frame.twist)
             return super()._parts(frame, w_last, a_last)
         parts = []
         if self.variant == "filter1" and frame.tag_pose is not None:

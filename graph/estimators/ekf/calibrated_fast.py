@@ -110,16 +110,35 @@ class OffsetFastPath:
                             + [(i, 9) for i in range(9)])
         self._fidx_JM = _idx(10, _block(0, 3) + _block(3, 0) + _block(3, 3) + _block(3, 6)
                              + [(i, 9) for i in range(9)])
+        self._kin = None
         lims = self.plan._limits()
         self._d_lim = lims[0][2]
         self._d_ref = float((self.plan.prior_mean if self.plan.reference is None else self.plan.reference)[0])
 
+    def _kinematics(self):
+        """(x as floats, the Euler angles' cosines and sines, R, R^T) of the current state: one
+        frame's rows share them (``_parts_d``)."""
+        kin = self._kin
+        if kin is None:
+            xs = self.x.tolist()
+            trig = _trig(xs[3], xs[4], xs[5])
+            R = _R9(*trig)
+            kin = (xs, trig, R, _t9(R))
+        return kin
+
+    def _parts_d(self, frame, w_last, a_last) -> list:
+        """The frame's parts (``Ekf._parts``) with the gyro mean and the kinematics once."""
+        self._gyro_mean = mean_rate(frame.imu, frame.twist)
+        self._kin = None
+        self._kin = self._kinematics()
+        try:
+            return super()._parts(frame, w_last, a_last)
+        finally:
+            self._kin = None
+
     # --- tag pose --------------------------------------------------------------------------
     def _pose_part_d(self, tp):
-        xs = self.x.tolist()
-        cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
-        R = _R9(cr, sr, cp, sp, cy, sy)
-        Rt = _t9(R)
+        xs, (cr, sr, cp, sp, cy, sy), R, Rt = self._kinematics()
         d = xs[self.layout.D]
         if self.last_sample is not None:
             g0, g1, g2 = self.last_sample[0].tolist()
@@ -154,10 +173,7 @@ class OffsetFastPath:
 
     # --- flow twist ------------------------------------------------------------------------
     def _twist_part_d(self, tw, tau: float, a_last):
-        xs = self.x.tolist()
-        cr, sr, cp, sp, cy, sy = _trig(xs[3], xs[4], xs[5])
-        R = _R9(cr, sr, cp, sp, cy, sy)
-        Rt = _t9(R)
+        xs, (cr, sr, cp, sp, cy, sy), R, Rt = self._kinematics()
         gm = self._gyro_mean if self._gyro_mean is not None else self.last_sample[0].tolist()
         om = (gm[0] - xs[9], gm[1] - xs[10], gm[2] - xs[11])
         a0, a1, a2 = (float(a) for a in a_last)
