@@ -241,7 +241,7 @@ class CalibEkf(OffsetFastPath, Ekf):
     # --- propagation: the core's F on the core and on its cross-covariance -------------------
     def _covariance_step(self, P, F):
         if P.shape[0] == F.shape[0]:
-            return F @ P @ F.T
+            return F.dot(P).dot(F.T)
         P[:15, :15] = F @ P[:15, :15] @ F.T
         Pca = F @ P[:15, 15:]
         P[:15, 15:] = Pca

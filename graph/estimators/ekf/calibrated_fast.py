@@ -20,8 +20,6 @@ to the generic rows to round-off and their Jacobians to central differences.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from frontends.core.geometry import mm9, mv9, rodrigues9
@@ -138,7 +136,7 @@ class OffsetFastPath:
 
     # --- tag pose --------------------------------------------------------------------------
     def _pose_part_d(self, tp):
-        xs, (cr, sr, cp, sp, cy, sy), R, Rt = self._kinematics()
+        xs, (cr, sr, cp, sp, _, _), R, Rt = self._kinematics()
         d = xs[self.layout.D]
         if self.last_sample is not None:
             g0, g1, g2 = self.last_sample[0].tolist()
@@ -173,7 +171,7 @@ class OffsetFastPath:
 
     # --- flow twist ------------------------------------------------------------------------
     def _twist_part_d(self, tw, tau: float, a_last):
-        xs, (cr, sr, cp, sp, cy, sy), R, Rt = self._kinematics()
+        xs, (_, _, _, _, cy, sy), _, Rt = self._kinematics()
         gm = self._gyro_mean if self._gyro_mean is not None else self.last_sample[0].tolist()
         om = (gm[0] - xs[9], gm[1] - xs[10], gm[2] - xs[11])
         a0, a1, a2 = (float(a) for a in a_last)

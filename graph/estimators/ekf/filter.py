@@ -316,8 +316,8 @@ class Ekf(UpdateMixin):
             # the attitude block sg² dt G^-1 G^-T = sg² dt [[1 + tan²p, 0, tan p / cos p],
             # [0, 1, 0], [tan p / cos p, 0, 1 / cos² p]] (pitch only), and the position floor.
             c = sg2 * dt
-            P.flat[self._q_idx] += self._q_basis @ (dt, dt * dt, dt * dt * dt, c * (1.0 + tp * tp), c * tp / cp,
-                                                    c, c / (cp * cp), dt / total)
+            P.flat[self._q_idx] += self._q_basis.dot((dt, dt * dt, dt * dt * dt, c * (1.0 + tp * tp), c * tp / cp,
+                                                      c, c / (cp * cp), dt / total))
             if dt > self.max_gap_s:              # unmeasured motion: the covariance says so
                 self.stats["gaps"] += 1
                 c = self._gap_sg2 * dt
@@ -338,7 +338,7 @@ class Ekf(UpdateMixin):
     @staticmethod
     def _covariance_step(P, F):
         """F P F^T (a layout with more blocks than the 15 of the core: ``ekf.calibrated``)."""
-        return F @ P @ F.T
+        return F.dot(P).dot(F.T)
 
     def _transition_f(self, xs, gyro, accel, dt: float):
         """F = I + A dt (A = A_continuous at the start of the hold), and the kinematics the
@@ -397,7 +397,7 @@ class Ekf(UpdateMixin):
         cr, sr, cp, sp = math.cos(qm[0]), math.sin(qm[0]), math.cos(qm[1]), math.sin(qm[1])
         M = self._M0.copy()
         M.flat[_M_IDX] = (*Rm9, *_Gi9(cr, sr, cp, sp))   # dp_world = R dp_body, dq = G^-1 dphi
-        return "pose", r, self._H_pose, M @ tp.cov @ M.T, tp
+        return "pose", r, self._H_pose, M.dot(tp.cov).dot(M.T), tp
 
     def _twist_part(self, tw, tau: float, w_last, a_last):
         """(kind, residual, H, R) of a body twist at t - tau:

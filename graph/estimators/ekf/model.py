@@ -181,7 +181,7 @@ def state_cov9(x, P) -> np.ndarray:
     M[3:6, 0:3] = euler_R(q).T
     M[6:9, 6:9] = I3
     Psub = P[:9, :9]
-    return M @ Psub @ M.T
+    return M.dot(Psub).dot(M.T)
 
 
 def process_noise_basis(sig, has_imu: bool):

@@ -53,8 +53,8 @@ class UpdateMixin:
                 Rm[m1:, m1:] = R2
             P = self.P
             n = P.shape[0]                 # 15, or more with a layout's extra blocks (ekf.calibrated)
-            PHt = P @ H.T
-            S = H @ PHt + Rm
+            PHt = P.dot(H.T)       # (ndarray.dot: half the call overhead of @ at these sizes)
+            S = H.dot(PHt) + Rm
             rhs = np.empty((r.size, n + 1))
             rhs[:, :n] = PHt.T
             rhs[:, n] = r
@@ -91,13 +91,13 @@ class UpdateMixin:
         self.last_update = parts[0][0] if len(parts) == 1 else "pose+twist"
         K = sol[:, :n].T
         x = self.x
-        x += PHt @ sol[:, n]
+        x += PHt.dot(sol[:, n])
         x[3:6] = [_wrap1(a) for a in x[3:6].tolist()]
         # Joseph form: (I - KH) P (I - KH)^T + K R K^T stays symmetric positive definite under
         # round-off (and for any gain), unlike (I - KH) P.
         if n <= JOSEPH_PRODUCT_MAX_N:
-            IKH = (self._I15 if n == 15 else self._In) - K @ H
-            P = IKH @ P @ IKH.T + (K @ Rm) @ K.T
+            IKH = (self._I15 if n == 15 else self._In) - K.dot(H)
+            P = IKH.dot(P).dot(IKH.T) + K.dot(Rm).dot(K.T)
         else:
             P = joseph_lowrank(P, PHt, K, H, Rm)
         P = P + P.T  # (not P += P.T: the overlap makes numpy copy anyway)
