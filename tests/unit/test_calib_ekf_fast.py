@@ -193,3 +193,20 @@ def test_low_rank_joseph_form_is_the_product_form(n, m):
     for K in (np.linalg.solve(H @ PHt + Rm, PHt.T).T, rng.normal(size=(n, m)) * 0.1):
         IKH = np.eye(n) - K @ H
         _close(joseph_lowrank(P, PHt, K, H, Rm), IKH @ P @ IKH.T + K @ Rm @ K.T)
+
+
+def test_vision_log_history_equals_the_per_frame_estimates():
+    """A vision-estimate log (no IMU, the twist 20 ms late: the clones): the history built at
+    once equals the one of a plan.estimate per frame."""
+    calib = Calibration.default()
+    traj = tr.make("figure8", duration=3.0, period=4.0, yaw_rate=0.3)
+    sim = simulate_frames(traj, calib, seed=2, imu=False, twist_instant=True, twist_time_offset_s=0.02)
+    plan = plan_for(SelfCalSettings(), calib, False, True, None)
+    ekf = CalibEkf(Config(), calib=calib, has_imu=False, plan=plan)
+    assert ekf.kind == "twist" and ekf.layout.n_clones > 0
+    for f in sim.frames:
+        ekf.add(f)
+    fast = ekf.calibration_history().arrays()
+    ekf._fast = False
+    for u, v in zip(fast, ekf.calibration_history().arrays()):
+        np.testing.assert_array_equal(u, v)

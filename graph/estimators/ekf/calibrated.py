@@ -470,6 +470,21 @@ class CalibEkf(OffsetFastPath, Ekf):
 
     def calibration_history(self) -> CalibHistory:
         h = CalibHistory()
-        for t, c, Pc in self._raw:
-            h.append(t, self.plan.estimate(c, Pc), self.T0)
+        raw = self._raw
+        if self.layout.mount or not self._fast or len(raw) < 2:
+            for t, c, Pc in raw:
+                h.append(t, self.plan.estimate(c, Pc), self.T0)
+            return h
+        # the offset alone: every entry's mount part is the first one's (the given mount), its
+        # offset the plan's (applied + delta, or delta itself) -- ~0.2 ms a frame less than one
+        # plan.estimate a frame (a test holds it to that loop)
+        h.append(raw[0][0], self.plan.estimate(raw[0][1], raw[0][2]), self.T0)
+        i = self.plan.layout.i_d
+        d = np.array([c[i] for _, c, _ in raw])
+        var = np.array([Pc[i, i] for _, _, Pc in raw])
+        values = np.repeat(h.values[0][None], len(raw), axis=0)
+        sigmas = np.repeat(h.sigmas[0][None], len(raw), axis=0)
+        values[:, 6] = (self.plan.applied_imu_offset_s if self.kind == "imu" else 0.0) + d
+        sigmas[:, 6] = np.sqrt(var)
+        h.t, h.values, h.sigmas = [t for t, _, _ in raw], list(values), list(sigmas)
         return h
