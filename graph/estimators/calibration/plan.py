@@ -72,7 +72,7 @@ class CalibPlan:
             if cov_c is None:
                 stat = np.inf
             else:
-                C = np.asarray(cov_c, float)[np.ix_(idx, idx)]
+                C = np.asarray(cov_c, float)[idx[0]:idx[-1] + 1, idx[0]:idx[-1] + 1]   # (a block is contiguous)
                 stat = float(dev @ np.linalg.solve(C, dev))
             out[name] = (stat, bool(self.apply_p <= 0 or stat > lim))
         return out
