@@ -45,6 +45,13 @@ def _mG(A, cr, sr, sp, srcp, crcp):
             A[6], A[7] * cr - A[8] * sr, -A[6] * sp + A[7] * srcp + A[8] * crcp)
 
 
+def _mhat(A, x, y, z):
+    """A hat(a) of a 9-tuple A: each row r of A becomes r x a."""
+    return (A[1] * z - A[2] * y, A[2] * x - A[0] * z, A[0] * y - A[1] * x,
+            A[4] * z - A[5] * y, A[5] * x - A[3] * z, A[3] * y - A[4] * x,
+            A[7] * z - A[8] * y, A[8] * x - A[6] * z, A[6] * y - A[7] * x)
+
+
 def _idx(n: int, cells) -> np.ndarray:
     """Flat indices into an (rows, n) matrix of the (row, col) cells."""
     return np.array([r * n + c for r, c in cells])
@@ -157,7 +164,7 @@ class OffsetFastPath:
         # H_X = Ad(E^-1) = [[Ri, 0], [hat(ti) Ri, Ri]] (ti = -Ri Et: hat(ti) Ri = Ri hat(-Et)), its
         # rotation columns + delta [0; hat(nu)]; p and q through R^T and G
         Ri = _t9(ER)
-        L = mm9(Ri, _hat9(-Et[0], -Et[1], -Et[2]))
+        L = _mhat(Ri, -Et[0], -Et[1], -Et[2])
         n0, n1, n2 = d * nu[0], d * nu[1], d * nu[2]
         L = (L[0], L[1] - n2, L[2] + n1, L[3] + n2, L[4], L[5] - n0, L[6] - n1, L[7] + n0, L[8])
         srcp, crcp = sr * cp, cr * cp
@@ -270,14 +277,14 @@ class OffsetFastPath:
         # d J_r(d xi) to second order, of which only its translation columns d [0; N] are read,
         # N = I - W/2 + W^2/6 (W = hat(d om), W^2 = w w^T - |w|^2 I)
         Ri = _t9(ER)
-        Lt = mm9(Ri, _hat9(-Et[0], -Et[1], -Et[2]))     # hat(-E^-1 t) E^-1 = -E^-1 hat(t)
+        Lt = _mhat(Ri, -Et[0], -Et[1], -Et[2])          # hat(-E^-1 t) E^-1 = -E^-1 hat(t)
         q6 = (w0 * w0 + w1 * w1 + w2 * w2) / 6.0
         h0, h1, h2 = 0.5 * w0, 0.5 * w1, 0.5 * w2
         a01, a02, a12 = w0 * w1 / 6.0, w0 * w2 / 6.0, w1 * w2 / 6.0
         N = (d * (1.0 + w0 * w0 / 6.0 - q6), d * (h2 + a01), d * (-h1 + a02),
              d * (-h2 + a01), d * (1.0 + w1 * w1 / 6.0 - q6), d * (h0 + a12),
              d * (h1 + a02), d * (-h0 + a12), d * (1.0 + w2 * w2 / 6.0 - q6))
-        NG = mm9(N, _hat9(*nu))
+        NG = _mhat(N, *nu)
         Lt = (Lt[0] + NG[0], Lt[1] + NG[1], Lt[2] + NG[2], Lt[3] + NG[3], Lt[4] + NG[4], Lt[5] + NG[5],
               Lt[6] + NG[6], Lt[7] + NG[7], Lt[8] + NG[8])
         NR = mm9(N, Rt)
@@ -285,7 +292,9 @@ class OffsetFastPath:
         if C is None:
             # J M10 (M10: [p, q, v, delta] -> [phi, rho, v, delta] at the filter's state) in one:
             # the rho columns of J through R^T onto p, its phi columns through G onto q
-            J.flat[self._fidx_JM] = (*mm9(Ri, G), *_t9(R2), *mm9(Lt, G), *NR, *om, *nu, *aw)
+            srcp, crcp = sr * cp, cr * cp
+            J.flat[self._fidx_JM] = (*_mG(Ri, cr, sr, sp, srcp, crcp), *_t9(R2), *_mG(Lt, cr, sr, sp, srcp, crcp),
+                                     *NR, *om, *nu, *aw)
             C = P10
         else:
             J.flat[self._fidx_J] = (*Ri, *Lt, *Ri, *NR, *om, *nu, *aw)
