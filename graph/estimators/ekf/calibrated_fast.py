@@ -13,10 +13,12 @@ equations, term for term:
 - flow twist: ``h = [omega; Exp(-omega dt) R^T (v + a dt)]``, dt = delta - tau;
 - the state handed out: the Gaussian conditional when delta is not significant (the 1x1 chi-square
   test of ``CalibPlan.significance`` as z^2 against its limit), then ``shift_state1`` to the
-  frame stamp with ``J_r(delta xi)`` to second order (its rotation block vanishes here).
+  frame stamp with ``J_r(delta xi)`` to second order (only its translation columns are read).
 
 ``CalibEkf`` takes these when ``_fast`` is true and the layout is this one; the tests hold them
-to the generic rows to round-off and their Jacobians to central differences.
+to the generic rows to round-off (tests/unit/test_calib_ekf_fast.py) and their Jacobians to
+central differences. Speed (tests/bench/bench_calib_ekf.py, add + estimate, best of 7, the
+same frames): 1.1-1.25x the plain Ekf's per frame, 2.5-3.1x with the generic rows.
 """
 from __future__ import annotations
 
@@ -28,10 +30,6 @@ from graph.estimators.calibration.fast import log6_9
 from graph.estimators.ekf.model import _R9, _trig
 
 __all__ = ["OffsetFastPath", "mean_rate"]
-
-
-def _hat9(x, y, z):
-    return (0.0, -z, y, z, 0.0, -x, -y, x, 0.0)
 
 
 def _t9(A):
