@@ -5,9 +5,11 @@ pytest; issue 14's target: <= 1.3x for the default layout):
     python tests/bench/bench_calib_ekf.py --log LOG      # a log's frames, through the runner
 
 Both filters get the same frames; a frame's cost is ``add`` + ``estimate`` (what the runner's
-``graph.estimators.base.step`` times). The two run interleaved, a fresh filter each repeat, and
-the best repeat of each counts (the machine is shared: the ratio of two best times in one run is
-what compares). Layouts: ``offset`` -- the default of an image + IMU log (the IMU time-offset
+``graph.estimators.base.step`` times). The two run interleaved, a fresh filter each repeat (the
+same deterministic sequence of states each time), and each frame's best time over the repeats
+counts: the mean of those per-frame minima is the undisturbed cost (the machine is shared; an
+interruption spoils one frame of one repeat, not a whole repeat). The ratio of two such means in
+one run is what compares; the best whole repeat is printed too. Layouts: ``offset`` -- the default of an image + IMU log (the IMU time-offset
 residual alone; a simulated 30 s figure-eight, two IMU samples a frame, 15 ms IMU offset);
 ``mount`` -- the same with the mount in the state (``[selfcal] ekf_mount``); ``twist`` -- a
 vision-estimate log (no IMU, instantaneous twists 20 ms late: the clones). ``--generic`` adds
@@ -20,6 +22,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
@@ -57,13 +61,17 @@ def from_log(path: str):
     return r.frames, fl.calib, fl.has_imu, plan.without_mount()
 
 
-def feed(make, frames) -> tuple[float, object]:
+def feed(make, frames) -> tuple[np.ndarray, object]:
+    """Seconds of each frame's add + estimate, and the filter."""
     e = make()
-    t0 = time.perf_counter()
-    for f in frames:
+    out = np.empty(len(frames))
+    clock = time.perf_counter
+    for i, f in enumerate(frames):
+        t0 = clock()
         e.add(f)
         e.estimate()
-    return time.perf_counter() - t0, e
+        out[i] = clock() - t0
+    return out, e
 
 
 def compare(name: str, frames, calib, has_imu: bool, plan, repeats: int, generic: bool) -> None:
@@ -80,17 +88,21 @@ def compare(name: str, frames, calib, has_imu: bool, plan, repeats: int, generic
     makers = {"plain": lambda: Ekf(cfg, calib, has_imu), "calibrated": calibrated(True)}
     if generic:
         makers["generic"] = calibrated(False)
-    best = {k: float("inf") for k in makers}
+    per_frame = {k: np.full(len(frames), np.inf) for k in makers}
+    whole = {k: float("inf") for k in makers}
     lay = None
     for _ in range(repeats):
         for k, make in makers.items():
             t, e = feed(make, frames)
-            best[k] = min(best[k], t)
+            per_frame[k] = np.minimum(per_frame[k], t)
+            whole[k] = min(whole[k], float(t.sum()))
             lay = getattr(e, "layout", lay)
-    ms = {k: 1e3 * v / len(frames) for k, v in best.items()}
-    line = ", ".join(f"{k} {v:.3f} ms" for k, v in ms.items())
+    best = {k: float(v.mean()) for k, v in per_frame.items()}
+    line = ", ".join(f"{k} {1e3 * v:.3f} ms" for k, v in best.items())
     ratios = ", ".join(f"{k}/plain {best[k] / best['plain']:.2f}" for k in makers if k != "plain")
-    print(f"{name}: {len(frames)} frames, {lay}\n  per frame (best of {repeats}): {line}\n  {ratios}")
+    wline = ", ".join(f"{k}/plain {whole[k] / whole['plain']:.2f}" for k in makers if k != "plain")
+    print(f"{name}: {len(frames)} frames, {lay}\n  per frame (each frame's best of {repeats}): {line}\n"
+          f"  {ratios}   (best whole repeats: {wline})")
 
 
 def main(argv=None) -> int:
