@@ -210,3 +210,33 @@ def test_vision_log_history_equals_the_per_frame_estimates():
     ekf._fast = False
     for u, v in zip(fast, ekf.calibration_history().arrays()):
         np.testing.assert_array_equal(u, v)
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("dm, delta", [(0.0, 0.0), (0.05, 0.0), (0.0, 0.03), (0.05, 0.03)])
+def test_fast_state_with_the_mount_equals_the_generic_one(seed, dm, delta):
+    """[selfcal] ekf_mount: the state handed out (the rows stay the generic ones) with none, some
+    or all of the mount's rotation, translation and the offset significant."""
+    calib = Calibration.default()
+    plan = plan_for(SelfCalSettings(mount=True), calib, True, False, None)
+    fast, generic = (CalibEkf(Config(), calib=calib, has_imu=True, plan=plan) for _ in range(2))
+    generic._fast = False
+    assert fast.layout.n == 22 and fast._state_fast and not fast._offset_only
+    rng = np.random.default_rng(seed)
+    x = np.zeros(22)
+    x[0:3], x[3:6], x[6:9] = rng.normal(size=3), rng.uniform(-0.6, 0.6, 3), rng.normal(size=3)
+    x[9:15] = rng.normal(size=6) * 0.05
+    x[15:18] = dm * rng.choice([-1.0, 1.0], 3)          # rotation: 0.05 rad against a ~5 mrad sigma
+    x[18:21] = rng.normal(size=3) * 1e-4                  # translation: never significant
+    x[21] = delta
+    A = rng.normal(size=(22, 22)) * 0.05
+    A[15:] *= 0.01
+    P = A @ A.T + np.diag(np.r_[np.full(15, 1e-4), np.full(6, 1e-6), 1e-5])
+    for e in (fast, generic):
+        e.last_sample = (rng.normal(size=3), rng.normal(size=3) + [0, 0, 9.81])
+    generic.last_sample = fast.last_sample
+    sig = plan.significance(x[15:], P[15:, 15:])
+    assert sig["rotation"][1] == (dm > 0) and not sig["translation"][1] and sig["time_offset"][1] == (delta > 0)
+    a, b = fast._state(0.5, x, P), generic._state(0.5, x, P)
+    for u, v in ((a.T_world_body, b.T_world_body), (a.v_world, b.v_world), (a.bias, b.bias), (a.cov, b.cov)):
+        _close(u, v)

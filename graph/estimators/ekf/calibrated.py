@@ -157,7 +157,8 @@ class CalibEkf(OffsetFastPath, Ekf):
         self._S_cache = (None, None)
         self._gyro_mean = None
         self._offset_only = self.kind == "imu" and lay.offset and not lay.mount
-        if self._offset_only:
+        self._state_fast = self.kind == "imu" and lay.offset      # the state handed out: with the mount too
+        if self._state_fast:
             self._fast_setup()
 
     # --- the calibration at the current estimate ------------------------------------------
@@ -437,7 +438,7 @@ class CalibEkf(OffsetFastPath, Ekf):
     def _state(self, t: float, x=None, P=None, gyro=None, accel=None) -> State:
         x = self.x if x is None else x
         P = self.P if P is None else P
-        if self._offset_only and self._fast:
+        if self._state_fast and self._fast:
             return self._state_d(t, x, P, gyro, accel)
         st = super()._state(t, x, P)
         lay = self.layout

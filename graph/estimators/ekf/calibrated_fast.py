@@ -114,9 +114,9 @@ class OffsetFastPath:
         self._fidx_JM = _idx(10, _block(0, 3) + _block(3, 0) + _block(3, 3) + _block(3, 6)
                              + [(i, 9) for i in range(9)])
         self._kin = None
-        lims = self.plan._limits()
-        self._d_lim = lims[0][2]
-        self._d_ref = float((self.plan.prior_mean if self.plan.reference is None else self.plan.reference)[0])
+        self._d_lim = {name: lim for name, _, lim in self.plan._limits()}["time_offset"]
+        i_d = self.plan.layout.i_d
+        self._d_ref = float((self.plan.prior_mean if self.plan.reference is None else self.plan.reference)[i_d])
 
     def _kinematics(self):
         """(x as floats, the Euler angles' cosines and sines, R, R^T) of the current state: one
@@ -227,27 +227,38 @@ class OffsetFastPath:
         vx, vy, vz = xs[6], xs[7], xs[8]
         d = xs[D]
         var = P10[9, 9]
-        dev = d - self._d_ref
-        stat = dev * (dev / var)                        # CalibPlan.significance of the 1x1 block
+        wcol = None
+        if self.layout.mount:
+            # the parts that are not significant (plan.conditioned): the state moves by
+            # M P[:9, c][:, b] w
+            cs = self.layout.calib
+            c, b, wv, _ = self.plan.conditioned(x[cs], P[cs, cs])
+            d = float(c[self.plan.layout.i_d])
+            if len(b):
+                wcol = P[:9, cs][:, b].dot(wv).tolist()
+        else:
+            dev = d - self._d_ref
+            stat = dev * (dev / var)                    # CalibPlan.significance of the 1x1 block
+            if not (self.plan.apply_p <= 0 or stat > self._d_lim):
+                w = (self._d_ref - d) / var             # conditioned on the given offset
+                d = d + var * w
+                wcol = [u * w for u in P10[:9, 9].tolist()]
         C = None
-        if not (self.plan.apply_p <= 0 or stat > self._d_lim):
-            # not significant: the state conditioned on the given offset (plan.conditioned); the
-            # covariance at the filter's state, its cross with delta through the moved attitude
-            w = (self._d_ref - d) / var
-            d = d + var * w
-            col = P10[:9, 9].tolist()
-            dq = mv9(G, col[3], col[4], col[5])         # dx = M P[:9, D] w: [G dq, R^T dp, dv] w
-            rho = mv9(Rt0, col[0], col[1], col[2])
-            dx = (dq[0] * w, dq[1] * w, dq[2] * w, rho[0] * w, rho[1] * w, rho[2] * w)
-            E, Jl = rodrigues9(dx[0], dx[1], dx[2], True)
-            tt = mv9(R, *mv9(Jl, dx[3], dx[4], dx[5]))
+        if wcol is not None:
+            # the state conditioned on the given values; the covariance at the filter's state,
+            # its cross with delta through the moved attitude
+            dq = mv9(G, wcol[3], wcol[4], wcol[5])      # dx = M P[:9, c][:, b] w: [G dq, R^T dp, dv]
+            rho = mv9(Rt0, wcol[0], wcol[1], wcol[2])
+            E, Jl = rodrigues9(dq[0], dq[1], dq[2], True)
+            tt = mv9(R, *mv9(Jl, *rho))
             px, py, pz = px + tt[0], py + tt[1], pz + tt[2]
             R = mm9(R, E)
-            vx, vy, vz = vx + col[6] * w, vy + col[7] * w, vz + col[8] * w
+            vx, vy, vz = vx + wcol[6], vy + wcol[7], vz + wcol[8]
             M10 = self._M10_0.copy()
             M10.flat[self._fidx_M10] = (*G, *Rt0)
             C = M10.dot(P10).dot(M10.T)
-            cross = (*dq, *mv9(_t9(R), col[0], col[1], col[2]), col[6], col[7], col[8])
+            col = P10[:9, 9].tolist()
+            cross = (*mv9(G, col[3], col[4], col[5]), *mv9(_t9(R), col[0], col[1], col[2]), col[6], col[7], col[8])
             C[:9, 9] = cross
             C[9, :9] = cross
         Rt = _t9(R)
