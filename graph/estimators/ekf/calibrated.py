@@ -43,6 +43,7 @@ from frontends.core.measurements import Frame
 from graph.estimators.base import State
 from graph.estimators.calibration.fast import ad6, adj6, exp6, inv4, jr6_small, log6, shift_state1
 from graph.estimators.calibration.plan import CalibHistory
+from graph.estimators.ekf.calibrated_fast import OffsetFastPath
 from graph.estimators.ekf.filter import Ekf
 from graph.estimators.ekf.model import BA, BG, P_, Q_, V_, euler_dR, euler_G, euler_G_inv, euler_R
 
@@ -112,12 +113,18 @@ def _mean_rate(imu, tw):
     return (w[:, None] * imu.gyro).sum(axis=0) / w.sum()
 
 
-class CalibEkf(Ekf):
+class CalibEkf(OffsetFastPath, Ekf):
     """``Ekf`` with the state augmented by the calibration of ``plan`` (see the module docstring).
 
     frame_period_s: the log's frame period (the vision clones must span the twist's delay).
     ``calibration()`` -> the CalibEstimate at the latest frame; ``calibration_history()`` -> the
-    ``CalibHistory`` of every frame."""
+    ``CalibHistory`` of every frame.
+
+    The default layout (image + IMU, the offset alone) runs its rows in scalar Python
+    (``calibrated_fast``); ``_fast = False`` (class or instance, before the first frame) runs the
+    generic ones below, the reference the tests hold the fast path to."""
+
+    _fast = True
 
     def __init__(self, config=None, calib=None, has_imu: bool = True, name: str | None = None,
                  track_nis: bool = False, plan=None, frame_period_s: float = 0.02):
@@ -140,12 +147,19 @@ class CalibEkf(Ekf):
         r, c = np.divmod(self._qg_idx, 15)
         self._qg_idx = r * n + c
         self._In = np.eye(n)
+        if n <= 24:                 # a small state: F n x n (the calibration's rows the identity), one F P F^T
+            r, c = np.divmod(self._F_idx, 15)
+            self._F0, self._F_idx = self._In, r * n + c
         self._started = False
         self.clone_t: list[float] = []
         self._pending: list = []
         self._raw: list = []            # (t, c, P_c) per frame: the history, converted when asked
         self._S_cache = (None, None)
         self._gyro_mean = None
+        self._offset_only = self.kind == "imu" and lay.offset and not lay.mount
+        self._state_fast = self.kind == "imu" and lay.offset      # the state handed out: with the mount too
+        if self._state_fast:
+            self._fast_setup()
 
     # --- the calibration at the current estimate ------------------------------------------
     def _S(self):
@@ -227,8 +241,8 @@ class CalibEkf(Ekf):
 
     # --- propagation: the core's F on the core and on its cross-covariance -------------------
     def _covariance_step(self, P, F):
-        if P.shape[0] == 15:
-            return F @ P @ F.T
+        if P.shape[0] == F.shape[0]:
+            return F.dot(P).dot(F.T)
         P[:15, :15] = F @ P[:15, :15] @ F.T
         Pca = F @ P[:15, 15:]
         P[:15, 15:] = Pca
@@ -238,6 +252,8 @@ class CalibEkf(Ekf):
     # --- measurements -------------------------------------------------------------------------
     def _parts(self, frame: Frame, w_last, a_last) -> list:
         if self.kind != "twist":
+            if self._offset_only and self._fast:
+                return self._parts_d(frame, w_last, a_last)
             self._gyro_mean = _mean_rate(frame.imu, frame.twist)
             return super()._parts(frame, w_last, a_last)
         parts = []
@@ -272,6 +288,8 @@ class CalibEkf(Ekf):
             Hn = np.zeros((6, self.layout.n))
             Hn[:, :15] = H
             return kind, r, Hn, Rm, m
+        if self._offset_only and self._fast:
+            return self._pose_part_d(tp)
         lay, x = self.layout, self.x
         q = x[Q_]
         R = euler_R(q)
@@ -307,6 +325,8 @@ class CalibEkf(Ekf):
             Hn = np.zeros((len(r), self.layout.n))
             Hn[:, :15] = H
             return kind, r, Hn, Rm, m
+        if self._offset_only and self._fast and self.last_sample is not None:
+            return self._twist_part_d(tw, tau, a_last)
         lay, x = self.layout, self.x
         q, v = x[Q_], x[V_]
         R = euler_R(q)
@@ -418,6 +438,8 @@ class CalibEkf(Ekf):
     def _state(self, t: float, x=None, P=None, gyro=None, accel=None) -> State:
         x = self.x if x is None else x
         P = self.P if P is None else P
+        if self._state_fast and self._fast:
+            return self._state_d(t, x, P, gyro, accel)
         st = super()._state(t, x, P)
         lay = self.layout
         cs = lay.calib
@@ -449,6 +471,21 @@ class CalibEkf(Ekf):
 
     def calibration_history(self) -> CalibHistory:
         h = CalibHistory()
-        for t, c, Pc in self._raw:
-            h.append(t, self.plan.estimate(c, Pc), self.T0)
+        raw = self._raw
+        if self.layout.mount or not self._fast or len(raw) < 2:
+            for t, c, Pc in raw:
+                h.append(t, self.plan.estimate(c, Pc), self.T0)
+            return h
+        # the offset alone: every entry's mount part is the first one's (the given mount), its
+        # offset the plan's (applied + delta, or delta itself) -- ~0.2 ms a frame less than one
+        # plan.estimate a frame (a test holds it to that loop)
+        h.append(raw[0][0], self.plan.estimate(raw[0][1], raw[0][2]), self.T0)
+        i = self.plan.layout.i_d
+        d = np.array([c[i] for _, c, _ in raw])
+        var = np.array([Pc[i, i] for _, _, Pc in raw])
+        values = np.repeat(h.values[0][None], len(raw), axis=0)
+        sigmas = np.repeat(h.sigmas[0][None], len(raw), axis=0)
+        values[:, 6] = (self.plan.applied_imu_offset_s if self.kind == "imu" else 0.0) + d
+        sigmas[:, 6] = np.sqrt(var)
+        h.t, h.values, h.sigmas = [t for t, _, _ in raw], list(values), list(sigmas)
         return h

@@ -143,6 +143,7 @@ class Ekf(UpdateMixin):
                       "frames": 0, "waiting": 0}
         # Constants of the hot path.
         self._I15 = np.eye(15)
+        self._F0, self._F_idx = self._I15, _F_IDX   # F's identity and where A dt goes (n x n: ekf.calibrated)
         self._H_pose = np.eye(6, 15)  # z = [p, q] picks the first six states (never written to)
         self._M0 = np.zeros((6, 6))
         self._masks = {}
@@ -315,8 +316,8 @@ class Ekf(UpdateMixin):
             # the attitude block sg² dt G^-1 G^-T = sg² dt [[1 + tan²p, 0, tan p / cos p],
             # [0, 1, 0], [tan p / cos p, 0, 1 / cos² p]] (pitch only), and the position floor.
             c = sg2 * dt
-            P.flat[self._q_idx] += self._q_basis @ (dt, dt * dt, dt * dt * dt, c * (1.0 + tp * tp), c * tp / cp,
-                                                    c, c / (cp * cp), dt / total)
+            P.flat[self._q_idx] += self._q_basis.dot((dt, dt * dt, dt * dt * dt, c * (1.0 + tp * tp), c * tp / cp,
+                                                      c, c / (cp * cp), dt / total))
             if dt > self.max_gap_s:              # unmeasured motion: the covariance says so
                 self.stats["gaps"] += 1
                 c = self._gap_sg2 * dt
@@ -337,7 +338,7 @@ class Ekf(UpdateMixin):
     @staticmethod
     def _covariance_step(P, F):
         """F P F^T (a layout with more blocks than the 15 of the core: ``ekf.calibrated``)."""
-        return F @ P @ F.T
+        return F.dot(P).dot(F.T)
 
     def _transition_f(self, xs, gyro, accel, dt: float):
         """F = I + A dt (A = A_continuous at the start of the hold), and the kinematics the
@@ -353,8 +354,8 @@ class Ekf(UpdateMixin):
         u0, u1, u2 = _mv(R, 0.0, -f2, f1)
         rx, ry, rz = _mv(R, f0, f1, f2)
         m = -dt
-        F = self._I15.copy()
-        F.flat[_F_IDX] = (
+        F = self._F0.copy()
+        F.flat[self._F_idx] = (
             # I + dt d(G^-1 w)/dq (columns roll, pitch, yaw)
             1.0 + dt * b * tp, dt * a / (cp * cp), 0.0, -dt * a, 1.0, 0.0, dt * b / cp, dt * a * tp / cp, 1.0,
             # -dt G^-1 (gyro bias)
@@ -396,7 +397,7 @@ class Ekf(UpdateMixin):
         cr, sr, cp, sp = math.cos(qm[0]), math.sin(qm[0]), math.cos(qm[1]), math.sin(qm[1])
         M = self._M0.copy()
         M.flat[_M_IDX] = (*Rm9, *_Gi9(cr, sr, cp, sp))   # dp_world = R dp_body, dq = G^-1 dphi
-        return "pose", r, self._H_pose, M @ tp.cov @ M.T, tp
+        return "pose", r, self._H_pose, M.dot(tp.cov).dot(M.T), tp
 
     def _twist_part(self, tw, tau: float, w_last, a_last):
         """(kind, residual, H, R) of a body twist at t - tau:

@@ -10,12 +10,26 @@ from scipy.linalg.lapack import dposv as _dposv  # (Cholesky solve with little c
 from frontends.core.measurements import Frame
 from graph.estimators.ekf.model import Q_, V_, _wrap1, euler_R
 
-__all__ = ["UpdateMixin"]
+__all__ = ["UpdateMixin", "joseph_lowrank", "JOSEPH_PRODUCT_MAX_N"]
+
+# Above this state size the Joseph form goes through its rank-m factors (``joseph_lowrank``):
+# the n x n x n products of (I - KH) P (I - KH)^T cost n^3 and, past OpenBLAS's threading
+# threshold (n^3 > 262144, n > 64), start its threads -- on a shared two-core machine measured
+# 8-80 ms a frame at n = 94 (the vision logs' clones) against 1.2 ms single-threaded.
+JOSEPH_PRODUCT_MAX_N = 24
+
+
+def joseph_lowrank(P, PHt, K, H, Rm):
+    """(I - KH) P (I - KH)^T + K R K^T through the m columns of K and H: with B = (I - KH) P =
+    P - K (P H^T)^T, the product is B - (B H^T) K^T (the same product, associated so every
+    factor is n x m: O(n^2 m) and no BLAS call past its threading threshold)."""
+    B = P - K.dot(PHt.T)
+    return B - B.dot(H.T).dot(K.T) + K.dot(Rm).dot(K.T)
 
 
 class UpdateMixin:
     """``_update(parts, frame)`` and the gate's bookkeeping; the filter holds x, P, gate,
-    track_nis, nis, stats, config, t, ``_I15``, ``_stacks``, ``_masks``, ``_run`` and
+    track_nis, nis, stats, config, t, ``_I15`` (and ``_In`` for n > 15), ``_stacks``, ``_masks``, ``_run`` and
     ``_initialise``."""
 
     def _update(self, parts, frame: Frame) -> None:
@@ -39,8 +53,8 @@ class UpdateMixin:
                 Rm[m1:, m1:] = R2
             P = self.P
             n = P.shape[0]                 # 15, or more with a layout's extra blocks (ekf.calibrated)
-            PHt = P @ H.T
-            S = H @ PHt + Rm
+            PHt = P.dot(H.T)       # (ndarray.dot: half the call overhead of @ at these sizes)
+            S = H.dot(PHt) + Rm
             rhs = np.empty((r.size, n + 1))
             rhs[:, :n] = PHt.T
             rhs[:, n] = r
@@ -77,12 +91,15 @@ class UpdateMixin:
         self.last_update = parts[0][0] if len(parts) == 1 else "pose+twist"
         K = sol[:, :n].T
         x = self.x
-        x += PHt @ sol[:, n]
+        x += PHt.dot(sol[:, n])
         x[3:6] = [_wrap1(a) for a in x[3:6].tolist()]
         # Joseph form: (I - KH) P (I - KH)^T + K R K^T stays symmetric positive definite under
         # round-off (and for any gain), unlike (I - KH) P.
-        IKH = (self._I15 if n == 15 else np.eye(n)) - K @ H
-        P = IKH @ P @ IKH.T + (K @ Rm) @ K.T
+        if n <= JOSEPH_PRODUCT_MAX_N:
+            IKH = (self._I15 if n == 15 else self._In) - K.dot(H)
+            P = IKH.dot(P).dot(IKH.T) + K.dot(Rm).dot(K.T)
+        else:
+            P = joseph_lowrank(P, PHt, K, H, Rm)
         P = P + P.T  # (not P += P.T: the overlap makes numpy copy anyway)
         P *= 0.5
         self.P = P
