@@ -90,11 +90,26 @@ def _send_error(conn, e) -> None:
             pass
 
 
+PIPE_BYTES = 1 << 20       # ~600 frames (1.7 kB pickled each): the child runs ahead while the caller is busy
+
+
+def _widen(conn) -> None:
+    """The pipe's buffer from 64 kB (~38 frames) to PIPE_BYTES (Linux): with the default the child
+    stalls whenever the caller is busy for more than ~40 ms (the start-up window's estimate, the
+    held frames going through the estimators at once)."""
+    try:
+        import fcntl
+        fcntl.fcntl(conn.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (ImportError, AttributeError, OSError):
+        pass                                   # another platform, or a lower pipe-max-size: the default
+
+
 def forked_frames(pipe):
     """Generator of ``(frame, frontend seconds)``, the frames of ``pipe.frames()`` computed in a
     forked child (see the module docstring)."""
     ctx = mp.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
+    _widen(recv)
     proc = ctx.Process(target=_child, args=(pipe, send), daemon=True, name="tagsmooth-frontends")
     proc.start()
     send.close()
