@@ -66,10 +66,24 @@ class FigureWorkers:
     def draw(self, jobs) -> dict:
         """jobs: [(name, plots function, args)], heaviest first: dealt out in turn (worker 0
         gets the 1st, 3rd, ...), so the heavy ones land on different workers."""
+        self.submit(jobs)
+        return self.collect()
+
+    def submit(self, jobs) -> None:
+        """``draw``'s first half: the jobs sent, the workers drawing from now on while the
+        caller does other work (the run writes its CSVs and exports meanwhile); ``collect``
+        waits for the PNGs."""
         jobs = list(jobs)
         share = [jobs[i::len(self._conns)] for i in range(len(self._conns))]
         for conn, part in zip(self._conns, share):
             conn.send(part)
+        self._names = [name for name, _, _ in jobs]
+
+    def collect(self) -> dict:
+        """{png name: bytes} of the jobs of the last ``submit``, in their order."""
+        jobs, self._names = getattr(self, "_names", None), None
+        if jobs is None:
+            raise RuntimeError("figure workers: collect() without submit()")
         got = {}
         for conn in self._conns:
             try:
@@ -79,7 +93,7 @@ class FigureWorkers:
             if status != "ok":
                 raise RuntimeError(f"figure worker: {out}")
             got.update(out)
-        return {name: got[name] for name, _, _ in jobs}
+        return {name: got[name] for name in jobs}
 
     def close(self) -> None:
         for conn in self._conns:

@@ -115,16 +115,28 @@ _ORDER = ("states.png", "angular_rates.png", "top_view.png", "errors_3sigma.png"
 def figures(result, errs: dict, truth=None, workers=None, extra=()) -> dict:
     """name -> PNG bytes, in the report's order: drawn by ``workers`` (a ``FigureWorkers``) or
     here, a step of the open stage a figure when here."""
+    return figures_later(result, errs, truth, workers, extra)()
+
+
+def figures_later(result, errs: dict, truth=None, workers=None, extra=()):
+    """``figures`` in two halves: with workers the jobs go out now and they draw while the caller
+    writes its other files; the callable returned waits for them (without workers: draws them
+    here, a step of the open stage a figure) -> name -> PNG bytes, in the report's order."""
     from graph.outputs.figworkers import draw_here
     jobs = figure_jobs(result, errs) + list(extra)
     if workers is not None:
-        figs = workers.draw(jobs)
-    else:
-        figs = {}
-        for i, job in enumerate(jobs):
-            tick(i, len(jobs))
-            figs.update(draw_here([job]))
-    return dict(sorted(figs.items(), key=lambda kv: _ORDER.index(kv[0]) if kv[0] in _ORDER else len(_ORDER)))
+        workers.submit(jobs)
+
+    def finish() -> dict:
+        if workers is not None:
+            figs = workers.collect()
+        else:
+            figs = {}
+            for i, job in enumerate(jobs):
+                tick(i, len(jobs))
+                figs.update(draw_here([job]))
+        return dict(sorted(figs.items(), key=lambda kv: _ORDER.index(kv[0]) if kv[0] in _ORDER else len(_ORDER)))
+    return finish
 
 
 def _fmt(v, digits=3):
@@ -218,12 +230,11 @@ def write_run(result, out, config, progress=None, lag_sweep=None, workers=None) 
     if lag_sweep is not None:
         m["lag_sweep"] = lag_sweep.to_dict()
         extra.append(("lag_sweep.png", "lag_sweep", (m["lag_sweep"],)))
-    with stage(progress, "figures"):
-        figs = figures(result, errs, truth, workers=workers, extra=extra)
+    # the workers draw while this process writes the rest into the staged folder (nothing is
+    # switched in before the figures are there: a failing figure still fails the run whole)
+    finish_figures = figures_later(result, errs, truth, workers=workers, extra=extra)
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
-    if progress is not None:
-        progress("report", 0, 0)
     try:
         for name, est in result.estimates.items():
             rd.write_text(f"trajectories/{name}.csv", trajectory_csv(est))
@@ -233,10 +244,14 @@ def write_run(result, out, config, progress=None, lag_sweep=None, workers=None) 
         toml = calibration_toml(result)
         if toml is not None:       # the estimated calibration, for --config on the next flight
             rd.write_text("calibration.toml", toml)
+        rd.write_text("config.json", to_json(config.resolved()) + "\n")
+        with stage(progress, "figures"):
+            figs = finish_figures()
+        if progress is not None:
+            progress("report", 0, 0)
         for name, data in figs.items():
             rd.write_bytes(f"figures/{name}", data)
         rd.write_text("report.html", render_html(m, figs, config.resolved()))
-        rd.write_text("config.json", to_json(config.resolved()) + "\n")
         rd.commit()
     finally:
         if own:

@@ -22,5 +22,5 @@ def no_figures():
     tests are about files, exit codes and messages. ``tagsmooth run`` processes still draw them."""
     import graph.outputs.report
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
+        mp.setattr(graph.outputs.report, "figures_later", lambda result, errs, truth=None, **kw: dict)
         yield

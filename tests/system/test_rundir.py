@@ -24,9 +24,8 @@ def log(short_log):
 
 
 @pytest.fixture(autouse=True)
-def _no_figures(monkeypatch):
-    import graph.outputs.report
-    monkeypatch.setattr(graph.outputs.report, "figures", lambda result, errs, truth=None, **kw: {})
+def _no_figures(no_figures):
+    """Every test here is about files and exit codes (tests/system/conftest.py)."""
 
 
 def run(*args) -> int:
