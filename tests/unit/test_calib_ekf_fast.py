@@ -18,6 +18,7 @@ from graph.config import Config
 from graph.estimators.calibration.plan import plan_for
 from graph.estimators.ekf.calibrated import CalibEkf
 from graph.estimators.settings import SelfCalSettings
+from tests.unit.numdiff import central
 
 EPS = 1e-6
 TOL = 1e-12            # relative to the largest entry of each compared quantity
@@ -99,12 +100,7 @@ def test_fast_state_equals_the_generic_one(seed, delta):
 
 
 def _num(f, x0):
-    cols = []
-    for i in range(x0.size):
-        d = np.zeros(x0.size)
-        d[i] = EPS
-        cols.append((f(x0 + d) - f(x0 - d)) / (2 * EPS))
-    return np.stack(cols, axis=-1)
+    return central(f, x0, EPS)
 
 
 @pytest.mark.parametrize("seed", range(4))

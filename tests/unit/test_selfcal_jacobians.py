@@ -14,17 +14,13 @@ from graph.estimators.calibration.models import CalibLayout
 from graph.estimators.calibration.plan import plan_for
 from graph.estimators.ekf.calibrated import CalibEkf
 from graph.estimators.settings import SelfCalSettings
+from tests.unit.numdiff import central
 
 EPS = 1e-6
 
 
 def _num(f, x0):
-    cols = []
-    for i in range(x0.size):
-        d = np.zeros(x0.size)
-        d[i] = EPS
-        cols.append((f(x0 + d) - f(x0 - d)) / (2 * EPS))
-    return np.stack(cols, axis=-1)
+    return central(f, x0, EPS)
 
 
 def _ekf(seed, delta=0.003):
