@@ -1,13 +1,12 @@
 """The report's figures, this tree against a git revision (a script, not collected by pytest):
 
-    python tests/bench/bench_figures.py FLIGHT [--ref REV] [--repeats 5] [--cache jobs.pkl]
+    python tests/bench/bench_figures.py FLIGHT [--ref REV] [--repeats 5]
 
 FLIGHT is run once as ``tagsmooth run`` runs it (``graph.runner.run``, ``compute_metrics``) and
 the report's figure jobs (png name, plots function, arguments) are made from it by this tree's
 ``graph.outputs.report.figure_jobs`` and by REF's (the report module at git revision REF, --ref,
 default HEAD; once this tree is committed, the commit before it, imported from its source as a
-module of the package: tests/bench/gitref.py); with ``--cache FILE`` they are pickled there and
-read back on the next call (the estimators then do not run again). E.g. the 26 s log of issue 16:
+module of the package: tests/bench/gitref.py). E.g. the 26 s log of issue 16:
 
     tagsmooth simulate figs26.mat --duration 26 --rate 46.4 --seed 3
 
@@ -95,17 +94,9 @@ def main(argv=None) -> int:
     ap.add_argument("flight", help="a log tagsmooth run reads (e.g. a simulated 26 s MAT file)")
     ap.add_argument("--ref", default="HEAD", help="git revision of the reference plots module")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--cache", help="pickle of the figure jobs: written when absent, read when present")
     args = ap.parse_args(argv)
 
-    if args.cache and Path(args.cache).exists():
-        data = pickle.loads(Path(args.cache).read_bytes())
-        if data.get("rev") != args.ref:
-            raise SystemExit(f"{args.cache}: jobs of --ref {data.get('rev')}, not {args.ref}: remove it")
-    else:
-        data = figure_jobs(args.flight, args.ref)
-        if args.cache:
-            Path(args.cache).write_bytes(pickle.dumps(data))
+    data = figure_jobs(args.flight, args.ref)
     jobs = {"old": pickle.loads(data["ref"]), "new": pickle.loads(data["new"])}
 
     from graph.outputs import plots as new
@@ -131,15 +122,14 @@ def main(argv=None) -> int:
         tot["new"] += sn
         print(f"{name:22s} {1e3 * so:8.1f} {1e3 * sn:8.1f} {so / sn:6.2f} {ko / 1e3:7.0f} {kn / 1e3:7.0f}")
     print(f"{'all':22s} {1e3 * tot['old']:8.1f} {1e3 * tot['new']:8.1f} {tot['old'] / tot['new']:6.2f}")
-    cache = args.cache
-    if not cache:
-        import tempfile
-        cache = str(Path(tempfile.mkdtemp()) / "jobs.pkl")
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:   # this run's own jobs for the fresh interpreters, removed after
+        cache = str(Path(tmp) / "jobs.pkl")
         Path(cache).write_bytes(pickle.dumps(data))
-    co, cn = [], []
-    for _ in range(args.repeats):        # interleaved, as above
-        co.append(cold_s(args.ref, cache, 1))
-        cn.append(cold_s(None, cache, 1))
+        co, cn = [], []
+        for _ in range(args.repeats):        # interleaved, as above
+            co.append(cold_s(args.ref, cache, 1))
+            cn.append(cold_s(None, cache, 1))
     print(f"{'cold (unpickle, import, all)':22s} {1e3 * min(co):8.1f} {1e3 * min(cn):8.1f} {min(co) / min(cn):6.2f}"
           "   (a fresh interpreter each)")
     return 0
