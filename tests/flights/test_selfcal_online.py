@@ -34,12 +34,17 @@ def runs():
     return clean, out
 
 
-@pytest.mark.parametrize("case", ["A", "B"])
-def test_ekf_estimates_the_calibration_online(runs, case):
+def _case(runs, case, name):
+    """(the error-free flight's metrics, the run, its metrics with and without calibration,
+    the calibration errors of estimator ``name``) of flight ``case``."""
     clean, out = runs
     res, on, off, T_true, d = out[case]
-    est = res.calibration["estimates"]["ekf"]
-    err = est.errors_to(T_true, imu_true=d)
+    return clean, res, on, off, res.calibration["estimates"][name].errors_to(T_true, imu_true=d)
+
+
+@pytest.mark.parametrize("case", ["A", "B"])
+def test_ekf_estimates_the_calibration_online(runs, case):
+    _, res, on, off, err = _case(runs, case, "ekf")
     assert np.max(np.abs(err["rotation_deg"])) < 0.2
     assert np.max(np.abs(err["translation_m"])) < 0.003
     assert abs(err["time_offset_imu_s"]) < 0.001
@@ -54,10 +59,7 @@ def test_ekf_estimates_the_calibration_online(runs, case):
 
 @pytest.mark.parametrize("case", ["A", "B"])
 def test_online_smoother_uses_the_start_up_window_mount(runs, case):
-    clean, out = runs
-    res, on, off, T_true, d = out[case]
-    est = res.calibration["estimates"]["smoother_online"]
-    err = est.errors_to(T_true, imu_true=d)
+    clean, res, on, off, err = _case(runs, case, "smoother_online")
     assert np.max(np.abs(err["rotation_deg"])) < 0.15
     assert err["mount_nees"] < 3 * 6                                       # its sigma says so
     assert 9 / 3 < on["smoother_online"]["nees_mean"] < 2 * 9              # the window mount's sigma carried
