@@ -333,6 +333,11 @@ def main(argv=None) -> int:
     finally:
         if main_thread and argv is None:   # the process is ending: a late Ctrl-C must not print a traceback
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+            # CPython marks the process as interrupted when a KeyboardInterrupt ends any string
+            # exec (dataclasses and namedtuples build their methods so, at import), even a caught
+            # one, and ``python -m`` then dies of SIGINT instead of returning our exit code; a
+            # string exec that ends normally clears the mark (no Ctrl-C can come now)
+            exec("pass")
 
 
 def _main(argv=None) -> int:

@@ -196,6 +196,29 @@ def test_sigint_with_figure_workers_prints_one_line_and_leaves_no_process(short_
     assert not (tmp_path / "o" / "metrics.json").exists()
 
 
+def test_ctrl_c_inside_a_string_exec_still_exits_130_under_python_m(tmp_path):
+    """A Ctrl-C that lands while a dataclass or namedtuple is being built (a string exec inside
+    CPython) used to make ``python -m graph.app.cli`` die of SIGINT (-2) after printing its line,
+    instead of exiting 130: CPython remembers such a KeyboardInterrupt even when it is caught."""
+    import os
+    import subprocess
+    import sys
+    (tmp_path / "ctrlc_in_exec.py").write_text(
+        "import sys\n"
+        "import graph.app.cli as cli\n"
+        "def interrupted(args):\n"
+        "    exec('raise KeyboardInterrupt')\n"
+        "cli.cmd_run = interrupted\n"
+        "sys.argv = ['tagsmooth', 'run', 'x.mat']\n"
+        "sys.exit(cli.main())\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-m", "ctrlc_in_exec"], capture_output=True, text=True, env=env,
+                       cwd=tmp_path, timeout=120)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 130, p.stderr
+    assert len(lines) == 1 and "interrupted" in lines[0], p.stderr
+
+
 @pytest.mark.slow
 def test_a_whole_run_with_self_calibration_never_imports_scipy_stats(short_flight, tmp_path):
     """scipy.stats costs ~1 s of every run to import; the χ² and normal quantiles of the report
