@@ -396,5 +396,21 @@ def _main(argv=None) -> int:
         return 3
 
 
+def entry() -> None:
+    """The ``tagsmooth`` command and ``python -m graph.app.cli``: ``main``, then the process ends
+    at once. The exit handlers run and the streams are flushed, as at a normal exit, but the
+    interpreter does not then take its modules and objects apart one by one: ~0.2 s after a run
+    (gtsam's graphs, the frames, numpy arrays), measured in the README's "The whole run"."""
+    import atexit
+    code = main()
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        sys.exit(code)                   # a thread still working (a library's): the normal exit waits for it
+    atexit._run_exitfuncs()
+    for f in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            f.flush()
+    os._exit(code if isinstance(code, int) else 1)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

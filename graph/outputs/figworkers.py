@@ -96,16 +96,17 @@ class FigureWorkers:
         return {name: got[name] for name in jobs}
 
     def close(self) -> None:
+        """End the workers: terminated (SIGTERM), not asked to exit, as they hold nothing to keep:
+        an interpreter with matplotlib takes ~0.2 s to tear itself down, the end of every run."""
         for conn in self._conns:
-            try:
-                conn.send(None)
-                conn.close()
-            except OSError:
-                pass
+            conn.close()
+        for p in self._procs:
+            p.terminate()
         for p in self._procs:
             p.join(timeout=2.0)
             if p.is_alive():
-                p.terminate()
+                p.kill()
+                p.join()
         self._conns, self._procs = [], []
 
     def __enter__(self):

@@ -219,6 +219,25 @@ def test_ctrl_c_inside_a_string_exec_still_exits_130_under_python_m(tmp_path):
     assert len(lines) == 1 and "interrupted" in lines[0], p.stderr
 
 
+def test_the_command_ends_at_once_with_mains_code_its_exit_handlers_run_and_its_output_flushed(tmp_path):
+    """``entry`` (the ``tagsmooth`` script) skips the interpreter's teardown: the exit code is
+    main's, atexit handlers still run, and what was printed (without a newline, unflushed)
+    still arrives."""
+    import subprocess
+    import sys
+    mark = tmp_path / "atexit_ran"
+    code = ("import atexit, sys; from graph.app import cli; "
+            f"atexit.register(lambda: open({str(mark)!r}, 'w').write('yes')); "
+            "sys.stdout.write('unflushed'); "
+            f"sys.argv = ['tagsmooth', 'run', {str(tmp_path / 'missing.mat')!r}, '--out', {str(tmp_path / 'o')!r}]; "
+            "cli.entry()")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stderr
+    assert p.stdout == "unflushed" and mark.read_text() == "yes"
+    err = [ln for ln in p.stderr.splitlines() if ln.strip() and not ln.startswith("configuration:")]
+    assert len(err) == 1 and "missing.mat: file: no such file" in err[0], p.stderr
+
+
 @pytest.mark.slow
 def test_a_whole_run_with_self_calibration_never_imports_scipy_stats(short_flight, tmp_path):
     """scipy.stats costs ~1 s of every run to import; the χ² and normal quantiles of the report
