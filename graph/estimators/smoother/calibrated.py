@@ -35,7 +35,7 @@ from graph.estimators.calibration.startup import held_stream
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.factors import _Builder, batch_graph
-from graph.estimators.smoother.blocks import _SLOT, _inv_spd
+from graph.estimators.smoother.arrow import arrow_hessian, arrow_solve
 
 __all__ = ["smooth_offline_calib", "arrow_marginals", "rate_function"]
 
@@ -301,79 +301,12 @@ def arrow_marginals(gfg, values, n: int):
     global vector variable c linked to any of them: the Hessian is block tridiagonal with a
     dense border. Forward Schur complements of the chain carry the border along, the Schur
     complement onto c gives its marginal, and the backward (RTS-like) recursion of the chain is
-    corrected by the border: ``Sigma_ii = (A^-1)_ii + Y_i S^-1 Y_i^T``, ``Y = A^-1 B``.
+    corrected by the border: ``Sigma_ii = (A^-1)_ii + Y_i S^-1 Y_i^T``, ``Y = A^-1 B``
+    (``smoother.arrow``: the Hessian from the graph's sparse Jacobian, the chain's Cholesky
+    factor banded).
 
     Returns (cov9 (n, 9, 9) [rot, pos, vel], cov_c, cross (n, 9, dim c)), or None when the graph
     is not of that shape. gfg: the graph linearised at values (a GaussianFactorGraph)."""
     gdim = int(np.asarray(values.atVector(cf.KEY_C)).size)
-    D = np.zeros((n, 15, 15))
-    U = np.zeros((max(n - 1, 0), 15, 15))
-    Bd = np.zeros((n, 15, gdim))
-    G = np.zeros((gdim, gdim))
-    cache = {}
-    for j in range(gfg.size()):
-        f = gfg.at(j)
-        if f is None:
-            continue
-        parts, o = [], 0          # (state index or -1 for c, slot offset, dim, column in f)
-        for k in f.keys():
-            p = cache.get(k)
-            if p is None:
-                sym = gtsam.Symbol(k)
-                if sym.chr() == _GLOBAL:
-                    p = (-1, 0, gdim)
-                else:
-                    slot = _SLOT.get(sym.chr())
-                    if slot is None or sym.index() >= n:
-                        return None
-                    p = (int(sym.index()), slot[0], slot[1])
-                cache[k] = p
-            parts.append((*p, o))
-            o += p[2]
-        idx = [p[0] for p in parts if p[0] >= 0]
-        if idx and max(idx) - min(idx) > 1:
-            return None
-        info = f.information()
-        for p in parts:
-            ip = slice(p[3], p[3] + p[2])
-            for q in parts:
-                blk = info[ip, q[3]:q[3] + q[2]]
-                if p[0] >= 0 and q[0] >= 0:
-                    if p[0] == q[0]:
-                        D[p[0], p[1]:p[1] + p[2], q[1]:q[1] + q[2]] += blk
-                    elif q[0] == p[0] + 1:
-                        U[p[0], p[1]:p[1] + p[2], q[1]:q[1] + q[2]] += blk
-                elif p[0] >= 0:
-                    Bd[p[0], p[1]:p[1] + p[2]] += blk
-                elif q[0] < 0:
-                    G += blk
-    Sinv = np.empty_like(D)
-    bp = np.empty_like(Bd)
-    for i in range(n):
-        if i:
-            L = U[i - 1].T @ Sinv[i - 1]
-            S = D[i] - L @ U[i - 1]
-            bp[i] = Bd[i] - L @ bp[i - 1]
-        else:
-            S, bp[0] = D[0], Bd[0]
-        ok, Sinv[i] = _inv_spd(S)
-        if not ok:
-            return None
-    Y = np.empty_like(Bd)
-    Y[n - 1] = Sinv[n - 1] @ bp[n - 1]
-    for i in range(n - 2, -1, -1):
-        Y[i] = Sinv[i] @ (bp[i] - U[i] @ Y[i + 1])
-    ok, Sg = _inv_spd(G - np.einsum("nij,nik->jk", Bd, Y))
-    if not ok:
-        return None
-    out = np.empty((n, 9, 9))
-    cross = np.empty((n, 9, gdim))
-    Sig = Sinv[n - 1]
-    for i in range(n - 1, -1, -1):
-        if i < n - 1:
-            Gm = Sinv[i] @ U[i]
-            Sig = Sinv[i] + Gm @ Sig @ Gm.T
-        Yi = Y[i][:9]
-        out[i] = Sig[:9, :9] + Yi @ Sg @ Yi.T
-        cross[i] = -Yi @ Sg
-    return 0.5 * (out + np.swapaxes(out, 1, 2)), 0.5 * (Sg + Sg.T), cross
+    hess = arrow_hessian(gfg, n, gdim, _GLOBAL)
+    return None if hess is None else arrow_solve(*hess)
