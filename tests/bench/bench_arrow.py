@@ -9,6 +9,7 @@ plan); ``smooth_offline_calib`` of this tree then runs on those frames and the g
 (git revision REF, default HEAD; once this tree is committed, the commit before it) are imported
 from their source (tests/bench/gitref.py), REF's calibrated module pointed at REF's factors.
 Timed, interleaved (old, new, new, old, ...), best of --repeats in CPU time of this process:
+the calibration factors of one Gauss-Newton iteration (``_Problem.factors`` at the solution),
 ``arrow_marginals`` of the kept graph, and ``smooth_offline_calib`` of the frames (graph, Gauss-
 Newton, marginals); beside them a pure-Python gauge (a 5e6-step loop) per repeat, for the
 machine's speed at the time. Printed: the times, their ratios, and the largest differences of
@@ -53,6 +54,13 @@ def rel(a, b) -> float:
     return float(np.nanmax(np.abs(a - b)) / max(np.nanmax(np.abs(a)), 1e-300))   # NaN: frames without a state
 
 
+def problem(mod, frames, config, plan, has_imu):
+    """mod's ``_Problem`` of the frames (its calibration factors at any values)."""
+    _, _, key, _, records = mod._batch(frames, config, has_imu, plan.kind)
+    state_t = np.array([f.t for f in frames], float)[key >= 0]
+    return mod._Problem(frames, config, plan, has_imu, state_t, records)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("flight", help="a log tagsmooth run reads (e.g. a simulated 26 s MAT file)")
@@ -88,7 +96,9 @@ def main(argv=None) -> int:
         new.arrow_marginals = inner
     g, v, n = kept["gfg"], kept["values"], kept["n"]
     mods = {"old": old, "new": new}
+    probs = {k: problem(m, frames, config, plan, flight.has_imu) for k, m in mods.items()}
     tasks = {
+        "_Problem.factors": lambda m: probs["old" if m is old else "new"].factors(v, n)[1],
         "arrow_marginals": lambda m: m.arrow_marginals(g, v, n),
         "smooth_offline_calib": lambda m: m.smooth_offline_calib(frames, config, plan, flight.has_imu),
     }
@@ -109,6 +119,8 @@ def main(argv=None) -> int:
         print(f"{t:22s} {1e3 * o:8.1f} {1e3 * w:8.1f} {o / w:6.2f}")
     print("pure-Python gauge (s, per repeat): " + " ".join(f"{x:.3f}" for x in gauges))
     a, b = outs["arrow_marginals", "old"], outs["arrow_marginals", "new"]
+    print(f"_Problem.factors' cost at the solution: ref {outs['_Problem.factors', 'old']!r}, "
+          f"new {outs['_Problem.factors', 'new']!r}")
     print("arrow_marginals, largest difference / largest entry: "
           + ", ".join(f"{nm} {rel(x, y):.1e}" for nm, x, y in zip(("cov9", "cov_c", "cross"), a, b)))
     (to, co), (tn, cn) = outs["smooth_offline_calib", "old"], outs["smooth_offline_calib", "new"]

@@ -92,11 +92,32 @@ class FrameRecords:
                    np.asarray(wi, int), inv(mi), whiteners(wc) if wc else np.zeros((0, 6, 6)))
 
 
+@dataclass
+class FrameRows:
+    """``frame_rows``'s whitened rows, stacked by shape: groups of (state indices i (K,), A_prev
+    (K, r, 6) or None, A_i (K, r, 6), A_c (K, r, dim c), b (K, r), the factors' places (K,)) --
+    tag only (r 6), tag and twist (r 12: the tag's rows first, A_prev zero there), twist only.
+    A factor's place is its position in the list ``jacobian_factors`` returns: the states with a
+    tag pose in order, then those with only a twist."""
+
+    groups: list
+    count: int
+
+    def items(self):
+        """(i, A_prev | None, A_i, A_c, b) of every factor, in their places' order."""
+        out = [None] * self.count
+        for i, A0, A1, Ac, b, pos in self.groups:
+            for k, (idx, p) in enumerate(zip(i.tolist(), pos.tolist())):
+                out[p] = (idx, None if A0 is None else A0[k], A1[k], Ac[k], b[k])
+        return out
+
+
 def frame_rows(rec: FrameRecords, T, xi, lay: CalibLayout, T0, c, huber_k: float | None,
-               twist_offset_column: bool = True):
+               twist_offset_column: bool = True) -> FrameRows:
     """Whitened rows of every frame at the states T (n, 4, 4), body twists xi (n, 6) and the
-    calibration c: ``{i: (rows, A_prev | None, A_i, A_c, b)}`` with ``A x ~ b`` for the tangent
-    steps of X(i-1), X(i) and c (b = -r: gtsam's JacobianFactor convention).
+    calibration c (``FrameRows``): one factor per state with a tag pose and / or a flow twist,
+    ``A x ~ b`` for the tangent steps of X(i-1) (twist only), X(i) and c (b = -r: gtsam's
+    JacobianFactor convention).
 
     twist_offset_column: keep the flow twist's column of the time offset. Off by default: that
     column is the change of the body twist over one frame, computed from the gyro and the
@@ -107,70 +128,65 @@ def frame_rows(rec: FrameRecords, T, xi, lay: CalibLayout, T0, c, huber_k: float
     the offset is carried by the tag poses; Gauss-Newton then converges linearly, not
     quadratically, in the offset (the residual offset after the start-up's re-cut is small)."""
     m, d = lay.split(c)
-    out: dict = {}
-    if len(rec.tag_i):
-        i = rec.tag_i
-        e, H_X, _, H_m, H_d = tag_model(T[i], xi[i], rec.tag_z_inv, T0, m, d)
+    groups = []
+    ti, wi = rec.tag_i, rec.tw_i
+    both_t, both_w = np.isin(ti, wi), np.isin(wi, ti)
+    if len(ti):
+        e, H_X, _, H_m, H_d = tag_model(T[ti], xi[ti], rec.tag_z_inv, T0, m, d)
         W = rec.tag_W
         r = np.einsum("nij,nj->ni", W, e)
         s = huber_scale(r, huber_k)[:, None]
-        A_X = s[..., None] * (W @ H_X)
-        A_c = s[..., None] * (W @ lay.columns(H_m if lay.mount else None, H_d))
-        b = -s * r
-        for k, idx in enumerate(i.tolist()):
-            out[idx] = [None, A_X[k], A_c[k], b[k]]
-    if len(rec.tw_i):
-        i = rec.tw_i
-        e, H_X0, H_X1, _, _, H_m, H_d = twist_model(T[i - 1], T[i], xi[i - 1], xi[i], rec.tw_meas_inv, T0, m, d)
+        tA = s[..., None] * (W @ H_X)
+        tC = s[..., None] * (W @ lay.columns(H_m if lay.mount else None, H_d))
+        tb = -s * r
+        pos = np.arange(len(ti))
+        o = ~both_t
+        groups.append((ti[o], None, tA[o], tC[o], tb[o], pos[o]))
+    if len(wi):
+        e, H_X0, H_X1, _, _, H_m, H_d = twist_model(T[wi - 1], T[wi], xi[wi - 1], xi[wi], rec.tw_meas_inv, T0, m, d)
         W = rec.tw_W
         A0, A1 = W @ H_X0, W @ H_X1
-        A_c = W @ lay.columns(H_m if lay.mount else None, H_d if twist_offset_column else np.zeros_like(H_d))
+        Ac = W @ lay.columns(H_m if lay.mount else None, H_d if twist_offset_column else np.zeros_like(H_d))
         b = -np.einsum("nij,nj->ni", W, e)
-        for k, idx in enumerate(i.tolist()):
-            prev = out.get(idx)
-            if prev is None:
-                out[idx] = [A0[k], A1[k], A_c[k], b[k]]
-            else:
-                prev[0] = A0[k]
-                prev[1] = np.vstack((prev[1], A1[k]))
-                prev[2] = np.vstack((prev[2], A_c[k]))
-                prev[3] = np.concatenate((prev[3], b[k]))
-    return out
+        if np.any(both_t):
+            # ti and wi ascending: the shared states in the same order in both
+            o = both_w
+            groups.append((ti[both_t], np.concatenate((np.zeros_like(tA[both_t]), A0[o]), axis=1),
+                           np.concatenate((tA[both_t], A1[o]), axis=1), np.concatenate((tC[both_t], Ac[o]), axis=1),
+                           np.concatenate((tb[both_t], b[o]), axis=1), pos[both_t]))
+        o = ~both_w
+        groups.append((wi[o], A0[o], A1[o], Ac[o], b[o], len(ti) + np.arange(np.count_nonzero(o))))
+    return FrameRows(groups, len(ti) + int(np.count_nonzero(~both_w)))
 
 
-def rows_cost(rows: dict, huber_k: float | None) -> float:
+def rows_cost(rows: FrameRows, huber_k: float | None) -> float:
     """The cost (gtsam's 0.5 |r|², Huber beyond k) of ``frame_rows`` at their linearisation
     point (b = -s r with s the Huber scale: |b|² = s² |r|²)."""
-    total = 0.0
-    for _, _, _, b in rows.values():
-        total += 0.5 * float(b @ b)
-    return total
+    return 0.5 * float(sum(np.sum(g[4] * g[4]) for g in rows.groups))
 
 
-def jacobian_factors(rows: dict, poses=None, c=None) -> list:
+def jacobian_factors(rows: FrameRows, values=None) -> list:
     """The rows of ``frame_rows`` as JacobianFactors (a Gaussian factor graph linearised at the
-    rows' point: a Gauss-Newton step), or, with poses (i -> gtsam.Pose3) and c, as
-    LinearContainerFactors that remember that point (nonlinear solvers, iSAM2)."""
-    out = []
-    cv = None if c is None else np.asarray(c, float)
-    for i, (A0, A1, Ac, b) in rows.items():
-        if A0 is not None and A1.shape[0] != A0.shape[0]:   # tag and twist rows: the twist's X(i-1) block padded
-            Ap = np.zeros((A1.shape[0], 6))
-            Ap[-A0.shape[0]:] = A0
-            A0 = Ap
-        if A0 is None:
-            jf = gtsam.JacobianFactor(X(i), A1, KEY_C, Ac, b, unit(len(b)))
-        else:
-            jf = gtsam.JacobianFactor(X(i - 1), A0, X(i), A1, KEY_C, Ac, b, unit(len(b)))
-        if poses is None:
-            out.append(jf)
-            continue
-        lin = gtsam.Values()
-        lin.insert(X(i), pose3=poses[i])
-        lin.insert(KEY_C, vector=cv)
-        if A0 is not None:
-            lin.insert(X(i - 1), pose3=poses[i - 1])
-        out.append(gtsam.LinearContainerFactor(jf, lin))
+    rows' point: a Gauss-Newton step), or, with values (the rows' linearisation point: its
+    poses X and calibration c), as LinearContainerFactors that remember that point (nonlinear
+    solvers, iSAM2)."""
+    out = [None] * rows.count
+    cv = None if values is None else np.asarray(values.atVector(KEY_C), float)
+    for i, A0, A1, Ac, b, pos in rows.groups:
+        m = unit(b.shape[1])
+        for k, (idx, p) in enumerate(zip(i.tolist(), pos.tolist())):
+            if A0 is None:
+                jf = gtsam.JacobianFactor(X(idx), A1[k], KEY_C, Ac[k], b[k], m)
+            else:
+                jf = gtsam.JacobianFactor(X(idx - 1), A0[k], X(idx), A1[k], KEY_C, Ac[k], b[k], m)
+            if values is not None:
+                lin = gtsam.Values()
+                lin.insert(X(idx), pose3=values.atPose3(X(idx)))
+                lin.insert(KEY_C, vector=cv)
+                if A0 is not None:
+                    lin.insert(X(idx - 1), pose3=values.atPose3(X(idx - 1)))
+                jf = gtsam.LinearContainerFactor(jf, lin)
+            out[p] = jf
     return out
 
 

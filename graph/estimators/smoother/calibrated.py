@@ -25,7 +25,7 @@ import time
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, X
+from gtsam.symbol_shorthand import B
 
 from frontends.core.geometry import se3_exp_batch
 from graph.config import Config
@@ -172,14 +172,7 @@ class _Problem:
             _, d = self.lay.split(c)
             rows = cf.frame_rows(self.rec, T, self.xi(T, v, bias, d), self.lay, self.T0, c, self.huber_k)
             cost = cf.rows_cost(rows, self.huber_k)
-            if not container:
-                return cf.jacobian_factors(rows), cost
-            poses = {}
-            for i, r in rows.items():
-                poses[i] = values.atPose3(X(i))
-                if r[0] is not None:
-                    poses[i - 1] = values.atPose3(X(i - 1))
-            return cf.jacobian_factors(rows, poses, c), cost
+            return cf.jacobian_factors(rows, values if container else None), cost
         d = float(c[self.lay.i_d])
         # no IMU: the gyro-bias slot is minus the body rate
         return cf.delayed_twist_factors(self.twists, self.state_t, v, bias[:, :3], T[:, :3, :3], d, self.lay,
