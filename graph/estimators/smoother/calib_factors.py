@@ -103,14 +103,6 @@ class FrameRows:
     groups: list
     count: int
 
-    def items(self):
-        """(i, A_prev | None, A_i, A_c, b) of every factor, in their places' order."""
-        out = [None] * self.count
-        for i, A0, A1, Ac, b, pos in self.groups:
-            for k, (idx, p) in enumerate(zip(i.tolist(), pos.tolist())):
-                out[p] = (idx, None if A0 is None else A0[k], A1[k], Ac[k], b[k])
-        return out
-
 
 def frame_rows(rec: FrameRecords, T, xi, lay: CalibLayout, T0, c, huber_k: float | None,
                twist_offset_column: bool = True) -> FrameRows:

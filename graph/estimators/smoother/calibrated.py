@@ -107,7 +107,9 @@ def _states(values, n):
     T[:, :3, 3] = P[:, 9:]
     T[:, 3, 3] = 1.0
     v = gtsam.utilities.extractVectors(values, "v")[:n]
-    b = np.array([noise.from_gtsam_bias(values.atConstantBias(B(i))) for i in range(n)])
+    at = values.atConstantBias
+    # gtsam's bias vector is [accel, gyro]: ours [gyro, accel] (models.from_gtsam_bias)
+    b = np.array([at(B(i)).vector() for i in range(n)]).reshape(n, 6)[:, [3, 4, 5, 0, 1, 2]]
     return T, np.ascontiguousarray(v), b
 
 
