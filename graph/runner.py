@@ -53,7 +53,7 @@ def vision_state(frame) -> State | None:
 
 
 def run(flight: Flight, config: Config | None = None, estimators=None, mode: str = "both",
-        progress=None, frames=None, use_detection="auto", frontend_process=None) -> RunResult:
+        progress=None, frames=None, use_detection="auto", frontend_process=None, on_online=None) -> RunResult:
     """Frontends once, online; every online estimator fed frame by frame; then offline smoothing.
 
     progress: optional callable ``progress(stage, done, total)``.
@@ -62,6 +62,8 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     the calibration and whether there is an IMU.
     frontend_process: run the frontends in a forked process beside the estimators
     (``frontends.forked``; the same frames); None: ``frontends.forked.wanted`` decides.
+    on_online: called with the RunResult of the online stage (no offline smoother yet) when it
+    ends, before the offline smoother starts (``tagsmooth run`` hands its figures out then).
     """
     given = None if frames is None else list(frames)
     config = config or Config()
@@ -131,6 +133,16 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
         estimates[n] = final(est) if final is not None else TrajectoryEstimate.from_states(n, t, states[n])
     # numbers only (tools read them as such); which kernels ran is in metrics.json's "versions"
     timing = {"frontends_s": float(np.sum(front_s)), "online_total_s": t_online, "kernels_warm_up_s": warm_s}
+
+    def result(estimates):
+        ordered = {n: estimates[n] for n in REGISTRY if n in estimates}
+        return RunResult(flight, ordered, frames, {**timing, **cal.timing}, lat,
+                         {n: getattr(e, "stats", {}) for n, e in online.items()},
+                         {k: list(v) for k, v in getattr(pipe, "timings", {}).items()},
+                         front_s, bool(getattr(pipe, "use_detection", False)),
+                         calibration=cal.results(ordered, online))
+    if on_online is not None:
+        on_online(result(estimates))
     if "smoother" in names:
         from graph.estimators.smoother.offline import smooth_offline
 
@@ -145,13 +157,7 @@ def run(flight: Flight, config: Config | None = None, estimators=None, mode: str
     dur = flight.duration
     timing["flight_duration_s"] = dur
     timing["real_time_factor_online"] = dur / t_online if t_online > 0 else float("inf")
-    ordered = {n: estimates[n] for n in REGISTRY if n in estimates}
-    timing.update(cal.timing)
-    return RunResult(flight, ordered, frames, timing, lat,
-                     {n: getattr(e, "stats", {}) for n, e in online.items()},
-                     {k: list(v) for k, v in getattr(pipe, "timings", {}).items()},
-                     front_s, bool(getattr(pipe, "use_detection", False)),
-                     calibration=cal.results(ordered, online))
+    return result(estimates)
 
 
 def _timed(frames):
@@ -255,12 +261,14 @@ class _Calibrating:
         plan = self.plan
         if plan is None or not plan.active:
             return {"plan": plan, "online_plan": self.online_plan, "estimates": {}, "histories": {}}
-        est, hist = {}, {}
-        for name, e in estimates.items():
-            if getattr(e, "calibration", None) is not None:
-                est[name] = e.calibration
-        for name, o in online.items():
-            if hasattr(o, "calibration") and callable(o.calibration):
-                est[name] = o.calibration()
-                hist[name] = o.calibration_history()
+        est = {name: e.calibration for name, e in estimates.items() if getattr(e, "calibration", None) is not None}
+        # the online estimators' part, once: they have seen every frame (called for the online
+        # stage's result and again with the offline smoother's estimate)
+        if getattr(self, "_online_part", (None,))[0] != list(online):
+            part = {n: (o.calibration(), o.calibration_history()) for n, o in online.items()
+                    if hasattr(o, "calibration") and callable(o.calibration)}
+            self._online_part = (list(online), part)
+        part = self._online_part[1]
+        est.update({n: c for n, (c, _) in part.items()})
+        hist = {n: h for n, (_, h) in part.items()}
         return {"plan": plan, "online_plan": self.online_plan, "estimates": est, "histories": hist}

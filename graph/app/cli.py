@@ -247,8 +247,13 @@ def _run_into(args, config, out, workers=None) -> int:
     log.info("%s", flight.summary_text())
     if args.lag_sweep and flight.truth is None:
         raise FlightError(f"{name}: --lag-sweep needs a flight with truth (nothing to measure the delays against)")
+    sent = []                   # the online figures, handed to the workers while the offline smoother runs
+
+    def on_online(partial):
+        from graph.outputs.report import submit_online_figures
+        sent.append(submit_online_figures(partial, workers))
     result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress,
-                 use_detection=True if args.detect else "auto")
+                 use_detection=True if args.detect else "auto", on_online=on_online if workers is not None else None)
     if not any(f.tag_pose is not None for f in result.frames):
         from graph.outputs.report import measurement_skips
         why = "; ".join(f"{k}: {v}" for k, v in measurement_skips(result.frames).items() if k.startswith("tagpose"))
@@ -261,7 +266,7 @@ def _run_into(args, config, out, workers=None) -> int:
         from graph.lagsweep import lag_sweep
         sweep = lag_sweep(result.frames, flight, config, args.lag_sweep, known=result.estimates, progress=progress,
                           plan=result.calibration.get("online_plan"))
-    m = write_run(result, out, config, progress, lag_sweep=sweep, workers=workers)
+    m = write_run(result, out, config, progress, lag_sweep=sweep, workers=workers, online_sent=any(sent))
     progress.close()
     if args.bag:
         from graph.outputs.odometry import write_run_bag

@@ -54,7 +54,7 @@ def _serve(conn) -> None:
 class FigureWorkers:
     def __init__(self, n: int = 2):
         ctx = mp.get_context("spawn")
-        self._conns, self._procs = [], []
+        self._conns, self._procs, self._pending = [], [], []
         for _ in range(max(1, int(n))):
             parent, child = ctx.Pipe()
             p = ctx.Process(target=_serve, args=(child,), daemon=True, name="tagsmooth-figures")
@@ -72,28 +72,35 @@ class FigureWorkers:
     def submit(self, jobs) -> None:
         """``draw``'s first half: the jobs sent, the workers drawing from now on while the
         caller does other work (the run writes its CSVs and exports meanwhile); ``collect``
-        waits for the PNGs."""
+        waits for the PNGs. Several submits may come before one ``collect`` (the online
+        figures go out while the offline smoother runs, the rest after it)."""
         jobs = list(jobs)
         share = [jobs[i::len(self._conns)] for i in range(len(self._conns))]
         for conn, part in zip(self._conns, share):
             conn.send(part)
-        self._names = [name for name, _, _ in jobs]
+        self._pending = getattr(self, "_pending", []) + [[name for name, _, _ in jobs]]
 
     def collect(self) -> dict:
-        """{png name: bytes} of the jobs of the last ``submit``, in their order."""
-        jobs, self._names = getattr(self, "_names", None), None
-        if jobs is None:
+        """{png name: bytes} of the jobs of the submits since the last collect, in their order.
+        Every answer is taken before a worker's error is raised, so the workers stay in step
+        for the next jobs."""
+        pending, self._pending = getattr(self, "_pending", []), []
+        if not pending:
             raise RuntimeError("figure workers: collect() without submit()")
-        got = {}
-        for conn in self._conns:
-            try:
-                status, out = conn.recv()
-            except EOFError:
-                raise RuntimeError("figure worker: ended without an answer") from None
-            if status != "ok":
-                raise RuntimeError(f"figure worker: {out}")
-            got.update(out)
-        return {name: got[name] for name in jobs}
+        got, errors = {}, []
+        for _ in pending:
+            for conn in self._conns:
+                try:
+                    status, out = conn.recv()
+                except EOFError:
+                    raise RuntimeError("figure worker: ended without an answer") from None
+                if status == "ok":
+                    got.update(out)
+                else:
+                    errors.append(out)
+        if errors:
+            raise RuntimeError(f"figure worker: {errors[0]}")
+        return {name: got[name] for names in pending for name in names}
 
     def close(self) -> None:
         """End the workers: terminated (SIGTERM), not asked to exit, as they hold nothing to keep:

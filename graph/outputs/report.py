@@ -68,36 +68,29 @@ def measurement_skips(frames) -> dict:
     return dict(sorted(c.items()))
 
 
-def figure_jobs(result, errs: dict) -> list:
-    """The report's figures as ``[(png name, graph.outputs.plots function name, args)]``, the
-    heaviest first (what ``graph.outputs.figworkers`` draws); the args as plain data
-    (``graph.outputs.figdata``: numpy arrays, the Euler angles and chi-square bounds computed
-    here), which a figure worker unpickles without importing the project, scipy or OpenCV."""
-    from graph.evaluation.stats import chi2_ppf
-    from graph.outputs import figdata
-
-    est = {n: figdata.trajectory(e) for n, e in result.estimates.items()}
-    perr = {n: figdata.errors(e) for n, e in errs.items()}
+def _truth_plot(result):
     truth_full = result.flight.truth
-    if truth_full is not None:
-        t0, t1 = result.flight.t[0], result.flight.t[-1]
-        keep = (truth_full.t >= t0) & (truth_full.t <= t1)
-        truth_plot = figdata.truth(truth_full.at(truth_full.t[keep]))
-    else:
-        truth_plot = None
-    jobs = [("states.png", "states", (est, truth_plot, f"{result.flight.name}: estimates against truth"))]
-    if errs:
-        jobs.append(("errors_3sigma.png", "errors_3sigma", (perr, est)))
+    if truth_full is None:
+        return None
+    from graph.outputs import figdata
+    t0, t1 = result.flight.t[0], result.flight.t[-1]
+    keep = (truth_full.t >= t0) & (truth_full.t <= t1)
+    return figdata.truth(truth_full.at(truth_full.t[keep]))
+
+
+def online_figure_jobs(result, truth_plot=False) -> list:
+    """The figures that need no estimate: the frames' angular rates, the online estimators'
+    latencies and their calibration converging. ``tagsmooth run`` hands them to the figure
+    workers as soon as the online stage ends (``graph.runner.run``'s ``on_online``), to be
+    drawn while the offline smoother runs. truth_plot: ``figdata.truth`` of the flight's truth
+    (False: made here)."""
+    truth_plot = _truth_plot(result) if truth_plot is False else truth_plot
+    jobs = []
     tw = [f.twist for f in result.frames]
     if any(x is not None for x in tw):
         om = np.array([x.omega_body if x is not None else [np.nan] * 3 for x in tw])
         tt = np.array([f.t for f in result.frames])
         jobs.append(("angular_rates.png", "angular_rates", (tt, om, truth_plot)))
-    jobs.append(("top_view.png", "top_view", (est, truth_plot, figdata.tagmap(result.flight.calib.tagmap))))
-    if errs:
-        dof, p = 6, 0.95
-        bounds = tuple(float(b) for b in chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof))
-        jobs.append(("nees.png", "nees", (perr, dof, p, bounds)))
     if result.latencies:
         period = float(np.median(np.diff(result.flight.t))) if len(result.flight) > 1 else None
         jobs.append(("latency.png", "latency_hist", (result.latencies, period)))
@@ -105,7 +98,38 @@ def figure_jobs(result, errs: dict) -> list:
             if h is not None and len(h.t)}
     if hist:                    # the online calibration estimates converging (issue 14)
         jobs.append(("calibration.png", "calibration_convergence", (hist,)))
-    return jobs
+    return sorted(jobs, key=lambda j: _WEIGHT.get(j[0], 0), reverse=True)
+
+
+def figure_jobs(result, errs: dict, online=True) -> list:
+    """The report's figures as ``[(png name, graph.outputs.plots function name, args)]``, the
+    heaviest first (what ``graph.outputs.figworkers`` draws); the args as plain data
+    (``graph.outputs.figdata``: numpy arrays, the Euler angles and chi-square bounds computed
+    here), which a figure worker unpickles without importing the project, scipy or OpenCV.
+    online=False: without ``online_figure_jobs`` (handed out already)."""
+    from graph.evaluation.stats import chi2_ppf
+    from graph.outputs import figdata
+
+    est = {n: figdata.trajectory(e) for n, e in result.estimates.items()}
+    perr = {n: figdata.errors(e) for n, e in errs.items()}
+    truth_plot = _truth_plot(result)
+    jobs = [("states.png", "states", (est, truth_plot, f"{result.flight.name}: estimates against truth"))]
+    if errs:
+        jobs.append(("errors_3sigma.png", "errors_3sigma", (perr, est)))
+    jobs.append(("top_view.png", "top_view", (est, truth_plot, figdata.tagmap(result.flight.calib.tagmap))))
+    if errs:
+        dof, p = 6, 0.95
+        bounds = tuple(float(b) for b in chi2_ppf(np.array([(1 - p) / 2, (1 + p) / 2]), dof))
+        jobs.append(("nees.png", "nees", (perr, dof, p, bounds)))
+    if online:
+        jobs += online_figure_jobs(result, truth_plot)
+    return sorted(jobs, key=lambda j: _WEIGHT.get(j[0], 0), reverse=True)
+
+
+# a figure's drawing cost, relative (``tests/bench/bench_figures.py`` on a 26 s flight): the
+# heaviest are dealt out first, so that they land on different workers
+_WEIGHT = {"errors_3sigma.png": 425, "states.png": 340, "calibration.png": 170, "angular_rates.png": 115,
+           "nees.png": 90, "latency.png": 85, "top_view.png": 80}
 
 
 _ORDER = ("states.png", "angular_rates.png", "top_view.png", "errors_3sigma.png", "nees.png", "latency.png",
@@ -118,12 +142,14 @@ def figures(result, errs: dict, truth=None, workers=None, extra=()) -> dict:
     return figures_later(result, errs, truth, workers, extra)()
 
 
-def figures_later(result, errs: dict, truth=None, workers=None, extra=()):
+def figures_later(result, errs: dict, truth=None, workers=None, extra=(), online_sent=False):
     """``figures`` in two halves: with workers the jobs go out now and they draw while the caller
     writes its other files; the callable returned waits for them (without workers: draws them
-    here, a step of the open stage a figure) -> name -> PNG bytes, in the report's order."""
+    here, a step of the open stage a figure) -> name -> PNG bytes, in the report's order.
+    online_sent: ``online_figure_jobs`` went to these workers already (``submit_online_figures``):
+    their PNGs are collected with the rest."""
     from graph.outputs.figworkers import draw_here
-    jobs = figure_jobs(result, errs) + list(extra)
+    jobs = figure_jobs(result, errs, online=not (online_sent and workers is not None)) + list(extra)
     if workers is not None:
         workers.submit(jobs)
 
@@ -137,6 +163,15 @@ def figures_later(result, errs: dict, truth=None, workers=None, extra=()):
                 figs.update(draw_here([job]))
         return dict(sorted(figs.items(), key=lambda kv: _ORDER.index(kv[0]) if kv[0] in _ORDER else len(_ORDER)))
     return finish
+
+
+def submit_online_figures(result, workers) -> bool:
+    """Hand ``online_figure_jobs`` of a run whose online stage just ended to ``workers``, to be
+    drawn while the offline smoother runs: -> whether they went (not without workers)."""
+    if workers is None:
+        return False
+    workers.submit(online_figure_jobs(result))
+    return True
 
 
 def _fmt(v, digits=3):
@@ -218,12 +253,13 @@ def lag_sweep_html(sweep: dict) -> str:
             "<th>velocity RMSE [mm/s]</th><th>pose NEES</th></tr>" + "".join(rows) + "</table>")
 
 
-def write_run(result, out, config, progress=None, lag_sweep=None, workers=None) -> dict:
+def write_run(result, out, config, progress=None, lag_sweep=None, workers=None, online_sent=False) -> dict:
     """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
     and locked before the run: it stays open); return the metrics dict. progress: its stages
     "metrics", "figures" (a step per figure) and "report" (the files written). lag_sweep: a
     ``graph.lagsweep.LagSweep`` to add (metrics.json "lag_sweep", its figure and table).
-    workers: ``graph.outputs.figworkers.FigureWorkers`` to draw the figures (else drawn here)."""
+    workers: ``graph.outputs.figworkers.FigureWorkers`` to draw the figures (else drawn here);
+    online_sent: ``submit_online_figures`` gave them the online figures already."""
     with stage(progress, "metrics"):
         m, errs, truth = compute_metrics(result, config)
     extra = []
@@ -232,7 +268,7 @@ def write_run(result, out, config, progress=None, lag_sweep=None, workers=None) 
         extra.append(("lag_sweep.png", "lag_sweep", (m["lag_sweep"],)))
     # the workers draw while this process writes the rest into the staged folder (nothing is
     # switched in before the figures are there: a failing figure still fails the run whole)
-    finish_figures = figures_later(result, errs, truth, workers=workers, extra=extra)
+    finish_figures = figures_later(result, errs, truth, workers=workers, extra=extra, online_sent=online_sent)
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
     try:

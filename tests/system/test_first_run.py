@@ -166,6 +166,19 @@ def test_a_failing_figure_worker_fails_the_run_in_one_line_and_writes_nothing(sh
         # the workers still answer after a failed job
         got = w.draw([("n.png", "nees", ({},))])
         assert got["n.png"][:8] == b"\x89PNG\r\n\x1a\n"
+        # two submits, one collect (the online figures go out before the offline smoother):
+        # every PNG, in the submits' order; a failure in the second batch is raised after all
+        # answers are in, and the workers are in step for the next jobs
+        w.submit([("a.png", "nees", ({},)), ("b.png", "nees", ({},))])
+        w.submit([("c.png", "nees", ({},))])
+        assert list(w.collect()) == ["a.png", "b.png", "c.png"]
+        w.submit([("d.png", "nees", ({},))])
+        w.submit([("e.png", "nees", ({},)), ("x.png", "no_such_figure", ())])
+        with pytest.raises(RuntimeError, match=r"figure worker: AttributeError"):
+            w.collect()
+        assert list(w.draw([("f.png", "nees", ({},)), ("g.png", "nees", ({},))])) == ["f.png", "g.png"]
+        with pytest.raises(RuntimeError, match="without submit"):
+            w.collect()
 
 
 @pytest.mark.slow
