@@ -9,7 +9,9 @@ plan); ``smooth_offline_calib`` of this tree then runs on those frames and the g
 (git revision REF, default HEAD; once this tree is committed, the commit before it) are imported
 from their source (tests/bench/gitref.py), REF's calibrated module pointed at REF's factors.
 Timed, interleaved (old, new, new, old, ...), best of --repeats in CPU time of this process:
-the calibration factors of one Gauss-Newton iteration (``_Problem.factors`` at the solution),
+the flight's graph (``_batch``), its calibration problem (``_Problem``: the records, the smoothed
+IMU rates; REF's ``calibration/startup.py`` imported for it too), the calibration factors of one
+Gauss-Newton iteration (``_Problem.factors`` at the solution),
 ``arrow_marginals`` of the kept graph, and ``smooth_offline_calib`` of the frames (graph, Gauss-
 Newton, marginals); beside them a pure-Python gauge (a 5e6-step loop) per repeat, for the
 machine's speed at the time. Printed: the times, their ratios, and the largest differences of
@@ -33,6 +35,7 @@ import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
 
 CALIBRATED = ("graph/estimators/smoother/calibrated.py",)
 FACTORS = ("graph/estimators/smoother/calib_factors.py",)
+STARTUP = ("graph/estimators/calibration/startup.py",)
 
 
 def gauge() -> float:
@@ -54,9 +57,10 @@ def rel(a, b) -> float:
     return float(np.nanmax(np.abs(a - b)) / max(np.nanmax(np.abs(a)), 1e-300))   # NaN: frames without a state
 
 
-def problem(mod, frames, config, plan, has_imu):
-    """mod's ``_Problem`` of the frames (its calibration factors at any values)."""
-    _, _, key, _, records = mod._batch(frames, config, has_imu, plan.kind)
+def problem(mod, frames, config, plan, has_imu, batch=None):
+    """mod's ``_Problem`` of the frames (its calibration factors at any values); batch: the
+    frames' ``_batch`` (else made here)."""
+    _, _, key, _, records = batch or mod._batch(frames, config, has_imu, plan.kind)
     state_t = np.array([f.t for f in frames], float)[key >= 0]
     return mod._Problem(frames, config, plan, has_imu, state_t, records)
 
@@ -82,6 +86,7 @@ def main(argv=None) -> int:
     old_cf = gitref.load_module("calib_factors", gitref.source_at(args.ref, FACTORS)[1])
     old = gitref.load_module("calibrated", gitref.source_at(args.ref, CALIBRATED)[1])
     old.cf = old_cf
+    old.held_stream = gitref.load_module("startup", gitref.source_at(args.ref, STARTUP)[1]).held_stream
     frames = res.frames
     kept = {}
     inner = new.arrow_marginals
@@ -97,7 +102,10 @@ def main(argv=None) -> int:
     g, v, n = kept["gfg"], kept["values"], kept["n"]
     mods = {"old": old, "new": new}
     probs = {k: problem(m, frames, config, plan, flight.has_imu) for k, m in mods.items()}
+    batch = new._batch(frames, config, flight.has_imu, plan.kind)
     tasks = {
+        "_batch": lambda m: m._batch(frames, config, flight.has_imu, plan.kind)[3],
+        "_Problem": lambda m: problem(m, frames, config, plan, flight.has_imu, batch).rec.tag_i.size,
         "_Problem.factors": lambda m: probs["old" if m is old else "new"].factors(v, n)[1],
         "arrow_marginals": lambda m: m.arrow_marginals(g, v, n),
         "smooth_offline_calib": lambda m: m.smooth_offline_calib(frames, config, plan, flight.has_imu),

@@ -141,7 +141,7 @@ def held_stream(frames, field: str = "gyro"):
         imu = f.imu
         if imu is None:
             continue
-        ends = np.r_[imu.t[1:], imu.t1]
+        ends = np.concatenate((imu.t[1:], [imu.t1]))   # (np.r_: 10 µs a call, every frame)
         t.append(0.5 * (imu.t + ends))
         g.append(getattr(imu, field))
     if not t:

@@ -83,7 +83,7 @@ class FrameRecords:
             tw = f.twist
             if use_twist and tw is not None and dt is not None:
                 wi.append(i)
-                wxi.append(np.r_[tw.omega_body, tw.v_body] * dt)
+                wxi.append(np.concatenate((tw.omega_body, tw.v_body)) * dt)   # (np.r_: 10 µs a call)
                 wc.append(tw.cov * dt * dt)
         z = np.array(tz).reshape(-1, 4, 4)
         mi = se3_exp_batch(np.array(wxi).reshape(-1, 6)).reshape(-1, 4, 4)
