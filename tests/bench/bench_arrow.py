@@ -12,7 +12,8 @@ Timed, interleaved (old, new, new, old, ...), best of --repeats in CPU time of t
 the flight's graph (``_batch``), its calibration problem (``_Problem``: the records, the smoothed
 IMU rates; REF's ``calibration/startup.py`` imported for it too), the calibration factors of one
 Gauss-Newton iteration (``_Problem.factors`` at the solution),
-``arrow_marginals`` of the kept graph, and ``smooth_offline_calib`` of the frames (graph, Gauss-
+``arrow_marginals`` of the kept graph, ``offline._chain_marginals`` (the smoother without the
+calibration: its batch graph at its solution; REF's offline module), and ``smooth_offline_calib`` of the frames (graph, Gauss-
 Newton, marginals); beside them a pure-Python gauge (a 5e6-step loop) per repeat, for the
 machine's speed at the time. Printed: the times, their ratios, and the largest differences of
 the results (relative to each result's largest entry). E.g. the 26 s log of issue 16:
@@ -36,6 +37,7 @@ import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
 CALIBRATED = ("graph/estimators/smoother/calibrated.py",)
 FACTORS = ("graph/estimators/smoother/calib_factors.py",)
 STARTUP = ("graph/estimators/calibration/startup.py",)
+OFFLINE = ("graph/estimators/smoother/offline.py",)
 
 
 def gauge() -> float:
@@ -63,6 +65,17 @@ def problem(mod, frames, config, plan, has_imu, batch=None):
     _, _, key, _, records = batch or mod._batch(frames, config, has_imu, plan.kind)
     state_t = np.array([f.t for f in frames], float)[key >= 0]
     return mod._Problem(frames, config, plan, has_imu, state_t, records)
+
+
+def chain_problem(frames, config, has_imu):
+    """(graph, values, n) of the smoother without the calibration (``offline.smooth_offline``'s
+    batch graph at its Levenberg-Marquardt solution): the input of ``offline._chain_marginals``."""
+    import gtsam
+    from graph.estimators.smoother.factors import batch_graph
+    graph, init, _, n = batch_graph(frames, config, has_imu)
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(100)
+    return graph, gtsam.LevenbergMarquardtOptimizer(graph, init, p).optimize(), n
 
 
 def main(argv=None) -> int:
@@ -100,7 +113,11 @@ def main(argv=None) -> int:
     finally:
         new.arrow_marginals = inner
     g, v, n = kept["gfg"], kept["values"], kept["n"]
+    import graph.estimators.smoother.offline as new_off
+    old_off = gitref.load_module("offline", gitref.source_at(args.ref, OFFLINE)[1])
+    chain = chain_problem(frames, config, flight.has_imu)
     mods = {"old": old, "new": new}
+    offs = {"old": old_off, "new": new_off}
     probs = {k: problem(m, frames, config, plan, flight.has_imu) for k, m in mods.items()}
     batch = new._batch(frames, config, flight.has_imu, plan.kind)
     tasks = {
@@ -108,6 +125,7 @@ def main(argv=None) -> int:
         "_Problem": lambda m: problem(m, frames, config, plan, flight.has_imu, batch).rec.tag_i.size,
         "_Problem.factors": lambda m: probs["old" if m is old else "new"].factors(v, n)[1],
         "arrow_marginals": lambda m: m.arrow_marginals(g, v, n),
+        "_chain_marginals": lambda m: offs["old" if m is old else "new"]._chain_marginals(*chain),
         "smooth_offline_calib": lambda m: m.smooth_offline_calib(frames, config, plan, flight.has_imu),
     }
     best = {(t, k): float("inf") for t in tasks for k in mods}
@@ -131,6 +149,8 @@ def main(argv=None) -> int:
           f"new {outs['_Problem.factors', 'new']!r}")
     print("arrow_marginals, largest difference / largest entry: "
           + ", ".join(f"{nm} {rel(x, y):.1e}" for nm, x, y in zip(("cov9", "cov_c", "cross"), a, b)))
+    print(f"_chain_marginals, largest difference / largest entry: "
+          f"{rel(outs['_chain_marginals', 'old'], outs['_chain_marginals', 'new']):.1e}")
     (to, co), (tn, cn) = outs["smooth_offline_calib", "old"], outs["smooth_offline_calib", "new"]
     print("smooth_offline_calib, largest difference / largest entry: "
           f"position {rel(to.p_world_body, tn.p_world_body):.1e}, velocity {rel(to.v_world, tn.v_world):.1e}, "

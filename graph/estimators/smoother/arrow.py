@@ -57,8 +57,9 @@ def arrow_hessian(gfg, n: int, gdim: int, global_chr: int):
     factors' whitened Jacobians, robust kernels reweighted at the linearisation point, as
     ``f.information()``) in the arrow ordering: ab (30, 15 n) the chain's lower band
     (``ab[i - j, j] = H[i, j]``), Bd (15 n, gdim) = H[chain, c], G (gdim, gdim) = H[c, c]; or
-    None when some key is not a state X/V/B of index < n or c, or the Hessian links states more
-    than one apart."""
+    None when some key is not a state X/V/B of index < n or c (or not of its symbol's size:
+    seen from where the right-hand side's column falls, so a graph whose every right-hand side is
+    zero is refused too), or the Hessian links states more than one apart."""
     cmap = _column_map(gfg.keyVector(), n, gdim, global_chr)
     if cmap is None:
         return None
@@ -69,8 +70,8 @@ def arrow_hessian(gfg, n: int, gdim: int, global_chr: int):
         return None
     r = trip[0].astype(np.int64) - 1
     c = trip[1].astype(np.int64) - 1
-    if np.any(c > ncol):
-        return None
+    if len(c) and c.max() != ncol:
+        return None      # the right-hand side elsewhere: a key of another size than its symbol's
     keep = c < ncol                                  # the last column is the right-hand side
     r, c, v = r[keep], c[keep], trip[2][keep]
     N = SD * n

@@ -11,7 +11,7 @@ from graph.config import Config
 from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.smoother.factors import _state_at, _try_joint_cov
 from graph.estimators.smoother.online import Smoother
-from graph.estimators.smoother.blocks import _SLOT, _inv_spd
+from graph.estimators.smoother.arrow import arrow_hessian, arrow_solve
 from graph.estimators.smoother.factors import batch_graph  # noqa: F401  (offline.batch_graph, as before)
 
 
@@ -28,55 +28,15 @@ def _chain_marginals(graph, values, n: int) -> np.ndarray | None:
     recursion ``Sigma_i = S_i^-1 + G_i Sigma_{i+1} G_i^T``, ``G_i = S_i^-1 H_{i,i+1}``.
     The Hessian is the same one gtsam.Marginals factorises: the graph linearised at values,
     each factor's whitened information (robust kernels reweighted there). Returns None when
-    some factor is not of that shape (then the caller uses gtsam.Marginals).
+    some factor is not of that shape (then the caller uses gtsam.Marginals). Computed by
+    ``smoother.arrow`` (the border of the calibrated smoother's marginals empty): the Hessian
+    from the graph's sparse Jacobian, the forward recursion as one banded Cholesky.
     """
-    gfg = graph.linearize(values)
-    D = np.zeros((n, 15, 15))
-    U = np.zeros((max(n - 1, 0), 15, 15))        # H[i, i+1]
-    loc_cache = {}
-    for j in range(gfg.size()):
-        f = gfg.at(j)
-        if f is None:
-            continue
-        keys = f.keys()
-        parts = []
-        for k in keys:
-            c = loc_cache.get(k)
-            if c is None:
-                sym = gtsam.Symbol(k)
-                slot = _SLOT.get(sym.chr())
-                if slot is None or sym.index() >= n:
-                    return None
-                c = loc_cache[k] = (int(sym.index()), np.arange(slot[0], slot[0] + slot[1]))
-            parts.append(c)
-        s0 = min(c[0] for c in parts)
-        if max(c[0] for c in parts) - s0 > 1:
-            return None
-        loc = np.concatenate([c[1] + 15 * (c[0] - s0) for c in parts])
-        M = np.zeros((30, 30))
-        M[np.ix_(loc, loc)] = f.information()
-        D[s0] += M[:15, :15]
-        if s0 + 1 < n:
-            D[s0 + 1] += M[15:, 15:]
-            U[s0] += M[:15, 15:]
-        elif M[15:].any():
-            return None
-    Sinv = np.empty_like(D)
-    S = D[0]
-    for i in range(n):
-        if i:
-            S = D[i] - U[i - 1].T @ Sinv[i - 1] @ U[i - 1]
-        ok, Sinv[i] = _inv_spd(S)
-        if not ok:
-            return None
-    out = np.empty((n, 9, 9))
-    Sig = Sinv[n - 1]
-    out[n - 1] = Sig[:9, :9]
-    for i in range(n - 2, -1, -1):
-        G = Sinv[i] @ U[i]
-        Sig = Sinv[i] + G @ Sig @ G.T
-        out[i] = Sig[:9, :9]
-    return 0.5 * (out + np.swapaxes(out, 1, 2))
+    hess = arrow_hessian(graph.linearize(values), n, 0, ord("c"))
+    if hess is None:
+        return None
+    out = arrow_solve(*hess)
+    return None if out is None else out[0]
 
 
 def smooth_offline(frames, config: Config | None = None, calib=None, has_imu: bool = True,
