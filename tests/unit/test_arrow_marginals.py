@@ -120,3 +120,14 @@ def test_a_singular_hessian_is_refused():
     g.push_back(_jf(rng, [(C, 0, 1)]))
     g.push_back(_jf(rng, [(V, 1, 3), (B, 2, 6)]))           # B(1) appears in no factor
     assert sc.arrow_marginals(g, _values(1), 3) is None
+
+
+def test_a_key_of_another_size_than_its_symbol_is_refused():
+    """V(i) is 3-dim in the chain: a 6-dim one would shift every column after it."""
+    rng = np.random.default_rng(7)
+    g = gtsam.GaussianFactorGraph()
+    for i in range(2):
+        g.push_back(_jf(rng, [(X, i, 6), (V, i, 6)]))
+        g.push_back(_jf(rng, [(B, i, 6)]))
+    g.push_back(_jf(rng, [(X, 0, 6), (X, 1, 6), (C, 0, 1)]))
+    assert sc.arrow_marginals(g, _values(1), 2) is None
