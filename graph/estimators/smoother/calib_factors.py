@@ -141,8 +141,9 @@ def frame_rows(rec: FrameRecords, T, xi, lay: CalibLayout, T0, c, huber_k: float
         Ac = W @ lay.columns(H_m if lay.mount else None, H_d if twist_offset_column else np.zeros_like(H_d))
         b = -np.einsum("nij,nj->ni", W, e)
         if np.any(both_t):
-            # ti and wi ascending: the shared states in the same order in both
-            o = both_w
+            # each shared state's twist row (in the tag's order: the states ascend in both)
+            sw = np.argsort(wi, kind="stable")
+            o = sw[np.searchsorted(wi, ti[both_t], sorter=sw)]
             groups.append((ti[both_t], np.concatenate((np.zeros_like(tA[both_t]), A0[o]), axis=1),
                            np.concatenate((tA[both_t], A1[o]), axis=1), np.concatenate((tC[both_t], Ac[o]), axis=1),
                            np.concatenate((tb[both_t], b[o]), axis=1), pos[both_t]))
