@@ -40,11 +40,13 @@ STARTUP = ("graph/estimators/calibration/startup.py",)
 OFFLINE = ("graph/estimators/smoother/offline.py",)
 
 
+GAUGE = "s = 0\nfor i in range(5_000_000):\n    s += i\n"
+
+
 def gauge() -> float:
+    """The README's gauge: the loop at module level (globals, as a script runs it)."""
     t = time.perf_counter()
-    s = 0
-    for i in range(5_000_000):
-        s += i
+    exec(GAUGE, {})
     return time.perf_counter() - t
 
 
