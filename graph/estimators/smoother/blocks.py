@@ -1,6 +1,6 @@
-"""The 15-dim state's blocks in a linearised system and the SPD inverse of the O(n) marginals:
-shared by the offline chain's marginals (``smoother.offline``) and the calibrated smoother's
-arrow marginals (``smoother.calibrated``), which the offline smoother dispatches to."""
+"""The 15-dim state's blocks in a linearised system and the SPD inverse of the O(n) marginals
+(``smoother.arrow``: the offline chain's marginals and the calibrated smoother's arrow
+marginals both go through it)."""
 from __future__ import annotations
 
 import numpy as np
