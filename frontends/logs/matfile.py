@@ -11,6 +11,7 @@ import scipy.io
 from frontends.core.errors import FlightError
 from frontends.core.files import check_regular
 from frontends.core.progress import tick
+from frontends.logs.matruns import numeric_run, size_table
 
 MAX_LOAD_BYTES = 16 * 2**30   # refuse own-format files whose arrays claim more than this
 
@@ -77,6 +78,9 @@ _MI_INT8, _MI_INT32, _MI_UINT32, _MI_MATRIX, _MI_COMPRESSED = 1, 5, 6, 14, 15
 _MI_SIZE = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 9: 8, 12: 8, 13: 8}   # numeric element types
 
 
+_MI_SIZES = size_table(_MI_SIZE)                                            # the same, for matruns
+
+
 _MI_TEXT = {16, 17, 18}                                                     # miUTF8/16/32 (char only)
 
 
@@ -85,6 +89,7 @@ _MX_CELL, _MX_STRUCT, _MX_OBJECT, _MX_CHAR, _MX_SPARSE = 1, 2, 3, 4, 5      # 6.
 
 MAX_NESTING = 32            # cells / structs nested deeper than this: refused before scipy recurses into them
 _FIRST_LOOK = (4096, 1 << 20)   # bytes of a compressed variable inflated to read its header (a long one: more)
+_RUN_MIN = 8                # sibling elements left for matruns.numeric_run to be worth its numpy calls
 
 
 class _Skip(Exception):
@@ -281,11 +286,24 @@ def _walk_file(path: Path, bo: str, wanted=None, keep: bool = False, progress=No
             if n * nfields * 8 > end - pos:
                 raise FlightError(f"{path}: {name}: header claims {n} x {nfields} cell/struct elements in "
                                   f"{end - pos} bytes: corrupt file, refused before allocating it")
-            for _ in range(n * nfields):
+            todo, wait, pause = n * nfields, 0, 0
+            while todo:
+                if not wait and todo >= _RUN_MIN and depth < MAX_NESTING:
+                    # the common siblings (small numeric arrays) in one go; the walk goes on from
+                    # the first it is not sure of; where few are common, it is asked less often
+                    k, pos = numeric_run(buf, II, bo, pos, end, todo, _MI_SIZES)
+                    todo -= k
+                    if not todo:
+                        break
+                    pause = 0 if k >= _RUN_MIN else min(2 * pause + 1, 4096)
+                    wait = pause
+                elif wait:
+                    wait -= 1
                 _, typ, nb, _, inline = head(buf, pos, end, name)
                 if typ != _MI_MATRIX or inline:
                     bad(name, f"cell or struct element of type {typ}")
                 pos = matrix(buf, pos + 8, nb, name, depth + 1)
+                todo -= 1
         elif cls != _MX_SPARSE:
             bad(name, f"array class {cls} is not supported")
         if pos < end:
