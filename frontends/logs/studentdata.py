@@ -102,7 +102,15 @@ def _packet_image(img, cam: Camera, where: str):
         mode = "rgb"
     if a.shape != (cam.height_px, cam.width_px):
         raise FlightError(f"{where}: img has shape {a.shape}, the camera is {cam.height_px}x{cam.width_px}")
-    return np.ascontiguousarray(a), mode
+    return _c_order(a), mode
+
+
+def _c_order(a: np.ndarray) -> np.ndarray:
+    """``np.ascontiguousarray(a)``; a 2-D uint8 image in MATLAB's column order (as scipy reads it)
+    transposed by OpenCV, several times faster than numpy's strided copy."""
+    if a.ndim == 2 and a.dtype == np.uint8 and a.flags.f_contiguous and not a.flags.c_contiguous:
+        return cv2.transpose(a.T)
+    return np.ascontiguousarray(a)
 
 
 def read_studentdata(path, truth=None, config: FrontendConfig | None = None, calib_patches=(), *,
@@ -133,49 +141,14 @@ def read_studentdata(path, truth=None, config: FrontendConfig | None = None, cal
     has_rpy, has_img, has_ready = "rpy" in fields, "img" in fields, "is_ready" in fields
     cam, tagmap = calib.camera, calib.tagmap
 
-    file_idx, ts, tag_list, imgs, gyro, acc, rpy = [], [], [], [], [], [], []
-    skipped, dropped_tags, outside_tags, img_modes = [], [], [], set()
-    for k, pk in enumerate(data):
-        where = f"{path}: packet {k} (data({k + 1}))"
-        if not isinstance(pk, scipy.io.matlab.mat_struct):
-            raise FlightError(f"{where}: not a struct")
-        if has_ready:
-            ready = _scalar(pk.is_ready, "is_ready", where)
-            if not np.isfinite(ready):
-                raise FlightError(f"{where}: is_ready is not finite")
-            if not ready:
-                skipped.append((k, "not ready"))
-                continue
-        t = _scalar(pk.t, "t", where)
-        if not np.isfinite(t):
-            raise FlightError(f"{where}: t is not finite")
-        ids, corners = _packet_tags(pk, where)
-        if ids.size:
-            on = tagmap.contains(ids)
-            if not np.all(on):
-                dropped_tags.extend([k, int(i)] for i in ids[~on])
-                ids, corners = ids[on], corners[on]
-            # a tag with a point outside the image cannot have been detected in it: its corners
-            # are broken (and would give a confidently wrong pose), the packet stays
-            inside = cam.in_image(corners.reshape(-1, 2), -IMAGE_MARGIN_PX).reshape(-1, 5).all(axis=1)
-            if not np.all(inside):
-                outside_tags.extend([k, int(i)] for i in ids[~inside])
-                ids, corners = ids[inside], corners[inside]
-        if gyro_field is not None:
-            gyro.append(_vec3(getattr(pk, gyro_field), gyro_field, where, MAX_GYRO))
-            acc.append(_vec3(pk.acc, "acc", where, MAX_ACC))
-        if has_rpy:
-            rpy.append(_vec3(pk.rpy, "rpy", where))
-        if has_img:
-            im, mode = _packet_image(pk.img, cam, where)
-            img_modes.add(mode)
-            imgs.append(im)
-        file_idx.append(k)
-        ts.append(t)
-        tag_list.append(Tags(ids, corners))
+    kind = (path, gyro_field, has_rpy, has_img, has_ready, cam, tagmap)
+    packets = _packets_fast(data, *kind)
+    if packets is None:                   # a quirk the fast path leaves alone: packet by packet
+        packets = _packets(data, *kind)
+    file_idx, ts, tag_list, imgs, gyro, acc, rpy, skipped, dropped_tags, outside_tags, img_modes = packets
     vicon_vars = (mat.get("time"), mat.get("vicon"))
     del mat, data, _mat
-    if not ts:
+    if not len(ts):
         raise FlightError(f"{path}: data: no ready packet ({len(skipped)} packets, all is_ready false)")
 
     t = np.asarray(ts)
@@ -226,6 +199,161 @@ def read_studentdata(path, truth=None, config: FrontendConfig | None = None, cal
         truth=truth_obj, skipped=sorted(skipped), meta=meta,
     )
     return flight
+
+
+def _packets(data, path, gyro_field, has_rpy, has_img, has_ready, cam, tagmap) -> tuple:
+    """The packets of a course log one by one, every quirk handled and the first broken one
+    named: (file_idx, ts, tag_list, imgs, gyro, acc, rpy, skipped, dropped_tags, outside_tags,
+    img_modes) of the ready packets, in file order."""
+    file_idx, ts, tag_list, imgs, gyro, acc, rpy = [], [], [], [], [], [], []
+    skipped, dropped_tags, outside_tags, img_modes = [], [], [], set()
+    for k, pk in enumerate(data):
+        where = f"{path}: packet {k} (data({k + 1}))"
+        if not isinstance(pk, scipy.io.matlab.mat_struct):
+            raise FlightError(f"{where}: not a struct")
+        if has_ready:
+            ready = _scalar(pk.is_ready, "is_ready", where)
+            if not np.isfinite(ready):
+                raise FlightError(f"{where}: is_ready is not finite")
+            if not ready:
+                skipped.append((k, "not ready"))
+                continue
+        t = _scalar(pk.t, "t", where)
+        if not np.isfinite(t):
+            raise FlightError(f"{where}: t is not finite")
+        ids, corners = _packet_tags(pk, where)
+        if ids.size:
+            on = tagmap.contains(ids)
+            if not np.all(on):
+                dropped_tags.extend([k, int(i)] for i in ids[~on])
+                ids, corners = ids[on], corners[on]
+            # a tag with a point outside the image cannot have been detected in it: its corners
+            # are broken (and would give a confidently wrong pose), the packet stays
+            inside = cam.in_image(corners.reshape(-1, 2), -IMAGE_MARGIN_PX).reshape(-1, 5).all(axis=1)
+            if not np.all(inside):
+                outside_tags.extend([k, int(i)] for i in ids[~inside])
+                ids, corners = ids[inside], corners[inside]
+        if gyro_field is not None:
+            gyro.append(_vec3(getattr(pk, gyro_field), gyro_field, where, MAX_GYRO))
+            acc.append(_vec3(pk.acc, "acc", where, MAX_ACC))
+        if has_rpy:
+            rpy.append(_vec3(pk.rpy, "rpy", where))
+        if has_img:
+            im, mode = _packet_image(pk.img, cam, where)
+            img_modes.add(mode)
+            imgs.append(im)
+        file_idx.append(k)
+        ts.append(t)
+        tag_list.append(Tags(ids, corners))
+    return file_idx, ts, tag_list, imgs, gyro, acc, rpy, skipped, dropped_tags, outside_tags, img_modes
+
+
+def _same_kind(vals) -> bool:
+    """All of one Python type, and of one dtype when arrays: ``np.array(vals)`` then converts
+    each value as ``np.asarray(value).astype(float)`` would."""
+    kinds = {(type(v), getattr(v, "dtype", None)) for v in vals}
+    return len(kinds) == 1
+
+
+def _bulk(vals, shape: tuple):
+    """float array (len(vals), *shape) of numeric values all of one kind, each of that shape,
+    else None."""
+    if not vals or not _same_kind(vals):
+        return None
+    try:
+        a = np.array(vals)
+    except (ValueError, TypeError):
+        return None
+    if a.shape != (len(vals), *shape) or a.dtype.kind not in "biuf":
+        return None
+    return a.astype(float)
+
+
+def _packets_fast(data, path, gyro_field, has_rpy, has_img, has_ready, cam, tagmap):
+    """``_packets`` across all packets at once (numpy over the fields), for logs whose fields
+    are all of the common shapes; None when one is not (or is broken): ``_packets`` then goes
+    packet by packet and names the first broken one. The same result, value for value; a
+    broken image is named here, after every other field of every packet passed."""
+    if not all(type(pk) is scipy.io.matlab.mat_struct for pk in data):
+        return None
+    try:
+        if has_ready:
+            ready = _bulk([pk.is_ready for pk in data], ())
+            if ready is None or not np.all(np.isfinite(ready)):
+                return None
+            keep = np.flatnonzero(ready != 0)
+            packets = [data[k] for k in keep]
+        else:
+            keep, packets = np.arange(data.size), list(data)
+        t = _bulk([pk.t for pk in packets], ())
+        if t is None or not np.all(np.isfinite(t)):
+            return None
+        vecs = {}
+        for f, limit in ((gyro_field, MAX_GYRO), ("acc", MAX_ACC), ("rpy", None)):
+            if (f == "rpy" and has_rpy) or (f != "rpy" and gyro_field is not None):
+                v = _bulk([getattr(pk, f) for pk in packets], (3,))
+                if v is None or not np.all(np.isfinite(v)) or (limit is not None and np.any(np.abs(v) > limit)):
+                    return None
+                vecs[f] = v
+        tags = _tags_fast(packets, keep, cam, tagmap)
+        if tags is None:
+            return None
+        imgs_in = [pk.img for pk in packets] if has_img else ()
+    except AttributeError:                # a packet without a field the first one has
+        return None
+    tag_list, dropped_tags, outside_tags = tags
+    imgs, img_modes = [], set()
+    for k, img in zip(keep, imgs_in):
+        im, mode = _packet_image(img, cam, f"{path}: packet {k} (data({k + 1}))")
+        img_modes.add(mode)
+        imgs.append(im)
+    skipped = [(int(k), "not ready") for k in np.flatnonzero(ready == 0)] if has_ready else []
+    gyro = vecs.get(gyro_field, [])
+    return (keep.tolist(), t.tolist(), tag_list, imgs, gyro, vecs.get("acc", []), vecs.get("rpy", []),
+            skipped, dropped_tags, outside_tags, img_modes)
+
+
+def _tags_fast(packets, keep, cam, tagmap):
+    """(tag_list, dropped_tags, outside_tags) of the packets as ``_packets`` makes them, all
+    tags checked at once; None where a packet's id or p0..p4 is not of the common shapes, or is
+    broken."""
+    counts = np.empty(len(packets), np.int64)
+    ids_in, ps_in = [], [[] for _ in TAG_FIELDS]
+    for j, pk in enumerate(packets):
+        a = np.asarray(pk.id)
+        if a.dtype.kind not in "biuf":
+            return None
+        n = counts[j] = a.size
+        for f, col in zip(TAG_FIELDS, ps_in):
+            p = np.asarray(getattr(pk, f))
+            if p.dtype.kind not in "biuf" or (n == 0 and p.size):
+                return None
+            if n:
+                if n == 1 and p.size == 2:
+                    p = p.reshape(2, 1)       # squeeze_me turns 2x1 into a 2-vector
+                if p.shape != (2, n):
+                    return None
+                col.append(p if p.dtype == np.float64 else p.astype(float))
+        if n:
+            ids_in.append(a.ravel() if a.dtype == np.float64 else a.ravel().astype(float))
+    if not ids_in:
+        return [Tags(np.zeros(0, int), np.zeros((0, 5, 2))) for _ in packets], [], []
+    ids = np.concatenate(ids_in)
+    corners = np.stack([np.concatenate(col, axis=1).T for col in ps_in], axis=1)
+    if not (np.all(np.isfinite(ids)) and np.all(ids == np.round(ids)) and np.all(np.isfinite(corners))):
+        return None
+    ids = ids.astype(int)
+    on = tagmap.contains(ids)
+    inside = cam.in_image(corners.reshape(-1, 2), -IMAGE_MARGIN_PX).reshape(-1, 5).all(axis=1)
+    of = np.repeat(keep, counts)              # the file index of each tag
+    dropped = [[int(k), int(i)] for k, i in zip(of[~on], ids[~on])]
+    outside = [[int(k), int(i)] for k, i in zip(of[on & ~inside], ids[on & ~inside])]
+    used = on & inside
+    kept = np.bincount(np.repeat(np.arange(len(packets)), counts)[used], minlength=len(packets))
+    ends = np.cumsum(kept)
+    starts = ends - kept
+    ids, corners = ids[used], corners[used]
+    return [Tags(ids[a:b], corners[a:b]) for a, b in zip(starts.tolist(), ends.tolist())], dropped, outside
 
 
 def _accel_to_mps2(acc: np.ndarray, cfg: FrontendConfig, source: str):

@@ -26,3 +26,28 @@ def assert_same_packets(a, b, *, accel_rtol: float = 0.0, images: bool = True) -
             if x is not None:
                 np.testing.assert_array_equal(x, y)
     assert a.skipped == b.skipped
+
+
+def assert_identical(a, b, where: str = "flight") -> None:
+    """Everything of two flights (or any of their parts) the same: every dataclass field, list,
+    dict and array -- arrays in dtype, shape and value (NaN equal to NaN), C-ordered where the
+    first is."""
+    import dataclasses
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        assert type(a) is type(b), where
+        for f in dataclasses.fields(a):
+            assert_identical(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape, where
+        assert not a.flags.c_contiguous or b.flags.c_contiguous, where
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    elif isinstance(a, (list, tuple)):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_identical(x, y, f"{where}[{i}]")
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and list(a) == list(b), where
+        for k in a:
+            assert_identical(a[k], b[k], f"{where}[{k!r}]")
+    else:
+        assert type(a) is type(b) and (a == b or (a != a and b != b)), f"{where}: {a!r} != {b!r}"
