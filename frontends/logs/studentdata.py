@@ -98,7 +98,13 @@ def _packet_image(img, cam: Camera, where: str):
         else:
             raise FlightError(f"{where}: img has dtype {a.dtype} with values outside 0..255")
     if a.ndim == 3 and a.shape[2] in (3, 4):
-        a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY if a.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)
+        code = cv2.COLOR_RGB2GRAY if a.shape[2] == 3 else cv2.COLOR_RGBA2GRAY
+        if a.flags.f_contiguous and not a.flags.c_contiguous:
+            # MATLAB's order (as scipy reads it): the gray of the transposed image, transposed
+            # back -- the same pixels (the conversion is per pixel), without numpy's strided copy
+            a = cv2.transpose(cv2.cvtColor(cv2.merge(list(a.T)), code))
+        else:
+            a = cv2.cvtColor(np.ascontiguousarray(a), code)
         mode = "rgb"
     if a.shape != (cam.height_px, cam.width_px):
         raise FlightError(f"{where}: img has shape {a.shape}, the camera is {cam.height_px}x{cam.width_px}")

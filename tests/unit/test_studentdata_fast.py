@@ -138,3 +138,23 @@ def test_a_broken_image_is_named_as_before(with_images, tmp_path, monkeypatch, i
     fast, slow, _ = _read_both(p, monkeypatch)
     assert isinstance(slow, str) and "packet 2 (data(3)): img" in slow
     assert fast == slow
+
+
+@pytest.mark.parametrize("channels", [3, 4])
+def test_images_in_matlab_order_convert_as_numpy_would(channels):
+    """scipy gives MATLAB's column order; the reader's OpenCV transposes give what converting a
+    C-ordered copy gives, gray and RGB(A), integer and float."""
+    rng = np.random.default_rng(channels)
+    cam = studentdata.Camera()
+    h, w = cam.height_px, cam.width_px
+    rgb = np.asfortranarray(rng.integers(0, 256, (h, w, channels), dtype=np.uint8))
+    code = studentdata.cv2.COLOR_RGB2GRAY if channels == 3 else studentdata.cv2.COLOR_RGBA2GRAY
+    want = studentdata.cv2.cvtColor(np.ascontiguousarray(rgb), code)
+    for img in (rgb, np.asfortranarray(rgb / 255.0)):
+        got, mode = studentdata._packet_image(img, cam, "x")
+        assert mode == "rgb" and got.flags.c_contiguous and got.dtype == np.uint8
+        np.testing.assert_array_equal(got, want)
+    gray = np.asfortranarray(rng.integers(0, 256, (h, w), dtype=np.uint8))
+    got, mode = studentdata._packet_image(gray, cam, "x")
+    assert mode == "gray" and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, gray)
