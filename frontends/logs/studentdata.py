@@ -304,13 +304,19 @@ def _packets_fast(data, path, gyro_field, has_rpy, has_img, has_ready, cam, tagm
         tags = _tags_fast(packets, keep, cam, tagmap)
         if tags is None:
             return None
-        imgs_in = [pk.img for pk in packets] if has_img else ()
+        if has_img:
+            for pk in packets:
+                pk.img                        # noqa: B018  (every packet has one: else the loop's error)
     except AttributeError:                # a packet without a field the first one has
         return None
     tag_list, dropped_tags, outside_tags = tags
     imgs, img_modes = [], set()
-    for k, img in zip(keep, imgs_in):
+    for k, pk in zip(keep, packets) if has_img else ():
+        # each packet's image (MATLAB's order) let go once its C-ordered copy is made: the next
+        # copy reuses its memory (warm pages, and one copy of the images at the peak, not two)
+        img, pk.img = pk.img, None
         im, mode = _packet_image(img, cam, f"{path}: packet {k} (data({k + 1}))")
+        del img
         img_modes.add(mode)
         imgs.append(im)
     skipped = [(int(k), "not ready") for k in np.flatnonzero(ready == 0)] if has_ready else []
