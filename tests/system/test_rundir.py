@@ -232,7 +232,9 @@ def test_interleaved_runs_and_sigterm_always_show_one_whole_run(tmp_path_factory
     rcs = {k: p.wait() for k, p in procs.items()}
     outs = {k: p.stdout.read() for k, p in procs.items()}
     for k, rc in rcs.items():      # -15: killed while Python starts (before the handler) or shuts down
-        assert rc in (0, 1, 143) or (rc == -signal.SIGTERM and (not outs[k] or "committed" in outs[k])), (rcs, outs)
+        # (after its last word: committed, or refused because the other run held the folder)
+        assert rc in (0, 1, 143) or (rc == -signal.SIGTERM and (not outs[k] or "committed" in outs[k]
+                                                                or outs[k].startswith("refused"))), (rcs, outs)
     committed = [k for k in ("a", "b") if "committed" in outs[k]]
     final = shown(out)
     if committed:
