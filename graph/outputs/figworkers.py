@@ -23,6 +23,8 @@ import multiprocessing as mp
 
 __all__ = ["FigureWorkers", "draw_here"]
 
+NICE = 10          # the workers' niceness, added to the main process's
+
 
 def draw_here(jobs) -> dict:
     from graph.outputs import plots
@@ -32,6 +34,11 @@ def draw_here(jobs) -> dict:
 def _serve(conn) -> None:
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)          # the main process reports Ctrl-C
+    import os
+    # below the main process and the frontends' process: a worker's start-up (matplotlib's
+    # import, its caches warmed: ~1 s of CPU) takes the cores they leave idle, not theirs
+    # (the 26 s log: 5.2 -> 5.0 s a run, interleaved)
+    os.nice(NICE)
     from graph.outputs import plots
     fig = plots.new_figure(figsize=(2, 2))                # fonts, text and Agg caches warm
     ax = fig.subplots()
