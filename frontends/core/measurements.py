@@ -56,7 +56,7 @@ class TagPose:
     def __post_init__(self):
         object.__setattr__(self, "T_world_body", _check("TagPose.T_world_body", self.T_world_body, (4, 4)))
         object.__setattr__(self, "cov", _check("TagPose.cov", self.cov, (6, 6), spd=True))
-        object.__setattr__(self, "tag_ids", tuple(int(i) for i in self.tag_ids))
+        object.__setattr__(self, "tag_ids", tuple(map(int, self.tag_ids)))
 
 
 @dataclass(frozen=True, eq=False)

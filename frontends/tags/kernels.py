@@ -84,8 +84,8 @@ def _dlt(srcT: np.ndarray, neg_dstT: np.ndarray):
          [ikd * g10 + cd1 * g20, ikd * g11 + cd1 * g21, ikd * g12 + cd1 * g22],
          [g20, g21, g22]]
     (dxx, dxy, _, _), (_, dyy, _, _), (_, _, sxx, sxy), (_, _, _, syy) = (P @ P.T).tolist()
-    cond = float(w[1]) / max(float(w[-1]), 1e-300)
-    return H, min(cond, _flatness2(sxx, sxy, syy), _flatness2(dxx, dxy, dyy))
+    _, w1, _, _, _, _, _, _, w8 = w.tolist()
+    return H, min(w1 / max(w8, 1e-300), _flatness2(sxx, sxy, syy), _flatness2(dxx, dxy, dyy))
 
 
 def dlt(src, dst):
@@ -252,19 +252,37 @@ def _jacobian_map(R_cb, t_cb, fx: float, fy: float) -> np.ndarray:
     return W
 
 
+_CAMERAS: dict = {}
+
+
+def _camera(R_cb, t_cb, fx: float, fy: float):
+    """``(Tcb, Tbc, W)`` of the camera at T_cam_body = (R_cb, t_cb): the 12-tuples of T_cam_body
+    and T_body_cam and ``_jacobian_map``. Cached by the identity of the two arrays (the tag pose
+    passes the same arrays, its per-calibration constants, every frame; like those constants,
+    arrays given here are not to be modified in place): the entry holds them, so their ids are
+    not reused while it is cached. Costs a dict look-up instead of ~10 small numpy calls."""
+    key = (id(R_cb), id(t_cb), fx, fy)
+    entry = _CAMERAS.get(key)
+    if entry is None or entry[0] is not R_cb or entry[1] is not t_cb:
+        if len(_CAMERAS) >= 16:
+            _CAMERAS.clear()
+        Tcb = _rigid(R_cb, t_cb)
+        entry = _CAMERAS[key] = (R_cb, t_cb, (Tcb, _inverse(Tcb), _jacobian_map(R_cb, t_cb, fx, fy)))
+    return entry[2]
+
+
 def _frame(X, xy):
     """What ``_evaluate`` needs of one point set: the homogeneous world points as columns
     (4, N), the (14, N) buffer -- rows ``[-x_meas, -y_meas | x, y, 1, 1/z | x x, x y, x, x/z,
     y x, y y, y, y/z]``, the first two written here, the others by every evaluation -- and the
     views of it each evaluation writes or reads (made once: a view costs about a third of a
     small array operation)."""
-    n = len(X)
-    XhT = np.ones((4, n))
-    XhT[:3] = X.T
-    B = np.empty((14, n))
-    B[:2] = xy.T
-    np.negative(B[:2], out=B[:2])
-    return XhT, B[2:6], B[2:4, None], B[None, 2:6], B[6:].reshape(2, 4, -1), B.T
+    buf = np.empty((18, len(X)))        # [X^T; 1] (4, N) above the (14, N) buffer: one allocation
+    buf[:3] = X.T
+    buf[3] = 1.0
+    B = buf[4:]
+    np.negative(xy.T, out=B[:2])
+    return buf[:4], B[2:6], B[2:4, None], B[None, 2:6], B[6:].reshape(2, 4, -1), B.T
 
 
 def _evaluate(T_cam_world, F, W):
@@ -281,8 +299,54 @@ def _evaluate(T_cam_world, F, W):
 
 
 def _residual_of(E, delta):
-    """The residual (2N,) that ``_gauss_newton`` leaves: ``r`` of E, moved by ``J delta``."""
-    return -E[:, 6] if delta is None else E[:, :6] @ delta[:, 0] - E[:, 6]
+    """The residual (2N,) that ``_gauss_newton`` leaves: ``r`` of E, moved by ``J delta``
+    (delta: the last step as a list of 6 floats, or None): ``E @ [delta, -1]``, one product."""
+    return -E[:, 6] if delta is None else E @ np.array(delta + [-1.0])
+
+
+def _cam_world(T: tuple, Tbc: tuple) -> np.ndarray:
+    """``inv(T @ Tbc)`` as a 4x4 array: T_cam_world of the body pose T, the camera at Tbc
+    (12-tuples; ``_rigid_array(_inverse(_compose(T, Tbc)))`` in one call, the same arithmetic)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22, a0, a1, a2 = T
+    b00, b01, b02, b10, b11, b12, b20, b21, b22, b0, b1, b2 = Tbc
+    r00, r01, r02 = a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, \
+        a00 * b02 + a01 * b12 + a02 * b22
+    r10, r11, r12 = a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, \
+        a10 * b02 + a11 * b12 + a12 * b22
+    r20, r21, r22 = a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, \
+        a20 * b02 + a21 * b12 + a22 * b22
+    p0 = a00 * b0 + a01 * b1 + a02 * b2 + a0
+    p1 = a10 * b0 + a11 * b1 + a12 * b2 + a1
+    p2 = a20 * b0 + a21 * b1 + a22 * b2 + a2
+    return np.array((r00, r10, r20, -(r00 * p0 + r10 * p1 + r20 * p2),
+                     r01, r11, r21, -(r01 * p0 + r11 * p1 + r21 * p2),
+                     r02, r12, r22, -(r02 * p0 + r12 * p1 + r22 * p2),
+                     0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+
+
+def _step(T: tuple, d0, d1, d2, d3, d4, d5) -> tuple:
+    """``T @ [Exp(dtheta), drho]`` (``_compose(T, _increment(...))`` in one call, the same
+    arithmetic)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22, a0, a1, a2 = T
+    theta = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if theta < 2.220446049250313e-16:
+        b00 = b11 = b22 = 1.0
+        b01 = b02 = b10 = b12 = b20 = b21 = 0.0
+    else:
+        c, s = math.cos(theta), math.sin(theta)
+        c1, it = 1.0 - c, 1.0 / theta
+        x, y, z = d0 * it, d1 * it, d2 * it
+        b00, b01, b02 = c + c1 * x * x, c1 * x * y - s * z, c1 * x * z + s * y
+        b10, b11, b12 = c1 * x * y + s * z, c + c1 * y * y, c1 * y * z - s * x
+        b20, b21, b22 = c1 * x * z - s * y, c1 * y * z + s * x, c + c1 * z * z
+    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21,
+            a00 * b02 + a01 * b12 + a02 * b22,
+            a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21,
+            a10 * b02 + a11 * b12 + a12 * b22,
+            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21,
+            a20 * b02 + a21 * b12 + a22 * b22,
+            a00 * d3 + a01 * d4 + a02 * d5 + a0, a10 * d3 + a11 * d4 + a12 * d5 + a1,
+            a20 * d3 + a21 * d4 + a22 * d5 + a2)
 
 
 def _gauss_newton(T, Tbc, F, W, max_iters, tol):
@@ -291,27 +355,25 @@ def _gauss_newton(T, Tbc, F, W, max_iters, tol):
     is halved, up to 6 times, else the loop ends; a step below tol (rad, m) is the last:
     applied without a new evaluation (the residual is then moved by its linear prediction).
     Returns ``(T, E, G, delta)``: E and G as evaluated last (J there is the covariance's), the
-    residual at T ``_residual_of(E, delta)``."""
-    E, G, _ = _evaluate(_rigid_array(_inverse(_compose(T, Tbc))), F, W)
+    residual at T ``_residual_of(E, delta)`` (delta: that last step, a list, or None)."""
+    E, G, _ = _evaluate(_cam_world(T, Tbc), F, W)
     cost = G[6, 6]
     tol2 = tol * tol
     for _ in range(max_iters):
         ok, delta = cv2.solve(G[:6, :6], G[:6, 6:7], flags=cv2.DECOMP_CHOLESKY)
         if not ok:
             break
-        d = delta.ravel().tolist()
-        d0, d1, d2, d3, d4, d5 = d
+        (d0,), (d1,), (d2,), (d3,), (d4,), (d5,) = delta.tolist()
         last = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5 < tol2
         for _ in range(6):
-            Tn = _compose(T, _increment(*d))
+            Tn = _step(T, d0, d1, d2, d3, d4, d5)
             if last:
-                return Tn, E, G, delta
-            En, Gn, zn = _evaluate(_rigid_array(_inverse(_compose(Tn, Tbc))), F, W)
+                return Tn, E, G, [d0, d1, d2, d3, d4, d5]
+            En, Gn, zn = _evaluate(_cam_world(Tn, Tbc), F, W)
             cn = Gn[6, 6]
             if cn <= cost * (1 + 1e-12) + 1e-300 and np.minimum.reduce(zn) > 0:   # NaN: False
                 break
-            delta = 0.5 * delta
-            d = [0.5 * v for v in d]
+            d0, d1, d2, d3, d4, d5 = 0.5 * d0, 0.5 * d1, 0.5 * d2, 0.5 * d3, 0.5 * d4, 0.5 * d5
         else:
             break
         T, E, G, cost = Tn, En, Gn, cn
@@ -370,12 +432,11 @@ def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
     _, Rl, p, ok = _pose(H, XhT.T)
     if not ok:
         return 2, np.eye(4), np.empty(2 * n), np.zeros((6, 6)), np.nan
-    Tcb = _rigid(R_cb, t_cb)
+    Tcb, Tbc, W = _camera(R_cb, t_cb, float(fx), float(fy))
     T_cam_world = tuple(Rl[0] + Rl[1] + Rl[2] + p)
     T = _compose(_inverse(T_cam_world), Tcb)                # T_world_body
-    W = _jacobian_map(R_cb, t_cb, float(fx), float(fy))
     if refine:
-        T, E, G, delta = _gauss_newton(T, _inverse(Tcb), F, W, max_iters, tol)
+        T, E, G, delta = _gauss_newton(T, Tbc, F, W, max_iters, tol)
     else:
         (E, G, _), delta = _evaluate(_rigid_array(T_cam_world), F, W), None
     r = _residual_of(E, delta)

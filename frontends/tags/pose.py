@@ -216,7 +216,7 @@ class _Constants:
     """What every frame of one calibration shares (``_constants``)."""
 
     __slots__ = ("calib", "X_centre", "X_corners", "lo", "hi", "holes", "fx", "fy", "focal", "T_body_cam",
-                 "T_cam_body", "R_cb", "t_cb")
+                 "T_cam_body", "R_cb", "t_cb", "to_normalized")
 
     def __init__(self, calib):
         self.calib = calib                        # keeps id(calib) from being reused while cached
@@ -233,6 +233,10 @@ class _Constants:
         self.T_body_cam = calib.T_body_cam
         self.T_cam_body = inv_T(calib.T_body_cam)
         self.R_cb, self.t_cb = _cam_body(calib.T_body_cam)
+        # pixels -> normalised coordinates without distortion: px @ A + c, Camera.normalize's
+        # own arithmetic (K^-1 as it holds it), without its call and checks every frame
+        self.to_normalized = None if cam.has_distortion else (
+            np.ascontiguousarray(cam.K_inv[:2, :2].T), cam.K_inv[:2, 2].copy())
 
 
 _CONSTANTS: dict = {}
@@ -323,7 +327,11 @@ def estimate_tag_pose(t: float, ids, corners_px, calib, cfg: TagPoseConfig = Tag
         return None, _why("fewer than 4 finite points", f"{n_pts}")
     if n_tags < cfg.min_tags:
         return None, _why("fewer tags than min_tags", f"{n_tags} < {cfg.min_tags}")
-    xy = calib.camera.normalize(px_f)
+    if C.to_normalized is None:
+        xy = calib.camera.normalize(px_f)
+    else:
+        xy = px_f @ C.to_normalized[0]
+        xy += C.to_normalized[1]
 
     def fit(mask):
         """DLT + refinement on the points of `mask` -> (T_world_body, r (2N,), J^T J, ssr) or a

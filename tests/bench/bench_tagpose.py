@@ -2,13 +2,16 @@
 
 Not collected by pytest (no test_ prefix). Run from the repository root:
 
-    python tests/bench/bench_tagpose.py [flight.npz] [--repeats 5] [--ref HEAD]
+    python tests/bench/bench_tagpose.py [flight] [--repeats 5] [--ref HEAD] [--rounds 1]
 
-The reference is the tag pose module at git revision REF (--ref, default HEAD; once this tree is
-committed, pass the commit before it: ``frontends/tags/pose.py``, or ``frontends/tagpose.py``
-before issue 13) written to a temporary file and imported as a module of the package (its
-imports resolve to this tree's frontends: tests/bench/gitref.py), with REF's TagPose (from
-REF's measurements module: building the measurement is part of the cost). Both
+flight: any log ``frontends.logs.read_flight`` reads that has tag corners (s26.mat, a saved
+.npz, ...). The reference is the tag pose module at git revision REF (--ref, default HEAD; once
+this tree is committed, pass the commit before it: ``frontends/tags/pose.py``, or
+``frontends/tagpose.py`` before issue 13) written to a temporary file and imported as a module
+of the package (its imports resolve to this tree's frontends: tests/bench/gitref.py), with REF's
+TagPose (from REF's measurements module: building the measurement is part of the cost) and, on
+the numpy kernels (the default), REF's numpy kernels (``frontends/tags/kernels.py`` and the
+measurement checks of ``frontends/core/kernels.py``, where REF has them). Both
 implementations run on every frame of the flight, interleaved frame by frame (old, new, old, ...
 with the order alternating), so load from other processes hits both alike; the per-frame time of
 each is its best over ``--repeats`` passes. Three more cases run the same way on at most 500
@@ -17,7 +20,9 @@ frames and two passes, and are compared on all frames: one wrong id per frame wi
 corners only (use_centre=False). Printed: median / p90 per frame (ms), their ratio (and, for
 the flight as given, the new one timed alone, without the old one's calls in between), and the
 largest difference of pose (pose_error, rad / m), covariance (relative to its largest entry) and
-reprojection RMSE, and how many reason strings or kept id sets differ.
+reprojection RMSE, and how many reason strings or kept id sets differ. ``--rounds N`` repeats
+the timing of the flight as given N times, each with a pure-Python gauge (a 5e6-step loop, the
+README's: the machine's speed swings 2x within minutes), and skips the other cases.
 Without a flight file, a 20 s simulated figure eight is made (frontends.sim.simulate).
 """
 from __future__ import annotations
@@ -26,6 +31,7 @@ import argparse
 import dataclasses
 import sys
 import time
+import types
 from pathlib import Path
 
 import cv2
@@ -34,6 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from frontends.core import backend  # noqa: E402
 from frontends.core.geometry import pose_error  # noqa: E402
 from frontends.tags import pose as new  # noqa: E402
 from graph.config import Config  # noqa: E402
@@ -41,21 +48,49 @@ from graph.config import Config  # noqa: E402
 import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
 
 
+GAUGE = "s = 0\nfor i in range(5_000_000):\n    s += i\n"
+
+
+def gauge() -> float:
+    """The README's gauge: a pure-Python loop at module level (s)."""
+    t = time.perf_counter()
+    exec(GAUGE, {})
+    return time.perf_counter() - t
+
+
+def _numpy_kernels_at(rev, path):
+    """REF's numpy kernels module at ``path`` as a namespace of its ``__all__``, or None when
+    REF has no such file (before the kernels were split: REF then runs this tree's)."""
+    try:
+        _, text = gitref.source_at(rev, (path,))
+    except SystemExit:
+        return None
+    mod = gitref.load_module(path.replace("/", "_")[:-3], text)
+    return types.SimpleNamespace(**{k: getattr(mod, k) for k in mod.__all__})
+
+
 def load_reference(rev="HEAD"):
     """The tag pose module at git revision rev, imported as frontends._tagpose_ref, with the
-    TagPose of the measurements module at rev (its validation is part of the cost)."""
+    TagPose of the measurements module at rev (its validation is part of the cost); on the
+    numpy kernels, both with rev's numpy kernels."""
     mods = {}
     for name, paths in (("measurements", ("frontends/core/measurements.py", "frontends/measurements.py")),
                         ("tagpose", ("frontends/tags/pose.py", "frontends/tagpose.py"))):   # since issue 13; before
         mods[name] = gitref.load_module(name, gitref.source_at(rev, paths)[1])
     mods["tagpose"].TagPose = mods["measurements"].TagPose
+    if backend.active() == "numpy":
+        for mod, path in ((mods["tagpose"], "frontends/tags/kernels.py"),
+                          (mods["measurements"], "frontends/core/kernels.py")):
+            ns = _numpy_kernels_at(rev, path)
+            if ns is not None and hasattr(mod, "kernels"):
+                mod.kernels = ns
     return mods["tagpose"]
 
 
 def load_frames(path):
     if path:
-        from frontends.logs.npz import load_flight
-        fl = load_flight(path)
+        from frontends.logs import read_flight
+        fl = read_flight(path)
     else:
         from frontends.sim import trajectory
         from frontends.sim.simulate import SimOptions, simulate
@@ -132,6 +167,8 @@ def main():
     ap.add_argument("flight", nargs="?", default=default, help="a flight with given corners")
     ap.add_argument("--repeats", type=int, default=5, help="timed passes (best of them per frame)")
     ap.add_argument("--ref", default="HEAD", help="git revision of the reference implementation")
+    ap.add_argument("--rounds", type=int, default=0,
+                    help="time the flight as given this many times, each with the gauge; no other cases")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     ref = load_reference(args.ref)
@@ -146,7 +183,20 @@ def main():
         "corners only": (frames, dataclasses.replace(cfg, use_centre=False)),
     }
     n_tags = np.mean([len(f[1]) for f in frames])
-    print(f"{len(frames)} frames, {n_tags:.1f} tags per frame ({args.flight or 'simulated'})")
+    print(f"{len(frames)} frames, {n_tags:.1f} tags per frame ({args.flight or 'simulated'}); "
+          f"{backend.active()} kernels; ref {args.ref}")
+    if args.rounds:
+        for k in range(args.rounds):
+            g = gauge()
+            best = timed(frames, calib, cfg, args.repeats) * 1e3
+            mean, med = best.mean(axis=1), np.median(best, axis=1)
+            print(f"round {k + 1}: gauge {g:.3f} s; ms per frame (mean of the per-frame bests) "
+                  f"old {mean[0]:.4f}  new {mean[1]:.4f}  ratio {mean[0] / mean[1]:.3f}; "
+                  f"median old {med[0]:.4f}  new {med[1]:.4f}")
+        d = compare(frames, calib, cfg)
+        print(f"max diff: rotation {d['rot']:.2e} rad, position {d['pos']:.2e} m, cov {d['cov']:.2e}, "
+              f"rmse {d['rmse']:.2e} px; {d['n']} poses, {d['reasons']} reason / {d['ids']} id-set mismatches")
+        return
     for name, (fr, c) in cases.items():
         sub = fr if name == "given corners" else fr[::max(1, len(fr) // 500)]
         best = timed(sub, calib, c, args.repeats if name == "given corners" else 2) * 1e3
