@@ -14,10 +14,13 @@ overheads are a fraction of numpy.linalg's at these sizes.
 from __future__ import annotations
 
 import math
+import threading
 
 import cv2
 import numpy as np
 from scipy.linalg import lapack
+
+from frontends.tags.rigid12 import cam_world, compose, increment, inverse, rigid, rigid_array, step
 
 __all__ = ["dlt", "pose_from_h", "so3_exp", "reproject", "gauss_newton", "tag_fit"]
 
@@ -27,20 +30,60 @@ _SQRT2 = math.sqrt(2.0)
 # ----------------------------------------------------------------------------------------------
 # DLT and pose from H
 
-_DLT_TEMPLATES: dict = {}
+class _Workspace:
+    """The buffers of one fit of n points and the views of them each step reads or writes, made
+    once per point count and thread (``_workspace``): a view costs about a third of a small
+    array operation, an allocation about one. Nothing a kernel returns is one of them.
 
+    ``buf`` (18, n) rows: ``[X, Y, Z, 1 | -x_meas, -y_meas | x, y, 1, 1/z | x x, x y, x, x/z,
+    y x, y y, y, y/z]``: the homogeneous world points, then ``_evaluate``'s 14 (``B``: the last
+    12 written by every evaluation); rows 0:2 and 4:6, s and -d of the DLT (s the plane, d the
+    image points), are its input. A (9, n) buffer's rows
+    ``[1, 0, 0, 1, -dx, -dy, sx, sy, 1]`` (viewed as ``P``, ``L``, ``S``) hold the DLT's
+    normalised points."""
 
-def _dlt_buffers(n: int):
-    """Per point count n: a fresh (9, n) buffer with the constant rows of ``_dlt`` filled in,
-    ``1 / n`` as an (n, 1) column and ones (n,) (sums as products: no reduction wrappers)."""
-    entry = _DLT_TEMPLATES.get(n)
-    if entry is None:
-        if len(_DLT_TEMPLATES) > 64:
-            _DLT_TEMPLATES.clear()
+    __slots__ = ("buf", "X", "neg_xy", "XhT", "Xh", "xy1z", "xy", "v", "products", "BT", "E", "ET",
+                 "src", "neg_dst", "P", "P_x", "P_y", "PT", "hyp", "L", "S", "At4", "At", "AtT", "mean_w",
+                 "ones")
+
+    def __init__(self, n: int):
+        buf = self.buf = np.empty((18, n))
+        buf[3] = 1.0
+        self.X, self.neg_xy, self.XhT = buf[0:3], buf[4:6], buf[0:4]
+        self.Xh = self.XhT.T
+        B = buf[4:]
+        self.xy1z, self.xy, self.v = B[2:6], B[2:4, None], B[None, 2:6]
+        self.products, self.BT = B[6:].reshape(2, 4, n), B.T
+        E = np.empty((2, n, 14))                            # two: the accepted and the trial
+        self.E = (E[0].reshape(2 * n, 7), E[1].reshape(2 * n, 7))
+        self.ET = (self.E[0].T, self.E[1].T)
         R = np.zeros((9, n))
         R[0] = R[3] = R[8] = 1.0
-        entry = _DLT_TEMPLATES[n] = (R, np.full((n, 1), 1.0 / n), np.ones(n))
-    return entry[0].copy(), entry[1], entry[2]
+        self.src, self.neg_dst = buf[0:2], buf[4:6]
+        self.P = R[4:8]                                     # [-dx, -dy, sx, sy], normalised
+        self.P_x, self.P_y, self.PT = self.P[0::2], self.P[1::2], self.P.T
+        self.hyp = np.empty((2, n))
+        self.L, self.S = R[:6].reshape(3, 1, 2, n), R[6:].reshape(1, 3, 1, n)
+        self.At4 = np.empty((3, 3, 2, n))
+        self.At = self.At4.reshape(9, 2 * n)
+        self.AtT = self.At.T
+        self.mean_w, self.ones = np.full((n, 1), 1.0 / n), np.ones(n)
+
+
+_TLS = threading.local()
+
+
+def _workspace(n: int) -> _Workspace:
+    """The calling thread's workspace for n points (threads never share one)."""
+    try:
+        return _TLS.spaces[n]
+    except AttributeError:
+        _TLS.spaces = {}
+    except KeyError:
+        if len(_TLS.spaces) >= 64:
+            _TLS.spaces.clear()
+    ws = _TLS.spaces[n] = _Workspace(n)
+    return ws
 
 
 def _flatness2(sxx: float, sxy: float, syy: float) -> float:
@@ -50,25 +93,24 @@ def _flatness2(sxx: float, sxy: float, syy: float) -> float:
     return (half_tr - disc) / max(half_tr + disc, 1e-300)
 
 
-def _dlt(srcT: np.ndarray, neg_dstT: np.ndarray):
-    """``dlt`` of the points as rows: srcT (2, N), neg_dstT (2, N) the NEGATED destination
-    points (the layout of ``_evaluate``'s buffer). Returns ``(H as nested lists (3 x 3), or None
-    if LAPACK failed, quality)``. One buffer holds ``L = [[1, 0], [0, 1], [-dx, -dy]]`` and
-    ``s~ = [sx, sy, 1]`` of every point (normalised in place), so the transposed 2N x 9 system,
-    rows ``L[a, r] s~[b]``, is one broadcast product (x rows of all points, then y rows)."""
-    n = srcT.shape[1]
-    R, mean_w, ones = _dlt_buffers(n)                      # rows [1, 0, 0, 1, -dx, -dy, sx, sy, 1]
-    R[4:6] = neg_dstT
-    R[6:8] = srcT
-    P = R[4:8]
-    c = P @ mean_w                                          # centroids (-d, s), (4, 1)
+def _dlt(ws: _Workspace):
+    """``dlt`` of the points in ``ws.src`` and ``ws.neg_dst`` (2, N): the source and the NEGATED
+    destination points as rows. Returns ``(H as nested lists (3 x 3), or None if LAPACK failed,
+    quality)``. ``ws.R`` holds ``L = [[1, 0], [0, 1], [-dx, -dy]]`` and ``s~ = [sx, sy, 1]`` of
+    every point (normalised), so the transposed 2N x 9 system, rows ``L[a, r] s~[b]``, is one
+    broadcast product (x rows of all points, then y rows)."""
+    n = ws.P.shape[1]
+    P = ws.P
+    P[:2] = ws.neg_dst
+    P[2:] = ws.src
+    c = P @ ws.mean_w                                       # centroids (-d, s), (4, 1)
     P -= c
-    rd, rs = (np.hypot(P[0::2], P[1::2]) @ ones).tolist()  # sums of distances to them
+    rd, rs = (np.hypot(ws.P_x, ws.P_y, out=ws.hyp) @ ws.ones).tolist()   # sums of distances to them
     ks = _SQRT2 * n / max(rs, 1e-300)
     kd = _SQRT2 * n / max(rd, 1e-300)
     P *= np.array(((kd,), (kd,), (ks,), (ks,)))
-    At = (R[:6].reshape(3, 1, 2, n) * R[6:].reshape(1, 3, 1, n)).reshape(9, 2 * n)
-    AtA = At @ At.T
+    np.multiply(ws.L, ws.S, out=ws.At4)
+    AtA = ws.At @ ws.AtT
     w, V, info = lapack.dsyevd(AtA.T, lower=0, overwrite_a=1)   # F-order view: in place
     if info != 0:
         return None, 0.0
@@ -83,7 +125,7 @@ def _dlt(srcT: np.ndarray, neg_dstT: np.ndarray):
     H = [[ikd * g00 + cd0 * g20, ikd * g01 + cd0 * g21, ikd * g02 + cd0 * g22],
          [ikd * g10 + cd1 * g20, ikd * g11 + cd1 * g21, ikd * g12 + cd1 * g22],
          [g20, g21, g22]]
-    (dxx, dxy, _, _), (_, dyy, _, _), (_, _, sxx, sxy), (_, _, _, syy) = (P @ P.T).tolist()
+    (dxx, dxy, _, _), (_, dyy, _, _), (_, _, sxx, sxy), (_, _, _, syy) = (P @ ws.PT).tolist()
     _, w1, _, _, _, _, _, _, w8 = w.tolist()
     return H, min(w1 / max(w8, 1e-300), _flatness2(sxx, sxy, syy), _flatness2(dxx, dxy, dyy))
 
@@ -93,7 +135,11 @@ def dlt(src, dst):
     normalisation; h is the eigenvector of the smallest eigenvalue of the 9x9 ``A^T A``
     (LAPACK's syevd). Returns ``(H (3, 3), quality)``, quality as ``tags.pose.homography_dlt``:
     the smaller of the eigenvalue ratio w_2 / w_9 and the flatness of either point set."""
-    H, quality = _dlt(np.asarray(src, dtype=float).T, -np.asarray(dst, dtype=float).T)
+    src, dst = np.asarray(src, dtype=float), np.asarray(dst, dtype=float)
+    ws = _workspace(len(src))
+    ws.src[...] = src.T
+    np.negative(dst.T, out=ws.neg_dst)
+    H, quality = _dlt(ws)
     return (np.full((3, 3), np.nan) if H is None else np.array(H)), quality
 
 
@@ -151,59 +197,9 @@ def pose_from_h(H, src):
     return R, np.array(p), ok
 
 
-# ----------------------------------------------------------------------------------------------
-# Rigid transforms in the Gauss-Newton loop are 12-tuples of Python floats (R row-major, then p)
-
-def _rigid(R, p) -> tuple:
-    return tuple(np.asarray(R, dtype=float).ravel().tolist() + np.asarray(p, dtype=float).ravel().tolist())
-
-
-def _rigid_array(T: tuple) -> np.ndarray:
-    """12-tuple -> 4x4 array."""
-    r00, r01, r02, r10, r11, r12, r20, r21, r22, p0, p1, p2 = T
-    return np.array((r00, r01, r02, p0, r10, r11, r12, p1, r20, r21, r22, p2,
-                     0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
-
-
-def _compose(A: tuple, B: tuple) -> tuple:
-    """A @ B of 12-tuples."""
-    a00, a01, a02, a10, a11, a12, a20, a21, a22, a0, a1, a2 = A
-    b00, b01, b02, b10, b11, b12, b20, b21, b22, b0, b1, b2 = B
-    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21,
-            a00 * b02 + a01 * b12 + a02 * b22,
-            a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21,
-            a10 * b02 + a11 * b12 + a12 * b22,
-            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21,
-            a20 * b02 + a21 * b12 + a22 * b22,
-            a00 * b0 + a01 * b1 + a02 * b2 + a0, a10 * b0 + a11 * b1 + a12 * b2 + a1,
-            a20 * b0 + a21 * b1 + a22 * b2 + a2)
-
-
-def _inverse(T: tuple) -> tuple:
-    """inv(T) of a rigid 12-tuple: [R^T, -R^T p]."""
-    r00, r01, r02, r10, r11, r12, r20, r21, r22, p0, p1, p2 = T
-    return (r00, r10, r20, r01, r11, r21, r02, r12, r22,
-            -(r00 * p0 + r10 * p1 + r20 * p2), -(r01 * p0 + r11 * p1 + r21 * p2),
-            -(r02 * p0 + r12 * p1 + r22 * p2))
-
-
-def _increment(d0, d1, d2, d3, d4, d5) -> tuple:
-    """[Exp(dtheta), drho] as a 12-tuple: right-multiplied, R' = R Exp(dtheta), p' = p + R drho.
-    Exp is Rodrigues' formula (the identity below DBL_EPSILON)."""
-    theta = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    if theta < 2.220446049250313e-16:
-        return (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, d3, d4, d5)
-    c, s = math.cos(theta), math.sin(theta)
-    c1, it = 1.0 - c, 1.0 / theta
-    x, y, z = d0 * it, d1 * it, d2 * it
-    return (c + c1 * x * x, c1 * x * y - s * z, c1 * x * z + s * y,
-            c1 * x * y + s * z, c + c1 * y * y, c1 * y * z - s * x,
-            c1 * x * z - s * y, c1 * y * z + s * x, c + c1 * z * z, d3, d4, d5)
-
-
 def so3_exp(d0, d1, d2):
     """Exp of a rotation vector (Rodrigues' formula; the identity below DBL_EPSILON)."""
-    return np.array(_increment(d0, d1, d2, 0.0, 0.0, 0.0)[:9]).reshape(3, 3)
+    return np.array(increment(d0, d1, d2, 0.0, 0.0, 0.0)[:9]).reshape(3, 3)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -216,7 +212,7 @@ def _jacobian_map(R_cb, t_cb, fx: float, fy: float) -> np.ndarray:
     """The constant (14, 14) matrix W of ``_evaluate``: ``[J_x, -r_x, J_y, -r_y] = m @ W``
     for the camera at T_cam_body = (R_cb, t_cb), cached (one per calibration in practice).
 
-    m holds the buffer rows of ``_frame_buffer`` for one point: ``-x_meas, -y_meas``, then
+    m holds the rows ``B`` of ``_Workspace.buf`` for one point: ``-x_meas, -y_meas``, then
     ``v = [x, y, 1, 1/z]`` (x, y = p_cam / z), then ``[x, y] (x) v``. Every entry of
     ``(1/z) [[1, 0, -x], [0, 1, -y]] [[q]x | -I]`` (``reproject``'s derivation with
     ``dp_cam/dtheta = R_cb [p_body]x = [q]x R_cb``, q = p_cam + c, c = -t_cb) is linear in m:
@@ -233,7 +229,7 @@ def _jacobian_map(R_cb, t_cb, fx: float, fy: float) -> np.ndarray:
     if W is not None:
         return W
     c0, c1, c2 = (-np.asarray(t_cb, dtype=float)).tolist()
-    MX, MY, X, Y, ONE, IZ, XX, XY, _, XZ, _, YY, _, YZ = range(14)
+    MX, MY, X, Y, ONE, IZ, XX, XY, _, XZ, _, YY, _, YZ = range(14)    # the rows of B
     Wg = np.zeros((14, 14))
     for col, terms in enumerate((
             {XY: 1.0, XZ: c1}, {ONE: -1.0, IZ: -c2, XX: -1.0, XZ: -c0}, {Y: 1.0, IZ: c1},
@@ -266,36 +262,32 @@ def _camera(R_cb, t_cb, fx: float, fy: float):
     if entry is None or entry[0] is not R_cb or entry[1] is not t_cb:
         if len(_CAMERAS) >= 16:
             _CAMERAS.clear()
-        Tcb = _rigid(R_cb, t_cb)
-        entry = _CAMERAS[key] = (R_cb, t_cb, (Tcb, _inverse(Tcb), _jacobian_map(R_cb, t_cb, fx, fy)))
+        Tcb = rigid(R_cb, t_cb)
+        entry = _CAMERAS[key] = (R_cb, t_cb, (Tcb, inverse(Tcb), _jacobian_map(R_cb, t_cb, fx, fy)))
     return entry[2]
 
 
-def _frame(X, xy):
-    """What ``_evaluate`` needs of one point set: the homogeneous world points as columns
-    (4, N), the (14, N) buffer -- rows ``[-x_meas, -y_meas | x, y, 1, 1/z | x x, x y, x, x/z,
-    y x, y y, y, y/z]``, the first two written here, the others by every evaluation -- and the
-    views of it each evaluation writes or reads (made once: a view costs about a third of a
-    small array operation)."""
-    buf = np.empty((18, len(X)))        # [X^T; 1] (4, N) above the (14, N) buffer: one allocation
-    buf[:3] = X.T
-    buf[3] = 1.0
-    B = buf[4:]
-    np.negative(xy.T, out=B[:2])
-    return buf[:4], B[2:6], B[2:4, None], B[None, 2:6], B[6:].reshape(2, 4, -1), B.T
+def _frame(X, xy) -> _Workspace:
+    """The workspace for the point set X (N, 3), xy (N, 2) (``_Workspace``), its inputs written:
+    the world points and the negated measurements, what every evaluation and the DLT read."""
+    ws = _workspace(len(X))
+    ws.X[...] = X.T
+    np.negative(xy.T, out=ws.neg_xy)
+    return ws
 
 
-def _evaluate(T_cam_world, F, W):
-    """Residual, Jacobian and normal equations at the pose ``T_cam_world`` (4x4) in one pass.
-    Returns ``(E (2N, 7) = [J | -r], G = E^T E (7, 7), z (N,))``: rows of E alternate x and y
-    of each point; ``G[:6, :6] = J^T J``, ``G[:6, 6] = -J^T r``, ``G[6, 6] = r^T r``."""
-    XhT, xy1z, xy, v, products, BT = F
-    Pt = T_cam_world @ XhT                                  # [p_cam; 1]
+def _evaluate(T_cam_world, ws: _Workspace, W, k: int = 0):
+    """Residual, Jacobian and normal equations at the pose ``T_cam_world`` (4x4) in one pass,
+    into the workspace's E buffer k (0 or 1). Returns ``(E (2N, 7) = [J | -r], G = E^T E (7, 7),
+    z (N,))``: rows of E alternate x and y of each point; ``G[:6, :6] = J^T J``,
+    ``G[:6, 6] = -J^T r``, ``G[6, 6] = r^T r``."""
+    Pt = T_cam_world @ ws.XhT                               # [p_cam; 1]
     z = Pt[2]
-    np.divide(Pt, z, out=xy1z)                              # x, y, 1, 1/z
-    np.multiply(xy, v, out=products)                        # [x, y] (x) [x, y, 1, 1/z]
-    E = (BT @ W).reshape(-1, 7)
-    return E, E.T @ E, z
+    np.divide(Pt, z, out=ws.xy1z)                           # x, y, 1, 1/z
+    np.multiply(ws.xy, ws.v, out=ws.products)               # [x, y] (x) [x, y, 1, 1/z]
+    E = ws.E[k]
+    np.matmul(ws.BT, W, out=E.reshape(-1, 14))
+    return E, ws.ET[k] @ E, z
 
 
 def _residual_of(E, delta):
@@ -304,59 +296,16 @@ def _residual_of(E, delta):
     return -E[:, 6] if delta is None else E @ np.array(delta + [-1.0])
 
 
-def _cam_world(T: tuple, Tbc: tuple) -> np.ndarray:
-    """``inv(T @ Tbc)`` as a 4x4 array: T_cam_world of the body pose T, the camera at Tbc
-    (12-tuples; ``_rigid_array(_inverse(_compose(T, Tbc)))`` in one call, the same arithmetic)."""
-    a00, a01, a02, a10, a11, a12, a20, a21, a22, a0, a1, a2 = T
-    b00, b01, b02, b10, b11, b12, b20, b21, b22, b0, b1, b2 = Tbc
-    r00, r01, r02 = a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, \
-        a00 * b02 + a01 * b12 + a02 * b22
-    r10, r11, r12 = a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, \
-        a10 * b02 + a11 * b12 + a12 * b22
-    r20, r21, r22 = a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, \
-        a20 * b02 + a21 * b12 + a22 * b22
-    p0 = a00 * b0 + a01 * b1 + a02 * b2 + a0
-    p1 = a10 * b0 + a11 * b1 + a12 * b2 + a1
-    p2 = a20 * b0 + a21 * b1 + a22 * b2 + a2
-    return np.array((r00, r10, r20, -(r00 * p0 + r10 * p1 + r20 * p2),
-                     r01, r11, r21, -(r01 * p0 + r11 * p1 + r21 * p2),
-                     r02, r12, r22, -(r02 * p0 + r12 * p1 + r22 * p2),
-                     0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
-
-
-def _step(T: tuple, d0, d1, d2, d3, d4, d5) -> tuple:
-    """``T @ [Exp(dtheta), drho]`` (``_compose(T, _increment(...))`` in one call, the same
-    arithmetic)."""
-    a00, a01, a02, a10, a11, a12, a20, a21, a22, a0, a1, a2 = T
-    theta = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    if theta < 2.220446049250313e-16:
-        b00 = b11 = b22 = 1.0
-        b01 = b02 = b10 = b12 = b20 = b21 = 0.0
-    else:
-        c, s = math.cos(theta), math.sin(theta)
-        c1, it = 1.0 - c, 1.0 / theta
-        x, y, z = d0 * it, d1 * it, d2 * it
-        b00, b01, b02 = c + c1 * x * x, c1 * x * y - s * z, c1 * x * z + s * y
-        b10, b11, b12 = c1 * x * y + s * z, c + c1 * y * y, c1 * y * z - s * x
-        b20, b21, b22 = c1 * x * z - s * y, c1 * y * z + s * x, c + c1 * z * z
-    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21,
-            a00 * b02 + a01 * b12 + a02 * b22,
-            a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21,
-            a10 * b02 + a11 * b12 + a12 * b22,
-            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21,
-            a20 * b02 + a21 * b12 + a22 * b22,
-            a00 * d3 + a01 * d4 + a02 * d5 + a0, a10 * d3 + a11 * d4 + a12 * d5 + a1,
-            a20 * d3 + a21 * d4 + a22 * d5 + a2)
-
-
-def _gauss_newton(T, Tbc, F, W, max_iters, tol):
+def _gauss_newton(T, Tbc, ws, W, max_iters, tol):
     """Gauss-Newton on ``_evaluate`` from the body pose T (12-tuple), the camera at Tbc
-    (T_body_cam, 12-tuple). A step that would raise the cost (or put a point behind the camera)
-    is halved, up to 6 times, else the loop ends; a step below tol (rad, m) is the last:
-    applied without a new evaluation (the residual is then moved by its linear prediction).
-    Returns ``(T, E, G, delta)``: E and G as evaluated last (J there is the covariance's), the
-    residual at T ``_residual_of(E, delta)`` (delta: that last step, a list, or None)."""
-    E, G, _ = _evaluate(_cam_world(T, Tbc), F, W)
+    (T_body_cam, 12-tuple), the points in the workspace ws. A step that would raise the cost (or
+    put a point behind the camera) is halved, up to 6 times, else the loop ends; a step below
+    tol (rad, m) is the last: applied without a new evaluation (the residual is then moved by
+    its linear prediction). Returns ``(T, E, G, delta)``: E and G as evaluated last (J there is
+    the covariance's; E is a workspace buffer), the residual at T ``_residual_of(E, delta)``
+    (delta: that last step, a list, or None)."""
+    k = 0
+    E, G, _ = _evaluate(cam_world(T, Tbc), ws, W, k)
     cost = G[6, 6]
     tol2 = tol * tol
     for _ in range(max_iters):
@@ -366,17 +315,17 @@ def _gauss_newton(T, Tbc, F, W, max_iters, tol):
         (d0,), (d1,), (d2,), (d3,), (d4,), (d5,) = delta.tolist()
         last = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5 < tol2
         for _ in range(6):
-            Tn = _step(T, d0, d1, d2, d3, d4, d5)
+            Tn = step(T, d0, d1, d2, d3, d4, d5)
             if last:
                 return Tn, E, G, [d0, d1, d2, d3, d4, d5]
-            En, Gn, zn = _evaluate(_cam_world(Tn, Tbc), F, W)
+            En, Gn, zn = _evaluate(cam_world(Tn, Tbc), ws, W, 1 - k)   # the trial: the other buffer
             cn = Gn[6, 6]
             if cn <= cost * (1 + 1e-12) + 1e-300 and np.minimum.reduce(zn) > 0:   # NaN: False
                 break
             d0, d1, d2, d3, d4, d5 = 0.5 * d0, 0.5 * d1, 0.5 * d2, 0.5 * d3, 0.5 * d4, 0.5 * d5
         else:
             break
-        T, E, G, cost = Tn, En, Gn, cn
+        T, E, G, cost, k = Tn, En, Gn, cn, 1 - k
     return T, E, G, None
 
 
@@ -385,7 +334,7 @@ def reproject(R_wb, p_wb, X, xy, R_cb, t_cb, fx, fy, r, J, z, want_J):
     under the body pose (R_wb, p_wb), the camera at T_cam_body = (R_cb, t_cb), and with want_J
     the Jacobian J (2N, 6) for the right perturbation ``R_wb Exp(dtheta), p_wb + R_wb drho``.
     z (N,) receives the depths; returns their minimum."""
-    T_cam_world = _rigid_array(_inverse(_compose(_rigid(R_wb, p_wb), _inverse(_rigid(R_cb, t_cb)))))
+    T_cam_world = rigid_array(inverse(compose(rigid(R_wb, p_wb), inverse(rigid(R_cb, t_cb)))))
     if not want_J:
         Pt = T_cam_world[:3] @ _homogeneous(X).T
         z[:] = Pt[2]
@@ -404,12 +353,12 @@ def gauss_newton(R, p, X, xy, R_cb, t_cb, fx, fy, max_iters, tol, r, J):
     """Gauss-Newton on the reprojection error over the right perturbation of the body pose
     (R, p) (``_gauss_newton``). r and J (2N,), (2N, 6) receive the residual and the Jacobian at
     the solution (J: of the last evaluation, the covariance's). Returns (R, p)."""
-    Tcb = _rigid(R_cb, t_cb)
-    T, E, _, delta = _gauss_newton(_rigid(R, p), _inverse(Tcb), _frame(X, xy),
+    Tcb = rigid(R_cb, t_cb)
+    T, E, _, delta = _gauss_newton(rigid(R, p), inverse(Tcb), _frame(X, xy),
                                    _jacobian_map(R_cb, t_cb, float(fx), float(fy)), max_iters, tol)
     r[:] = _residual_of(E, delta)
     J[:] = E[:, :6]
-    Tn = _rigid_array(T)
+    Tn = rigid_array(T)
     return Tn[:3, :3].copy(), Tn[:3, 3].copy()
 
 
@@ -424,23 +373,22 @@ def tag_fit(X, xy, R_cb, t_cb, fx, fy, refine, max_iters, tol):
     r is the residual at the solution (pixels), JtJ the normal matrix of its Jacobian.
     """
     n = len(X)
-    F = _frame(X, xy)
-    XhT, B = F[0], F[5].T
-    H, quality = _dlt(XhT[:2], B[:2])
+    ws = _frame(X, xy)
+    H, quality = _dlt(ws)
     if not (quality > 1e-9 and H is not None and all(map(math.isfinite, H[0] + H[1] + H[2]))):
         return 1, np.eye(4), np.empty(2 * n), np.zeros((6, 6)), np.nan
-    _, Rl, p, ok = _pose(H, XhT.T)
+    _, Rl, p, ok = _pose(H, ws.Xh)
     if not ok:
         return 2, np.eye(4), np.empty(2 * n), np.zeros((6, 6)), np.nan
     Tcb, Tbc, W = _camera(R_cb, t_cb, float(fx), float(fy))
     T_cam_world = tuple(Rl[0] + Rl[1] + Rl[2] + p)
-    T = _compose(_inverse(T_cam_world), Tcb)                # T_world_body
+    T = compose(inverse(T_cam_world), Tcb)                # T_world_body
     if refine:
-        T, E, G, delta = _gauss_newton(T, Tbc, F, W, max_iters, tol)
+        T, E, G, delta = _gauss_newton(T, Tbc, ws, W, max_iters, tol)
     else:
-        (E, G, _), delta = _evaluate(_rigid_array(T_cam_world), F, W), None
+        (E, G, _), delta = _evaluate(rigid_array(T_cam_world), ws, W), None
     r = _residual_of(E, delta)
     ssr = float(r @ r)
     if not math.isfinite(ssr):
         return 3, np.eye(4), r, np.zeros((6, 6)), ssr
-    return 0, _rigid_array(T), r, np.ascontiguousarray(G[:6, :6]), ssr
+    return 0, rigid_array(T), r, np.ascontiguousarray(G[:6, :6]), ssr
