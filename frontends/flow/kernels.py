@@ -91,42 +91,45 @@ def sq_residuals(A, b, x):
     return r[0::2] + r[1::2]
 
 
-def ransac_batch(A, b, idx, th2, best_cost, best_x):
+def ransac_batch(A, b, idx, th2, best_cost, best_x, best_e2=None):
     """Score the hypotheses of the samples idx (k, 3) (track indices) by MSAC,
     ``sum_i min(|A_i x - b_i|^2, th2)``. Samples with a repeated track or |det| <= DET_MIN are
     skipped. The first hypothesis whose cost is below ``best_cost`` and below every later one
-    replaces best_x (in place). Returns ``(best cost, improved, samples solved)``.
+    replaces best_x (in place), and its squared residuals (N,) fill best_e2 when given (the
+    caller's inlier count, without another pass). Returns ``(best cost, improved, samples
+    solved)``.
 
-    All at once: the 6x6 systems of the samples as one stack (repeated tracks masked before the
-    batched determinant and solve: one singular matrix makes ``np.linalg.solve`` raise for the
-    whole stack), every hypothesis' residuals as one (2N, 6) x (6, k) product."""
+    All at once: the 6x6 systems of the samples as one stack, one batched determinant (a repeated
+    track makes a singular matrix, which ``np.linalg.det`` takes and ``np.linalg.solve`` would
+    raise on for the whole stack: the gate and the repeated tracks are masked together before
+    the solve), every hypothesis' residuals as one (2N, 6) x (6, k) product."""
     n = len(A) // 2
-    i0, i1, i2 = idx[:, 0], idx[:, 1], idx[:, 2]
-    ok = (i0 != i1) & (i0 != i2) & (i1 != i2)
+    i0, i1, i2 = idx.T
     flat = idx.ravel()
     H = A.reshape(n, 2, 6).take(flat, 0).reshape(-1, 6, 6)
-    g = b.reshape(n, 2).take(flat, 0).reshape(-1, 6)
-    if not ok.all():
-        H, g = H[ok], g[ok]
-    if len(H):
-        good = np.abs(np.linalg.det(H)) > DET_MIN      # NaN: False
-        if not good.all():
-            H, g = H[good], g[good]
-    solved = len(H)
+    g = b.reshape(n, 2).take(flat, 0).reshape(-1, 6, 1)
+    good = np.abs(np.linalg.det(H)) > DET_MIN             # NaN: False
+    good &= i0 != i1
+    good &= i0 != i2
+    good &= i1 != i2
+    solved = int(np.count_nonzero(good))
+    if solved < len(good):
+        H, g = H[good], g[good]
     if solved == 0:
         return best_cost, False, 0
-    X = np.linalg.solve(H, g[..., None])[..., 0]           # (k, 6)
-    E = A @ X.T                                            # (2N, k)
+    X = np.linalg.solve(H, g)                              # (k, 6, 1)
+    E = A @ X[..., 0].T                                    # (2N, k)
     E -= b[:, None]
     E *= E
     e2 = E[0::2]
     e2 += E[1::2]                                          # (N, k)
-    np.minimum(e2, th2, out=e2)
-    cost = e2.sum(axis=0)
-    j = int(np.argmin(cost))                               # the first of the least
+    cost = np.add.reduce(np.minimum(e2, th2), axis=0)
+    j = int(cost.argmin())                                 # the first of the least
     if not cost[j] < best_cost:
         return best_cost, False, solved
-    best_x[:] = X[j]
+    best_x[:] = X[j, :, 0]
+    if best_e2 is not None:
+        best_e2[:] = e2[:, j]
     return float(cost[j]), True, solved
 
 
@@ -178,7 +181,7 @@ def refit_twist(A, b, inl, s2_min, chi2, max_rounds):
         s2 = max(float(e2 @ cur) / max(2 * n_w - 8, 1), s2_min)
         new = e2 < chi2 * s2
         n_new = int(np.count_nonzero(new))
-        if it == max_rounds - 1 or n_new < 3 or (n_new == n_w and np.array_equal(new, cur)):
+        if it == max_rounds - 1 or n_new < 3 or (n_new == n_w and not np.count_nonzero(new ^ cur)):
             break
         cur, n_w = new, n_new
     inl[:] = cur

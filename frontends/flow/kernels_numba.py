@@ -144,11 +144,12 @@ def sq_residuals(A, b, x):
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
-def ransac_batch(A, b, idx, th2, best_cost, best_x):
+def ransac_batch(A, b, idx, th2, best_cost, best_x, best_e2=None):
     """Score the hypotheses of the samples idx (k, 3) (track indices) by MSAC,
     ``sum_i min(|A_i x - b_i|^2, th2)``. Samples with a repeated track or |det| <= DET_MIN are
     skipped. The first hypothesis whose cost is below ``best_cost`` and below every later one
-    replaces best_x (in place). Returns ``(best cost, improved, samples solved)``."""
+    replaces best_x (in place), and its squared residuals (N,) fill best_e2 when given.
+    Returns ``(best cost, improved, samples solved)``."""
     n = A.shape[0] // 2
     H = np.empty((6, 6))
     g = np.empty(6)
@@ -178,6 +179,9 @@ def ransac_batch(A, b, idx, th2, best_cost, best_x):
             best_cost = cost
             best_x[:] = x
             improved = True
+    if improved and best_e2 is not None:
+        for i in range(n):
+            best_e2[i] = _sq_residual(A, b, best_x, i)
     return best_cost, improved, solved
 
 

@@ -98,6 +98,15 @@ def test_ransac_batch_keeps_the_first_best_msac_hypothesis(K):
     kept = best_x.copy()
     cost2, improved2, _ = K.ransac_batch(A, b, idx[:10], th2, cost, best_x)
     assert not improved2 and cost2 == cost and (best_x == kept).all()
+    # given an array, the winner's squared residuals fill it (and only on an improvement)
+    e2 = np.full(n, -1.0)
+    x3 = np.empty(6)
+    cost3, _, _ = K.ransac_batch(A, b, idx, th2, np.inf, x3, e2)
+    np.testing.assert_allclose(e2, ((A @ x3 - b).reshape(n, 2) ** 2).sum(1), rtol=1e-9, atol=1e-15)
+    assert cost3 == pytest.approx(np.minimum(e2, th2).sum(), rel=1e-12)
+    e2_kept = e2.copy()
+    K.ransac_batch(A, b, idx[:10], th2, cost3, x3, e2)
+    assert (e2 == e2_kept).all()
 
 
 def test_refit_twist_matches_a_numpy_loop(K):
