@@ -165,7 +165,7 @@ class FlowTracker:
         if guess is not None:
             p1, ok, med = self._klt(img, p0, guess, int(self.cfg.klt_levels_predicted))
             ref = self._err_ref
-            if ok.sum() * 2 >= len(p0) and (ref is None or med <= self.cfg.klt_err_jump * ref):
+            if np.count_nonzero(ok) * 2 >= len(p0) and (ref is None or med <= self.cfg.klt_err_jump * ref):
                 self._err_ref = med
                 return p0[ok].astype(float), p1[ok].astype(float)
         p1, ok, med = self._klt(img, p0, None, int(self.cfg.klt_levels))
@@ -210,14 +210,15 @@ class FlowTracker:
             xi, cov, inl, tinfo = twist_from_tracks(self.calib.camera.normalize(p0), self.calib.camera.normalize(p1), dt, T_wc0,
                                                     self._focal, self.cfg, self.rng, T_wc1)
             info.update(tinfo)
-            kept = p1[inl] if inl.sum() >= self.cfg.min_inliers else p1
+            n_inl = int(np.count_nonzero(inl))
+            kept = p1[inl] if n_inl >= self.cfg.min_inliers else p1
             self._last_xi = xi
             if xi is not None:
                 Ad = self._Ad
                 xb = Ad @ xi
                 cov_b = Ad @ cov @ Ad.T
                 try:
-                    twist = Twist(t_prev, float(t), xb[:3], xb[3:], 0.5 * (cov_b + cov_b.T), int(inl.sum()))
+                    twist = Twist(t_prev, float(t), xb[:3], xb[3:], 0.5 * (cov_b + cov_b.T), n_inl)
                 except ValueError as e:
                     info["reason"], info["detail"] = "invalid twist", str(e)
             info["t_ransac"] = self._clock() - t0

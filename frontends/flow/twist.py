@@ -52,16 +52,16 @@ def ransac(A, b, th2, rng, p_success, eps, max_iters, batch_min=RANSAC_BATCH_MIN
     n = len(A) // 2
     k_needed = ransac_iterations(p_success, eps, 3, max_iters)
     done = 0
-    best_cost, best_xi, best_e2 = np.inf, np.empty(6), None
+    best_cost, best_xi, best_e2, found = np.inf, np.empty(6), np.empty(n), False
     while done < min(k_needed, max_iters):
         k = int(min(max(k_needed - done, batch_min), max_iters - done))
         idx = rng.integers(0, n, size=(k, 3))
         done += k
-        best_cost, improved, _ = kernels.ransac_batch(A, b, idx, th2, best_cost, best_xi)
+        best_cost, improved, _ = kernels.ransac_batch(A, b, idx, th2, best_cost, best_xi, best_e2)
         if improved:
-            best_e2 = kernels.sq_residuals(A, b, best_xi)
+            found = True
             k_needed = ransac_iterations(p_success, np.count_nonzero(best_e2 < th2) / n, 3, max_iters)
-    return (None if best_e2 is None else best_xi), best_e2, done
+    return (best_xi, best_e2, done) if found else (None, None, done)
 
 
 def inverse_depth(xy: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
@@ -74,6 +74,14 @@ def inverse_depth(xy: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
     """
     r = T_world_cam[2, :3]
     return -(xy @ r[:2] + r[2]) / T_world_cam[2, 3]
+
+
+def _plane_row_at_mid(T_world_cam0, T_world_cam1):
+    """What ``inverse_depth`` needs of the camera pose interpolated between the two frames
+    (``_camera_pose_at_mid``): the third row of its rotation and its height, ``(r (3,), z)``."""
+    w = cv2.Rodrigues(T_world_cam0[:3, :3].T @ T_world_cam1[:3, :3])[0]
+    r = T_world_cam0[2, :3] @ cv2.Rodrigues(0.5 * w)[0]
+    return r, 0.5 * (T_world_cam0[2, 3] + T_world_cam1[2, 3])
 
 
 def _camera_pose_at_mid(T_world_cam0, xi_cam, dt, T_world_cam1=None):
@@ -110,10 +118,13 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
     scale = focal_px * dt                       # normalised flow (1/s) -> pixels of displacement
     mid = 0.5 * (xy0 + xy1)
     flow = (xy1 - xy0) / dt
-    T_mid = T_world_cam0 if T_world_cam1 is None else _camera_pose_at_mid(T_world_cam0, None, dt, T_world_cam1)
-    rho = inverse_depth(mid, T_mid)
-    valid = (rho > cfg.min_inv_depth) & np.isfinite(flow).all(axis=1)
-    n_valid = int(valid.sum())
+    r, z = (T_world_cam0[2, :3], T_world_cam0[2, 3]) if T_world_cam1 is None else _plane_row_at_mid(T_world_cam0, T_world_cam1)
+    rho = -(mid @ r[:2] + r[2]) / z              # inverse_depth at the pose of the midpoint time
+    fin = np.isfinite(flow)
+    valid = rho > cfg.min_inv_depth
+    valid &= fin[:, 0]
+    valid &= fin[:, 1]
+    n_valid = int(np.count_nonzero(valid))
     info["n_depth"] = n_valid
     if n_valid < max(cfg.min_inliers, 3):
         return None, None, np.zeros(len(xy0), bool), {**info, "reason": "too few tracks see the mat", "detail": f"{n_valid}"}
@@ -129,7 +140,7 @@ def twist_from_tracks(xy0: np.ndarray, xy1: np.ndarray, dt: float, T_world_cam0:
                                  cfg.ransac_max_iters, RANSAC_BATCH_MIN)
     info["ransac_hypotheses"] = n_hyp
     inl = np.zeros(len(m), bool) if xi is None else e2 < th2
-    n_w = int(inl.sum())
+    n_w = int(np.count_nonzero(inl))
     info["n_ransac_inliers"] = n_w
     if n_w < 3:
         return None, None, np.zeros(len(xy0), bool), {**info, "reason": "RANSAC found no consistent twist"}
