@@ -398,6 +398,37 @@ def test_gauss_newton_step_is_the_right_perturbation_of_the_jacobian():
     np.testing.assert_allclose(r, (r0.ravel() + J0.reshape(-1, 6) @ delta).reshape(-1, 2), atol=1e-9)
 
 
+def test_tag_poses_fitted_in_threads_at_once_equal_the_sequential_ones():
+    """The numpy kernels keep their buffers per point count and thread: frames of the same tag
+    count fitted by four threads at once (the interpreter switches threads inside a fit) give
+    the very poses and covariances of one thread alone."""
+    import sys
+    import threading
+    rng = np.random.default_rng(22)
+    frames = [(ids, px + rng.normal(0, 0.5, px.shape)) for _, ids, px in frames_with_tags(rng, 40, min_tags=3)]
+    alone = [estimate_tag_pose(1.0, ids, px, CALIB)[0] for ids, px in frames]
+    got, interval = {}, sys.getswitchinterval()
+
+    def work(j):
+        got[j] = [[estimate_tag_pose(1.0, ids, px, CALIB)[0] for ids, px in frames] for _ in range(5)]
+
+    sys.setswitchinterval(1e-6)
+    try:
+        threads = [threading.Thread(target=work, args=(j,)) for j in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    for runs in got.values():
+        for poses in runs:
+            for a, b in zip(alone, poses):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    assert np.array_equal(a.T_world_body, b.T_world_body) and np.array_equal(a.cov, b.cov)
+
+
 def test_tag_pose_rejects_a_covariance_that_is_not_symmetric_positive_definite():
     from frontends.core.measurements import TagPose
     T = np.eye(4)
