@@ -40,16 +40,6 @@ STARTUP = ("graph/estimators/calibration/startup.py",)
 OFFLINE = ("graph/estimators/smoother/offline.py",)
 
 
-GAUGE = "s = 0\nfor i in range(5_000_000):\n    s += i\n"
-
-
-def gauge() -> float:
-    """The README's gauge: the loop at module level (globals, as a script runs it)."""
-    t = time.perf_counter()
-    exec(GAUGE, {})
-    return time.perf_counter() - t
-
-
 def cpu(fn, *args, **kw):
     t = time.process_time()
     out = fn(*args, **kw)
@@ -133,7 +123,7 @@ def main(argv=None) -> int:
     best = {(t, k): float("inf") for t in tasks for k in mods}
     outs, gauges = {}, []
     for r in range(args.repeats):
-        gauges.append(gauge())
+        gauges.append(gitref.gauge())
         order = ("old", "new") if r % 2 == 0 else ("new", "old")
         for t, fn in tasks.items():
             for k in order:

@@ -39,15 +39,6 @@ from graph.config import Config  # noqa: E402
 import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
 
 
-def gauge() -> float:
-    """Seconds of a fixed pure-Python loop (the README's gauge)."""
-    t = time.perf_counter()
-    s = 0
-    for i in range(5_000_000):
-        s += i
-    return time.perf_counter() - t
-
-
 def load_reference(rev: str, impl: str):
     """FlowTracker of git revision rev, its twist and kernels those of rev too."""
     kern_name = "kernels" if impl == "numpy" else "kernels_numba"
@@ -133,11 +124,11 @@ def main(argv=None):
     fl = read_flight(a.log)
     calls = record(fl, cfg, a.frames)
     old = load_reference(a.ref, a.kernels)
-    g0 = gauge()
+    g0 = gitref.gauge()
     # warm both (numba: compile) on a short prefix, then the timed passes
     replay((old, new_tracker), fl.calib, cfg.flow, calls[:20], 1)
     best, (tw_old, tw_new) = replay((old, new_tracker), fl.calib, cfg.flow, calls, a.repeats)
-    g1 = gauge()
+    g1 = gitref.gauge()
     ms = 1e3 * best
     print(f"{a.log}: {len(calls)} frames, kernels {a.kernels}, best of {a.repeats} interleaved passes; "
           f"gauge {g0:.3f} s before, {g1:.3f} s after")

@@ -35,15 +35,6 @@ import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
 VARIABLES = ["data", "vicon", "time"]
 
 
-def gauge() -> float:
-    """Seconds of a fixed pure-Python loop: the machine's speed at the moment."""
-    t = time.perf_counter()
-    s = 0
-    for i in range(5_000_000):
-        s += i
-    return time.perf_counter() - t
-
-
 def trees(ref: str) -> dict:
     """{"ref": (matfile, studentdata) of REF, "new": this tree's}."""
     from frontends.logs import matfile, studentdata
@@ -75,7 +66,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from tests.unit.same_flight import assert_identical
 
-    g0 = gauge()
+    g0 = gitref.gauge()
     mods = trees(args.ref)
     print(f"ref {args.ref} against this tree; gauge {g0:.3f} s (5M-step Python loop)")
     for path in args.logs:
@@ -91,7 +82,7 @@ def main(argv=None) -> int:
             med = {w: statistics.median(v) for w, v in row.items()}
             print(f"  {stage:7s} ref {best['ref']:.3f} ({med['ref']:.3f})  new {best['new']:.3f} ({med['new']:.3f})"
                   f"  ref/new {best['ref'] / best['new']:.2f}x ({med['ref'] / med['new']:.2f}x)")
-    print(f"gauge {gauge():.3f} s")
+    print(f"gauge {gitref.gauge():.3f} s")
     return 0
 
 

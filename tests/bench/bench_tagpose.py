@@ -48,16 +48,6 @@ from graph.config import Config  # noqa: E402
 import gitref  # noqa: E402  (tests/bench/gitref.py, beside this script)
 
 
-GAUGE = "s = 0\nfor i in range(5_000_000):\n    s += i\n"
-
-
-def gauge() -> float:
-    """The README's gauge: a pure-Python loop at module level (s)."""
-    t = time.perf_counter()
-    exec(GAUGE, {})
-    return time.perf_counter() - t
-
-
 def _numpy_kernels_at(rev, path):
     """REF's numpy kernels module at ``path`` as a namespace of its ``__all__``, or None when
     REF has no such file (before the kernels were split: REF then runs this tree's)."""
@@ -187,7 +177,7 @@ def main():
           f"{backend.active()} kernels; ref {args.ref}")
     if args.rounds:
         for k in range(args.rounds):
-            g = gauge()
+            g = gitref.gauge()
             best = timed(frames, calib, cfg, args.repeats) * 1e3
             mean, med = best.mean(axis=1), np.median(best, axis=1)
             print(f"round {k + 1}: gauge {g:.3f} s; ms per frame (mean of the per-frame bests) "

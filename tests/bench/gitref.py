@@ -1,5 +1,6 @@
 """A module of the package as it was at a git revision, for the old-against-new benchmarks
-(bench_detect.py, bench_tagpose.py). Not a benchmark itself.
+(bench_detect.py, bench_tagpose.py, ...), and the machine-speed gauge they print. Not a benchmark
+itself.
 
 Since the restructure of issue 13 (8382516) a module lives in a subpackage (``frontends/tags/
 pose.py``) and imports the others absolutely; before it, the modules lay flat in ``frontends/``
@@ -19,6 +20,17 @@ import types
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+
+GAUGE = "s = 0\nfor i in range(5_000_000):\n    s += i\n"
+
+
+def gauge() -> float:
+    """Seconds of the README's gauge: a pure-Python loop at module level (globals, as a script
+    runs it; the same loop in a function takes ~0.45x as long): the machine's speed now."""
+    import time
+    t = time.perf_counter()
+    exec(GAUGE, {})
+    return time.perf_counter() - t
 
 # old flat module -> where its contents live now
 OLD_NAMES = {
