@@ -193,6 +193,7 @@ class _Calibrating:
         self.stream = None
         self.t_prev = None
         self.timing: dict = {}
+        self._online_part = None          # (names, their calibration and history): once, in results()
         if not self.kind:
             self._start()
 
@@ -264,7 +265,7 @@ class _Calibrating:
         est = {name: e.calibration for name, e in estimates.items() if getattr(e, "calibration", None) is not None}
         # the online estimators' part, once: they have seen every frame (called for the online
         # stage's result and again with the offline smoother's estimate)
-        if getattr(self, "_online_part", (None,))[0] != list(online):
+        if self._online_part is None or self._online_part[0] != list(online):
             part = {n: (o.calibration(), o.calibration_history()) for n, o in online.items()
                     if hasattr(o, "calibration") and callable(o.calibration)}
             self._online_part = (list(online), part)

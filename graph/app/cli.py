@@ -247,11 +247,9 @@ def _run_into(args, config, out, workers=None) -> int:
     log.info("%s", flight.summary_text())
     if args.lag_sweep and flight.truth is None:
         raise FlightError(f"{name}: --lag-sweep needs a flight with truth (nothing to measure the delays against)")
-    sent = []                   # the online figures, handed to the workers while the offline smoother runs
-
-    def on_online(partial):
+    def on_online(partial):     # the online figures, drawn by the workers while the offline smoother runs
         from graph.outputs.report import submit_online_figures
-        sent.append(submit_online_figures(partial, workers))
+        submit_online_figures(partial, workers)
     result = run(flight, config, estimators=args.estimators, mode=args.mode, progress=progress,
                  use_detection=True if args.detect else "auto", on_online=on_online if workers is not None else None)
     if not any(f.tag_pose is not None for f in result.frames):
@@ -266,7 +264,7 @@ def _run_into(args, config, out, workers=None) -> int:
         from graph.lagsweep import lag_sweep
         sweep = lag_sweep(result.frames, flight, config, args.lag_sweep, known=result.estimates, progress=progress,
                           plan=result.calibration.get("online_plan"))
-    m = write_run(result, out, config, progress, lag_sweep=sweep, workers=workers, online_sent=any(sent))
+    m = write_run(result, out, config, progress, lag_sweep=sweep, workers=workers)
     progress.close()
     if args.bag:
         from graph.outputs.odometry import write_run_bag

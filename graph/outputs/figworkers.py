@@ -85,13 +85,17 @@ class FigureWorkers:
         share = [jobs[i::len(self._conns)] for i in range(len(self._conns))]
         for conn, part in zip(self._conns, share):
             conn.send(part)
-        self._pending = getattr(self, "_pending", []) + [[name for name, _, _ in jobs]]
+        self._pending = self._pending + [[name for name, _, _ in jobs]]
+
+    def pending(self) -> set:
+        """The png names submitted and not yet collected."""
+        return {name for names in self._pending for name in names}
 
     def collect(self) -> dict:
         """{png name: bytes} of the jobs of the submits since the last collect, in their order.
         Every answer is taken before a worker's error is raised, so the workers stay in step
         for the next jobs."""
-        pending, self._pending = getattr(self, "_pending", []), []
+        pending, self._pending = self._pending, []
         if not pending:
             raise RuntimeError("figure workers: collect() without submit()")
         got, errors = {}, []

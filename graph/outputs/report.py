@@ -142,14 +142,15 @@ def figures(result, errs: dict, truth=None, workers=None, extra=()) -> dict:
     return figures_later(result, errs, truth, workers, extra)()
 
 
-def figures_later(result, errs: dict, truth=None, workers=None, extra=(), online_sent=False):
+def figures_later(result, errs: dict, truth=None, workers=None, extra=()):
     """``figures`` in two halves: with workers the jobs go out now and they draw while the caller
     writes its other files; the callable returned waits for them (without workers: draws them
     here, a step of the open stage a figure) -> name -> PNG bytes, in the report's order.
-    online_sent: ``online_figure_jobs`` went to these workers already (``submit_online_figures``):
-    their PNGs are collected with the rest."""
+    Figures the workers have already (``submit_online_figures``) are not sent again: their PNGs
+    are collected with the rest."""
     from graph.outputs.figworkers import draw_here
-    jobs = figure_jobs(result, errs, online=not (online_sent and workers is not None)) + list(extra)
+    sent = workers.pending() if workers is not None else set()
+    jobs = [j for j in figure_jobs(result, errs, online=not sent) + list(extra) if j[0] not in sent]
     if workers is not None:
         workers.submit(jobs)
 
@@ -165,13 +166,10 @@ def figures_later(result, errs: dict, truth=None, workers=None, extra=(), online
     return finish
 
 
-def submit_online_figures(result, workers) -> bool:
-    """Hand ``online_figure_jobs`` of a run whose online stage just ended to ``workers``, to be
-    drawn while the offline smoother runs: -> whether they went (not without workers)."""
-    if workers is None:
-        return False
+def submit_online_figures(result, workers) -> None:
+    """Hand ``online_figure_jobs`` of a run whose online stage just ended to ``workers`` (a
+    ``FigureWorkers``), to be drawn while the offline smoother runs."""
     workers.submit(online_figure_jobs(result))
-    return True
 
 
 def _fmt(v, digits=3):
@@ -253,13 +251,13 @@ def lag_sweep_html(sweep: dict) -> str:
             "<th>velocity RMSE [mm/s]</th><th>pose NEES</th></tr>" + "".join(rows) + "</table>")
 
 
-def write_run(result, out, config, progress=None, lag_sweep=None, workers=None, online_sent=False) -> dict:
+def write_run(result, out, config, progress=None, lag_sweep=None, workers=None) -> dict:
     """Write the output contract into ``out`` (a folder path, or a ``RunDir`` the caller opened
     and locked before the run: it stays open); return the metrics dict. progress: its stages
     "metrics", "figures" (a step per figure) and "report" (the files written). lag_sweep: a
     ``graph.lagsweep.LagSweep`` to add (metrics.json "lag_sweep", its figure and table).
-    workers: ``graph.outputs.figworkers.FigureWorkers`` to draw the figures (else drawn here);
-    online_sent: ``submit_online_figures`` gave them the online figures already."""
+    workers: ``graph.outputs.figworkers.FigureWorkers`` to draw the figures (else drawn here;
+    those handed to them already, ``submit_online_figures``, are collected with the rest)."""
     with stage(progress, "metrics"):
         m, errs, truth = compute_metrics(result, config)
     extra = []
@@ -268,7 +266,7 @@ def write_run(result, out, config, progress=None, lag_sweep=None, workers=None, 
         extra.append(("lag_sweep.png", "lag_sweep", (m["lag_sweep"],)))
     # the workers draw while this process writes the rest into the staged folder (nothing is
     # switched in before the figures are there: a failing figure still fails the run whole)
-    finish_figures = figures_later(result, errs, truth, workers=workers, extra=extra, online_sent=online_sent)
+    finish_figures = figures_later(result, errs, truth, workers=workers, extra=extra)
     own = not isinstance(out, RunDir)
     rd = RunDir(out, inputs=[result.flight.meta.get("path")]) if own else out
     try:
