@@ -203,7 +203,11 @@ class _Calibrating:
         t0 = time.perf_counter()
         fl = self.flight
         startup = startup_estimate(self.kind, self.buffer, self.settings) if self.kind else None
-        self.plan = plan_for(self.settings, fl.calib, fl.has_imu, fl.vision is not None, startup)
+        per_frame = len(fl.imu) / max(len(fl), 1) if fl.has_imu and fl.imu is not None else None
+        self.plan = plan_for(self.settings, fl.calib, fl.has_imu, fl.vision is not None, startup, per_frame)
+        if self.settings.mount and fl.has_imu and self.plan.kind == "imu" and not self.plan.layout.mount:
+            log.info("calibration: the mount is not estimated: %.1f IMU samples a frame, [selfcal] "
+                     "mount_min_imu_per_frame = %g", per_frame, self.settings.mount_min_imu_per_frame)
         ready = self.buffer
         shift = self.plan.applied_imu_offset_s - fl.calib.time_offset_imu_s if self.plan.kind == "imu" else 0.0
         if shift:
@@ -223,15 +227,15 @@ class _Calibrating:
         """The online estimators' plan: the mount's prior from the offline smoother over the
         start-up window (``[selfcal] startup_mount``), so they do not start from a wrong mount."""
         plan = self.plan
-        if not (plan.kind == "imu" and plan.layout.mount and self.settings.startup and self.settings.startup_mount
-                and len(ready) > 10):
+        wanted = self.settings.startup_mount or self.settings.online_window_s > 0
+        if not (plan.kind == "imu" and plan.layout.mount and self.settings.startup and wanted and len(ready) > 10):
             return plan
         from graph.estimators.smoother.calibrated import smooth_offline_calib
         info: dict = {}
         smooth_offline_calib(ready, self.config, plan, self.flight.has_imu, with_cov=True, info=info)
         if info.get("cov_c") is None:
             return plan
-        return plan.seeded(info["c"], info["cov_c"], self.settings.startup_sigma_scale)
+        return plan.seeded(info["c"], info["cov_c"], self.settings.startup_sigma_scale, t_end=ready[-1].t)
 
     def take(self, frame):
         """The frames ready for the estimators after this one (None while the window fills)."""

@@ -40,7 +40,10 @@ def _ekf(variant: str, name: str):
         period = float(np.median(np.diff(flight.t))) if len(flight) > 1 else 0.02
         ekf = (CalibEkf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name, plan=own, frame_period_s=period)
                if own.active else Ekf(cfg, calib=flight.calib, has_imu=flight.has_imu, name=name))
-        if own is not plan and (plan.seed is not None or not own.active):
+        outside = own is not plan                       # the mount not in its state
+        if not config.selfcal.startup_mount and plan.seed is not None:    # seeded for the smoother's windows only
+            plan = plan.seed["base"]
+        if outside and (plan.seed is not None or not own.active):
             from graph.estimators.calibration.corrected import MountCorrected
             return MountCorrected(ekf, plan)
         return ekf
@@ -52,7 +55,12 @@ def _smoother(mode: str, lagged: bool = False):
         from graph.estimators.smoother.online import Smoother
         sm = Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
         if plan is not None and plan.active and plan.kind == "imu":   # the start-up's offset (and window mount)
+            if plan.layout.mount and config.selfcal.online_window_s > 0:
+                from graph.estimators.smoother.windowcal import WindowCalibrated
+                return WindowCalibrated(sm, plan, config, config.selfcal.online_window_s)
             from graph.estimators.calibration.corrected import MountCorrected
+            if not config.selfcal.startup_mount and plan.seed is not None:
+                plan = plan.seed["base"]
             return MountCorrected(sm, plan)
         return sm
     return make

@@ -73,7 +73,8 @@ class SelfCalSettings:
     the priors around the given calibration (``flight.calib``: the defaults, the log's own,
     ``[calibration]``, ``--calib``). The time offsets are on by default where the log can tell them
     (``time_offset_imu_s`` with an IMU, ``time_offset_twist_s`` for a log of vision estimates), the
-    mount ``T_body_cam`` (it needs an IMU: the IMU is what sees the true body) with ``mount = true``.
+    mount ``T_body_cam`` where the log's IMU runs at its own rate (it needs an IMU: the IMU is what
+    sees the true body).
     The start-up estimate (cross-correlation over the first ``startup_s``; ``calibration.startup``)
     seeds the time offset and re-cuts the IMU samples with it, so the estimators refine a small
     residual; its prior is then ``startup_sigma_scale`` times its own sigma (at least
@@ -83,9 +84,12 @@ class SelfCalSettings:
     differs from the given value (``apply_p``): on a flight whose calibration is right, the
     estimators give today's trajectory, with covariances that still carry the calibration's
     uncertainty (``graph.estimators.calibration.plan``)."""
-    mount: bool = setting(False)                                       # estimate T_body_cam (IMU logs). Off by
-    #   default: on a flight that hardly rotates with one IMU sample a packet (12 s lawnmower, 25 Hz) the
-    #   estimate absorbed the IMU model's error (28 mm, 0.64 deg, mount NEES 19.5) and passed the gate
+    mount: bool = setting(True)                                        # estimate T_body_cam (IMU logs whose IMU
+    #   runs at its own rate: mount_min_imu_per_frame)
+    mount_min_imu_per_frame: float = setting(1.5, 0, 1e6)              # the mount is estimated only when the
+    #   log's IMU gives at least this many samples a frame: with one sample held over a packet (the course .mat)
+    #   the estimate took the held sample's model error (26 s course flight: roll 0.55 deg off at 2.3 sigma,
+    #   applied: rotation 0.041 -> 0.57 deg; the same flight at 200 Hz: 0.8 sigma, not applied; README)
     imu_offset: bool = setting(True)                                   # estimate time_offset_imu_s (IMU logs)
     twist_offset: bool = setting(True)                                 # estimate time_offset_twist_s (vision logs)
     mount_rot_sigma: float = setting(0.02, 0, 1.0, lo_open=True)       # rad per axis: prior of the mount rotation
@@ -102,9 +106,16 @@ class SelfCalSettings:
     #   offline smoother over the start-up window (its sigmas times startup_sigma_scale), applied as a constant
     #   correction. Off: on the demo flight (no mount error) the 5 s window's rotation passed the gate wrongly
     #   (EKF 0.108 -> 0.494 deg, NEES 8 -> 774); on flights with a mount error it helps (README)
+    online_window_s: float = setting(5.0, 0, 3600)                     # s of flight per window solve of the
+    #   online smoother's mount (smoother.windowcal: fused over the flight, seeded by the start-up window; 0: the
+    #   start-up window's mount only, with startup_mount)
     startup_sigma_scale: float = setting(3.0, 1.0, 100)                # prior sigma / the start-up's own sigma
     startup_sigma_floor_s: float = setting(0.003, 0, 1.0, lo_open=True)  # s: least prior sigma after a start-up
     max_offset_s: float = setting(0.15, 0.001, 1.0)                    # s: the lags the start-up searches
+    excite_ratio: float = setting(0.5, 0, 1.0)                         # the mount's rotation / translation is
+    #   applied only where the flight has told of it: its posterior sigma at most this times its prior's in every
+    #   direction (plan.excitation; 1: no check). Measured (README): 0.04-0.1 / 0.22-0.41 on the figure-eights
+    #   with mount errors, 0.59 / 0.96 on the 12 s lawnmower whose estimate absorbed the IMU model's error
     apply_p: float = setting(0.2, 0, 0.5)                              # a part is applied to the trajectory only
     #   when it differs from the given one at this significance (chi-square tail; 0: always); see plan.py.
     #   Measured (README, self-calibration): 0.01 left a 9 mm mount error unapplied (the smoother 8.8x the

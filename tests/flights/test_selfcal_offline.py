@@ -29,7 +29,10 @@ ERRORS = {"A": (np.r_[np.radians([1.5, -1.0, 1.0]), 0.006, -0.005, 0.005], 0.025
 
 
 def _config(on: bool = True, **selfcal) -> Config:
+    """Calibration on or off; on, the mount too on these flights of one IMU sample a frame (the
+    measurement-level simulator holds the sample that integrates to the interval's exact increment: no held-sample error)."""
     c = Config()
+    selfcal.setdefault("mount_min_imu_per_frame", 0.0)
     return dataclasses.replace(c, selfcal=dataclasses.replace(c.selfcal, mount=on, imu_offset=on, **selfcal))
 
 

@@ -32,7 +32,7 @@ def _close(a, b, tol=TOL):
 
 def _pair(config=None, apply_p=0.2, sigma=0.05):
     calib = Calibration.default()
-    plan = plan_for(SelfCalSettings(apply_p=apply_p, imu_offset_sigma=sigma), calib, True, False, None)
+    plan = plan_for(SelfCalSettings(mount=False, apply_p=apply_p, imu_offset_sigma=sigma), calib, True, False, None)
     fast = CalibEkf(config or Config(), calib=calib, has_imu=True, plan=plan)
     generic = CalibEkf(config or Config(), calib=calib, has_imu=True, plan=plan)
     generic._fast = False

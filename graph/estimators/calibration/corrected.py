@@ -79,20 +79,29 @@ class MountCorrected:
             est = plan.prior_estimate()
             used = abs(plan.applied_imu_offset_s - float(plan.given.get("time_offset_imu_s", 0.0))) > 0
             est = dataclasses.replace(est, applied={"time_offset": bool(used)})
-        self._estimate = est
         c = np.asarray(seed.get("c", np.zeros(plan.layout.dim)), float)
-        cov = seed.get("cov_c")
-        sig = plan.significance(c, cov) if cov is not None else {}
-        self.applied = bool(sig.get("rotation", (0, False))[1] or sig.get("translation", (0, False))[1])
+        self._use(est, c, seed.get("cov_c"))
+        self._t: list = []
+
+    def _use(self, est, c, cov, used: dict | None = None) -> None:
+        """From now on: report est, correct the frames by the mount of (c, cov) where the plan's
+        gate finds it significant (used: {part: bool}, the caller's decision instead; the parts
+        not used: at the given mount), and carry its uncertainty in the trajectory's covariance."""
+        plan = self.plan
+        self._estimate = est
+        if used is None:
+            sig = plan.significance(c, cov) if cov is not None else {}
+            used = {k: v[1] for k, v in sig.items()}
+        self.used = dict(used)
+        self.applied = bool(used.get("rotation", False) or used.get("translation", False))
         m = c[:6].copy()
         if cov is not None and self.applied:         # the parts that are not significant: at the given mount
-            c_used, _, _, _ = plan.conditioned(c, cov)
+            c_used, _, _, _ = plan.conditioned(c, cov, used=used)
             m = c_used[:6]
         T0 = np.asarray(plan.T0, float)
         self.S = T0 @ exp6(m) @ inv4(T0) if self.applied else None
         self._Si_Ad = None if self.S is None else (inv4(self.S), adj6(self.S))
         self.consider = None if cov is None else consider_pose_cov(plan, c, cov, m, self.S, self.applied)
-        self._t: list = []
 
     def add(self, frame) -> None:
         self.inner.add(frame if self.S is None else corrected_frame(frame, self.S, *self._Si_Ad))

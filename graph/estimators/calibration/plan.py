@@ -44,6 +44,7 @@ class CalibPlan:
     startup: dict | None = None
 
     apply_p: float = 0.01
+    excite_ratio: float = 1.0              # a mount part is applied only where excitation() <= this
     reference: np.ndarray | None = None    # what the gate tests against (None: prior_mean)
     seed: dict | None = None               # the start-up window's estimate the prior came from
 
@@ -63,10 +64,15 @@ class CalibPlan:
 
     def significance(self, c, cov_c) -> dict:
         """Per part: the chi-square statistic of its estimate against the prior mean (the given
-        calibration, or the start-up's offset) and whether it is significant at ``apply_p``."""
+        calibration, or the start-up's offset) and whether the trajectory uses it: significant at
+        ``apply_p`` and, for the mount's rotation and translation, excited by the flight
+        (``excitation`` at most ``excite_ratio``: where the prior is still a large part of what
+        is known, an error of the measurement models -- one IMU sample held over a packet --
+        moves the estimate unchecked: README, self-calibration)."""
         c = np.asarray(c, float)
         out = {}
         ref = self.prior_mean if self.reference is None else self.reference
+        exc = self.excitation(cov_c) if self.excite_ratio < 1.0 else {}
         for name, idx, lim in self._limits():
             dev = c[idx] - ref[idx]
             if cov_c is None:
@@ -74,7 +80,25 @@ class CalibPlan:
             else:
                 C = np.asarray(cov_c, float)[idx[0]:idx[-1] + 1, idx[0]:idx[-1] + 1]   # (a block is contiguous)
                 stat = float(dev @ np.linalg.solve(C, dev))
-            out[name] = (stat, bool(self.apply_p <= 0 or stat > lim))
+            use = bool(self.apply_p <= 0 or stat > lim)
+            if name != "time_offset" and exc.get(name, 0.0) > self.excite_ratio:
+                use = False
+            out[name] = (stat, use)
+        return out
+
+    def excitation(self, cov_c) -> dict:
+        """Per part: how little the flight has told of it -- the largest ratio, over the part's
+        directions, of its posterior sigma to its prior sigma (the square root of the largest
+        eigenvalue of ``D^-1/2 Sigma D^-1/2``, D the prior's variances): 1 when the flight says
+        nothing, 0.1 when its information is 99x the prior's in every direction."""
+        out = {}
+        if cov_c is None:
+            return out
+        C = np.asarray(cov_c, float)
+        for name, idx in self.blocks():
+            s = np.asarray(self.prior_sigma, float)[idx]
+            Cn = C[np.ix_(idx, idx)] / np.outer(s, s)
+            out[name] = float(np.sqrt(max(float(np.max(np.linalg.eigvalsh(0.5 * (Cn + Cn.T)))), 0.0)))
         return out
 
     def _limits(self):
@@ -86,14 +110,16 @@ class CalibPlan:
             object.__setattr__(self, "_lims", lim)
         return lim
 
-    def conditioned(self, c, cov_c):
+    def conditioned(self, c, cov_c, used: dict | None = None):
         """What the trajectory uses: ``(c_used, b, w, used)``. The parts that are not significant
         (indices b) are set to the prior mean and the rest conditioned on them (the Gaussian
         conditional of the joint estimate); a state whose cross-covariance with c is X moves by
-        ``X[:, b] @ w``, ``w = Sigma_bb^-1 (c0_b - c_b)``. used: {part: applied}."""
+        ``X[:, b] @ w``, ``w = Sigma_bb^-1 (c0_b - c_b)``. used: {part: applied} (given: the
+        caller's decision, else ``significance``'s)."""
         c = np.asarray(c, float)
-        sig = self.significance(c, cov_c)
-        used = {name: sig[name][1] for name, _ in self.blocks()}
+        if used is None:
+            sig = self.significance(c, cov_c)
+            used = {name: sig[name][1] for name, _ in self.blocks()}
         b = np.concatenate([idx for name, idx in self.blocks() if not used[name]] or [np.zeros(0, int)]).astype(int)
         if not len(b) or cov_c is None:
             return c.copy(), b, np.zeros(len(b)), used
@@ -112,11 +138,11 @@ class CalibPlan:
         return dataclasses.replace(self, layout=CalibLayout(False, self.layout.offset),
                                    prior_mean=self.prior_mean[keep], prior_sigma=self.prior_sigma[keep], reference=ref)
 
-    def seeded(self, c, cov_c, scale: float) -> "CalibPlan":
+    def seeded(self, c, cov_c, scale: float, t_end: float | None = None) -> "CalibPlan":
         """This plan with the mount's prior from a start-up window's estimate (c, cov_c of the
         offline smoother over the window): mean c's mount part, sigmas ``scale`` times its own
         (the online estimators see the window's frames again: the scale keeps that honest). The
-        gate still tests against the given mount."""
+        gate still tests against the given mount. t_end: the window's last frame time."""
         if not self.layout.mount or cov_c is None:
             return self
         import dataclasses
@@ -127,7 +153,8 @@ class CalibPlan:
         est = self.estimate(c, cov_c)
         return dataclasses.replace(self, prior_mean=mean, prior_sigma=sig, reference=ref,
                                    seed={"c": np.asarray(c, float).copy(), "cov_c": np.asarray(cov_c, float).copy(),
-                                         "estimate": est, "scale": float(scale)})
+                                         "estimate": est, "scale": float(scale), "base": self,
+                                         "t_end": None if t_end is None else float(t_end)})
 
     def estimate(self, c, cov_c=None) -> "CalibEstimate":
         """The estimate of a calibration vector (and its covariance)."""
@@ -281,14 +308,18 @@ def _significant_startup(startup: dict, p: float, given: float = 0.0) -> bool:
     return abs(float(startup["offset_s"]) - given) > float(ndtri(1.0 - 0.5 * p)) * float(startup["sigma_s"])
 
 
-def plan_for(settings, calib, has_imu: bool, vision: bool, startup: dict | None = None) -> CalibPlan:
+def plan_for(settings, calib, has_imu: bool, vision: bool, startup: dict | None = None,
+             imu_per_frame: float | None = None) -> CalibPlan:
     """The plan of a run. settings: ``[selfcal]`` (``SelfCalSettings``); calib: the given
     calibration; has_imu / vision: what the log gives (vision: instantaneous vision-estimate
-    twists); startup: ``{"offset_s", "sigma_s", ...}`` of the start-up estimate, or None."""
+    twists); startup: ``{"offset_s", "sigma_s", ...}`` of the start-up estimate, or None;
+    imu_per_frame: the log's IMU samples per frame (the mount needs ``mount_min_imu_per_frame``;
+    None: not checked)."""
     s = settings
     T0 = np.asarray(calib.T_body_cam, float)
-    if has_imu and (s.mount or s.imu_offset):
-        lay = CalibLayout(bool(s.mount), bool(s.imu_offset))
+    mount = bool(s.mount) and (imu_per_frame is None or imu_per_frame >= s.mount_min_imu_per_frame)
+    if has_imu and (mount or s.imu_offset):
+        lay = CalibLayout(mount, bool(s.imu_offset))
         applied = float(calib.time_offset_imu_s)
         d_sigma = s.imu_offset_sigma
         if startup is not None and lay.offset:
@@ -297,7 +328,8 @@ def plan_for(settings, calib, has_imu: bool, vision: bool, startup: dict | None 
                 applied += float(startup["offset_s"])
         sig = np.r_[[s.mount_rot_sigma] * 3 * lay.mount, [s.mount_pos_sigma] * 3 * lay.mount,
                     [d_sigma] * lay.offset]
-        return CalibPlan("imu", lay, T0, np.zeros(lay.dim), sig, applied, given_dict(calib), startup, s.apply_p)
+        return CalibPlan("imu", lay, T0, np.zeros(lay.dim), sig, applied, given_dict(calib), startup, s.apply_p,
+                         excite_ratio=s.excite_ratio)
     if not has_imu and vision and s.twist_offset:
         lay = CalibLayout(False, True)
         mean, sigma = float(calib.time_offset_twist_s), s.twist_offset_sigma

@@ -120,6 +120,9 @@ class Smoother:
         self.stats = {"latency_s": [], "cov_s": [], "recovered": 0, "downweighted": 0, "imu_gaps": 0,
                       "frames": 0, "waiting": 0}
         self._lag = lagcov.LaggedChain() if lagged else None
+        # state index -> its motion factor (CombinedImuFactor from i-1), kept when a caller sets a
+        # dict here (the windowed self-calibration, smoother.windowcal, reads and pops them)
+        self.motion_factors: dict | None = None
         if lagged:       # a long flight's lagged states in arrays, not as State objects
             self._frozen = lagcov.FrozenRows(has_imu)
             self.stats.update(lag_s=float(self.config.smoother.lag_s), lagged_full_lag=0, lagged_early=0,
@@ -191,6 +194,8 @@ class Smoother:
         else:
             i = self._n
             g, vals, guess = self._b.next(i, frame, self._t[self._row_of(i - 1)], self._last)
+            if self.motion_factors is not None:
+                self.motion_factors[i] = g.at(0)
         stamps = {X(i): frame.t, V(i): frame.t, B(i): frame.t}
         t_lag = time.perf_counter()
         if self.mode == "fixed_lag":
@@ -365,6 +370,53 @@ class Smoother:
         except (RuntimeError, IndexError):
             self._lag.start(i, vals, point)   # no information: answers None until a start succeeds
 
+    def _freeze_all(self, backend) -> None:
+        """Online: every state not frozen yet keeps the backend's current estimate."""
+        try:
+            est = backend.calculateEstimate()
+            for j in range(self._n):
+                if j not in self._frozen and est.exists(X(j)):
+                    self._frozen[j] = _state_at(est, j, self._t[self._row_of(j)], self.has_imu)
+        except RuntimeError:
+            pass
+
+    def restart(self, D=None) -> bool:
+        """Online: rebuild the backend around the newest state -- its estimate, the pose moved
+        by the right factor D (4x4, ``X D``) when given, with its joint X/V/B marginal
+        information as one prior -- the earlier states keeping their current estimates. The
+        windowed self-calibration (``smoother.windowcal``) calls it when the mount correction of
+        the frames changes, so frames corrected before and after never meet in one graph (their
+        conflict would be a step in the body pose the IMU factors resist). -> whether it did."""
+        if self.mode != "online" or self._n == 0:
+            return False
+        i = self._n - 1
+        keys = lagcov.state_keys(i)
+        try:
+            nav = self._read(i)
+            F = self._backend.jointMarginalInformation(keys).fullMatrix()
+            L = np.linalg.cholesky(0.5 * (F + F.T))
+        except (RuntimeError, IndexError, np.linalg.LinAlgError):
+            return False
+        pose = nav.pose if D is None else nav.pose.compose(gtsam.Pose3(np.asarray(D, float)))
+        vals = _nav_values(i, pose, nav.v, nav.gtsam_bias())
+        # F = U^T U: the prior's whitened rows, zero residual (F is in the tangent at the old pose:
+        # at X D it is Ad(D^-1) of it, the identity to the mount change's size, ~1e-2)
+        U = L.T
+        jf = gtsam.JacobianFactor(keys[0], U[:, :6], keys[1], U[:, 6:9], keys[2], U[:, 9:], np.zeros(15),
+                                  gtsam.noiseModel.Unit.Create(15))
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.LinearContainerFactor(jf, vals))
+        backend = self._new_backend()
+        try:
+            backend.update(g, vals)
+        except RuntimeError:
+            return False
+        self._freeze_all(self._backend)
+        self._backend = backend
+        self._last = _Nav(pose, nav.v, nav.bias, nav.cov, gbias=nav.gbias)
+        self.stats["restarts"] = self.stats.get("restarts", 0) + 1
+        return True
+
     def _row_of(self, i: int) -> int:
         # rows and state indices differ only by the frames before the first tag pose
         return i + self.stats["waiting"]
@@ -379,13 +431,7 @@ class Smoother:
             live = set(self._live)
             self._frozen.update({j: self._lagged_state(j, lg) for j, lg in self._lag.window() if j in live})
         if self.mode == "online":
-            try:  # keep what the old backend knew about earlier frames
-                est = old.calculateEstimate()
-                for j in range(self._n):
-                    if j not in self._frozen and est.exists(X(j)):
-                        self._frozen[j] = _state_at(est, j, self._t[self._row_of(j)], self.has_imu)
-            except RuntimeError:
-                pass
+            self._freeze_all(old)
         for j in range(self._n):
             if j not in self._frozen and self._online[self._row_of(j)] is not None:
                 self._frozen[j] = self._online[self._row_of(j)]
