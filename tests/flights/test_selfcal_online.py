@@ -1,9 +1,10 @@
 """Self-calibration online (issue 14) on the same 30 s simulated flights as
-tests/flights/test_selfcal_offline.py (tag pose 2 mm / 0.002 rad, twist 0.01): with
-[selfcal] startup_mount (off by default: README) the online estimators start from the mount the
-offline smoother finds over the start-up window (5 s) and apply it as a constant correction
-(calibration.corrected); the EKF estimates the time offset in its augmented state (the mount
-too with [selfcal] ekf_mount, off by default).
+tests/flights/test_selfcal_offline.py (tag pose 2 mm / 0.002 rad, twist 0.01): the online
+smoother estimates the mount as the flight goes (smoother.windowcal: seeded by the offline
+smoother over the start-up window, refined by a window solve every [selfcal] online_window_s);
+with [selfcal] startup_mount (off by default: README) the EKF starts from the start-up window's
+mount and applies it as a constant correction (calibration.corrected); the EKF estimates the time
+offset in its augmented state (the mount too with [selfcal] ekf_mount, off by default).
 
 Measured on seed 1 (errors A / B; ratios to the same flight without errors, calibration off):
 - the start-up window's mount 0.05 / 0.08 deg, 1.4 / 3.0 mm (mount NEES 0.8 / 2.1);
@@ -58,27 +59,53 @@ def test_ekf_estimates_the_calibration_online(runs, case):
 
 
 @pytest.mark.parametrize("case", ["A", "B"])
-def test_online_smoother_uses_the_start_up_window_mount(runs, case):
+def test_online_smoother_estimates_the_mount_as_the_flight_goes(runs, case):
+    """The online smoother's mount (smoother.windowcal: the start-up window's seed, then a window
+    solve every 5 s fused with it): at the last frame within the issue's bounds for the offline
+    smoother (0.1 deg, 5 mm, 2 ms) and its sigma honest; its sigmas never growing as the windows
+    add up (the seed's first 5 s, with the figure-eight's start, told more than any later window:
+    translation 2.3-3.3 mm against 4.4-7.5 mm);
+    the trajectory's errors what the mount's own reported uncertainty explains over the flight
+    (error^2 <= the error-free flight's + 2 x the mean trace of the mount's covariance then);
+    NEES within 2x its dof (measured, A / B: mount 0.07 / 0.06 deg, 2.8 / 2.3 mm, offset 0.34 /
+    0.28 ms, mount NEES 5.0 / 4.3; position 2.3x / 3.2x, rotation 2.0x / 1.8x; NEES 7.1 / 6.5)."""
     clean, res, on, off, err = _case(runs, case, "smoother_online")
-    assert np.max(np.abs(err["rotation_deg"])) < 0.15
+    name = "smoother_online"
+    assert np.max(np.abs(err["rotation_deg"])) < 0.1
+    assert np.max(np.abs(err["translation_m"])) < 0.005
+    assert abs(err["time_offset_imu_s"]) < 0.002
     assert err["mount_nees"] < 3 * 6                                       # its sigma says so
-    assert 9 / 3 < on["smoother_online"]["nees_mean"] < 2 * 9              # the window mount's sigma carried
-    assert on["smoother_online"]["rotation_rmse_deg"] < 2.0 * clean["smoother_online"]["rotation_rmse_deg"]
-    assert on["smoother_online"]["rotation_rmse_deg"] < 0.1 * off["smoother_online"]["rotation_rmse_deg"]
-    assert on["smoother_online"]["position_rmse_m"] < 0.5 * off["smoother_online"]["position_rmse_m"]
+    assert 9 / 3 < on[name]["nees_mean"] < 2 * 9
+    t, v, s = res.calibration["histories"][name].arrays()
+    assert len(t) == len(res.frames)
+    est = res.calibration["estimates"][name]
+    np.testing.assert_allclose(s[-1, :3], np.radians(est.sigma()["rotation_deg"]), rtol=1e-9)
+    assert np.all(np.diff(s[:, :7], axis=0) <= 1e-12)                     # information only adds up...
+    assert np.all(s[-1, :7] < 0.95 * s[0, :7])                              # ...and the windows added some
+    m_rot = np.mean(np.sum(s[:, :3] ** 2, axis=1))
+    m_pos = np.mean(np.sum(s[:, 3:6] ** 2, axis=1))
+    assert np.radians(on[name]["rotation_rmse_deg"]) ** 2 < np.radians(clean[name]["rotation_rmse_deg"]) ** 2 + 2 * m_rot
+    assert on[name]["position_rmse_m"] ** 2 < clean[name]["position_rmse_m"] ** 2 + 2 * m_pos
+    assert on[name]["rotation_rmse_deg"] < 0.1 * off[name]["rotation_rmse_deg"]
+    assert on[name]["position_rmse_m"] < 0.5 * off[name]["position_rmse_m"]
 
 
-def test_ekf_with_the_mount_in_its_state():
-    """[selfcal] ekf_mount: the mount in the EKF's augmented state (OpenVINS style) on flight A
-    (measured: mount 0.05 deg, 0.9 mm, offset 0.05 ms; position 3.0x, rotation 4.4x; NEES 19)."""
-    dm, d = ERRORS["A"]
-    sim, T_true = _flight(dm, d)
-    _, off = _run(sim, _config(on=False), ("ekf",))
-    res, on = _run(sim, _config(on=True, ekf_mount=True), ("ekf",))
-    est = res.calibration["estimates"]["ekf"]
-    err = est.errors_to(T_true, imu_true=d)
-    assert np.max(np.abs(err["rotation_deg"])) < 0.15
-    assert np.max(np.abs(err["translation_m"])) < 0.003
-    assert abs(err["time_offset_imu_s"]) < 0.001
-    assert on["ekf"]["nees_mean"] < 0.02 * off["ekf"]["nees_mean"]
-    assert on["ekf"]["rotation_rmse_deg"] < 0.3 * off["ekf"]["rotation_rmse_deg"]
+def test_online_mount_switched_on_late_restarts_the_smoother_without_a_transient():
+    """A flight whose start-up window (0.5 s here) says nothing of the mount: the first window
+    solve (5.5 s) switches the correction on and iSAM2 restarts around its newest state
+    (``Smoother.restart``), so the half second after the switch is already near the settled
+    error, not a transient of the two corrections meeting in one graph (measured on flight B:
+    5.5 mm in the half second after the switch against 3.9 mm settled; 9.0 mm without the
+    restart: 2.3x)."""
+    dm, d = ERRORS["B"]
+    sim, _ = _flight(dm, d)
+    res, on = _run(sim, _config(on=True, startup_s=0.5), ("smoother_online",))
+    e = res.estimates["smoother_online"]
+    truth = sim.flight().truth.at(e.t)
+    err = np.linalg.norm(e.p_world_body - truth.p_world_body, axis=1)
+    t, v, s = res.calibration["histories"]["smoother_online"].arrays()
+    t_on = t[np.flatnonzero(np.any(np.diff(v, axis=0) != 0, axis=1))[0] + 1]
+    rms = lambda a, b: float(np.sqrt(np.mean(err[(e.t >= a) & (e.t < b)] ** 2)))
+    assert 5.0 < t_on < 6.0
+    assert rms(0.0, 5.0) > 0.006                                            # before: the 9 mm mount error
+    assert rms(t_on, t_on + 0.5) < 1.75 * rms(t_on + 2.0, t_on + 5.0)

@@ -25,6 +25,7 @@ tests/flights/test_selfcal_online.py (mount errors 1.5-2 deg, 1 cm): the online 
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -35,6 +36,24 @@ from graph.estimators.calibration.plan import CalibHistory
 __all__ = ["MountCorrected", "corrected_frame", "consider_pose_cov"]
 
 
+def _replaced(obj, **changes):
+    """``dataclasses.replace`` of a frozen measurement without its ``__post_init__`` checks, for
+    values derived here from a checked one (a congruence ``Ad C Ad^T`` of a positive definite
+    covariance stays one; made exactly symmetric): the checks were 60 % of a corrected frame's
+    cost. Arrays are made read-only as the checks would."""
+    new = copy.copy(obj)
+    for k, v in changes.items():
+        if isinstance(v, np.ndarray):
+            v.setflags(write=False)
+        object.__setattr__(new, k, v)
+    return new
+
+
+def _congruent(Ad, C):
+    out = Ad @ C @ Ad.T
+    return 0.5 * (out + out.T)
+
+
 def corrected_frame(frame, S, Si=None, Ad=None):
     """The frame's tag pose and flow twist seen through the mount S (see the module docstring);
     Si, Ad: S^-1 and Ad(S) when the caller has them."""
@@ -43,11 +62,11 @@ def corrected_frame(frame, S, Si=None, Ad=None):
     tp, tw = frame.tag_pose, frame.twist
     changes = {}
     if tp is not None:
-        changes["tag_pose"] = dataclasses.replace(tp, T_world_body=tp.T_world_body @ Si, cov=Ad @ tp.cov @ Ad.T)
+        changes["tag_pose"] = _replaced(tp, T_world_body=tp.T_world_body @ Si, cov=_congruent(Ad, tp.cov))
     if tw is not None:
-        xi = Ad @ np.r_[tw.omega_body, tw.v_body]
-        changes["twist"] = dataclasses.replace(tw, omega_body=xi[:3], v_body=xi[3:], cov=Ad @ tw.cov @ Ad.T)
-    return dataclasses.replace(frame, **changes) if changes else frame
+        xi = Ad @ np.concatenate((tw.omega_body, tw.v_body))
+        changes["twist"] = _replaced(tw, omega_body=xi[:3].copy(), v_body=xi[3:].copy(), cov=_congruent(Ad, tw.cov))
+    return _replaced(frame, **changes) if changes else frame
 
 
 def consider_pose_cov(plan, c, cov_c, m, S, applied: bool) -> np.ndarray:

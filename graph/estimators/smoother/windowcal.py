@@ -37,11 +37,16 @@ from gtsam.symbol_shorthand import B, V, X
 from graph.estimators.calibration.corrected import MountCorrected
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
-from graph.estimators.smoother.calibrated import _Problem, arrow_marginals
+from graph.estimators.smoother.calibrated import _Problem
 
 __all__ = ["WindowCalibrated", "window_information", "fuse"]
 
 VAGUE = 100.0          # the window's first-state priors: this times the run's
+# a changed correction restarts iSAM2 when a part is switched on or off, or when it moves by more
+# than these (rad, m): smaller steps are far below a tag pose's own noise (course: >= 2 mm,
+# 0.1 deg), which iSAM2 absorbs, and a restart costs O(n) (the earlier states frozen)
+RESTART_ROT = 1e-3
+RESTART_POS = 1e-3
 
 
 def _psd(A) -> np.ndarray:
@@ -93,6 +98,7 @@ class WindowCalibrated(MountCorrected):
         self._win: list = []                                  # (raw frame, state index) of this window
         self._infos: list = []
         self._c = np.asarray(self.base.prior_mean, float).copy()
+        self._cov = None                                      # the fused covariance (None: the prior's)
         seed = plan.seed
         self._t_seed = -np.inf        # the seed's frames: their information is in it already
         if seed is not None and seed.get("cov_c") is not None:
@@ -101,6 +107,7 @@ class WindowCalibrated(MountCorrected):
             self._infos.append(window_information(seed["c"], seed["cov_c"], self.base.prior_mean,
                                                   self.base.prior_sigma))
             self._c = np.asarray(seed["c"], float).copy()
+            self._cov = np.asarray(seed["cov_c"], float).copy()
         self._history: list = []                              # per frame: the estimate then
         self.windows: list = []                               # (t first, t last, c_w, Sigma_w) per window solved
         self.stats_windows = {"solved": 0, "failed": 0, "gn_steps": []}
@@ -146,11 +153,15 @@ class WindowCalibrated(MountCorrected):
         self.windows.append((win[0][0].t, win[-1][0].t, c_w, cov_w))
         self._infos.append(window_information(c_w, cov_w, self.base.prior_mean, self.base.prior_sigma))
         c, cov = fuse(self.base.prior_mean, self.base.prior_sigma, self._infos)
-        self._c = c
+        self._c, self._cov = c, cov
         self._use(self.base.estimate(c, cov), c, cov)
 
-    def _window(self, win, mf, max_steps: int = 3, tol: float = 0.05):
-        """The window's Gauss-Newton from the online estimates -> (c, its covariance, steps)."""
+    def _window(self, win, mf, max_steps: int = 3, tol: float = 3.0):
+        """The window's Gauss-Newton from the online estimates -> (c, its covariance, steps).
+        It stops after a step within tol times the window's own sigma of c in every component:
+        the states started at the smoother's solution for the current c, so such a step leaves
+        an error of second order in it (measured on the 30 s flights A / B: one step against three,
+        the fused mount within 0.05 mm / 0.001 deg, its sigmas 2 mm / 0.04 deg)."""
         base = self.base
         n = len(win)
         values = gtsam.Values()
@@ -176,21 +187,27 @@ class WindowCalibrated(MountCorrected):
         values.insert(cf.KEY_C, vector=self._c)
         frames = [f for f, _ in win]
         prob = _Problem(frames, self.config, base, True, np.array([f.t for f in frames]), records)
-        sig = np.asarray(base.prior_sigma, float)
+        order = gtsam.Ordering()                 # the chain in time order, c last: a band with a border
+        for j in range(n):
+            order.push_back(X(j))
+            order.push_back(V(j))
+            order.push_back(B(j))
+        order.push_back(cf.KEY_C)
         for step in range(1, max_steps + 1):
             facs, _ = prob.factors(values, n)
             gfg = native.linearize(values)
             for fac in facs:
                 gfg.push_back(fac)
-            delta = gfg.optimize()
+            bn = gfg.eliminateSequential(order)
+            delta = bn.optimize()
             dc = np.asarray(delta.at(cf.KEY_C), float)
             values = values.retract(delta)
-            if np.all(np.abs(dc) / sig < tol):
+            # c's marginal: the last conditional of the elimination is p(c) alone, information R^T R
+            R = np.asarray(bn.back().R(), float)
+            cov = np.linalg.inv(R.T @ R)
+            if np.all(np.abs(dc) <= tol * np.sqrt(np.diag(cov))):
                 break
-        marg = arrow_marginals(gfg, values, n)
-        if marg is None:
-            raise RuntimeError("no marginal")
-        return np.asarray(values.atVector(cf.KEY_C), float), marg[1], step
+        return np.asarray(values.atVector(cf.KEY_C), float), 0.5 * (cov + cov.T), step
 
     def _use(self, est, c, cov, used: dict | None = None) -> None:
         """``MountCorrected._use``, and a restart of the inner smoother when the correction
@@ -203,11 +220,14 @@ class WindowCalibrated(MountCorrected):
             gate = self.plan if k == 1 else dataclasses.replace(self.plan, apply_p=self.plan.apply_p / k)
             used = {name: v[1] for name, v in gate.significance(c, cov).items()}
         S_old = getattr(self, "S", None)
+        used_old = getattr(self, "used", None)
         super()._use(est, c, cov, used)
+        self.used_changed = used_old is not None and used_old != self.used
         if S_old is None and self.S is None:
             return
         D = (np.eye(4) if S_old is None else S_old) @ (np.eye(4) if self.S is None else self._Si_Ad[0])
-        if np.max(np.abs(D - np.eye(4))) > 1e-12 and self.inner._n:
+        step = np.abs(D - np.eye(4))
+        if self.inner._n and (self.used_changed or np.max(step[:3, :3]) > RESTART_ROT or np.max(step[:3, 3]) > RESTART_POS):
             # the frames from now on are corrected anew: X_new = z S_new^-1 = X_old S_old S_new^-1
             self.inner.restart(D)
 
