@@ -89,16 +89,67 @@ def test_stream_starting_late_unsorted_duplicates_and_empty():
 
 
 def test_from_flight():
+    """A log's samples are values at their stamps: each holds over the half-intervals around its
+    stamp, so the window [t_2, t_3) gets the second half of sample 2's hold and the first half of
+    sample 3's."""
     t, g, a = packet_stream(10)
     fl = Flight("x", t, [Tags.empty()] * 10, imu=ImuData(t, g, a))
     imu = ImuStream.from_flight(fl)
-    np.testing.assert_array_equal(imu.between(t[2], t[3])[0].accel, a[2:3])
+    s, info = imu.between(t[2], t[3])
+    np.testing.assert_allclose(s.t, [t[2], 0.5 * (t[2] + t[3])])
+    np.testing.assert_array_equal(s.accel, a[2:4])
+    assert not info["gap"] and info["max_hold_s"] == pytest.approx(t[3] - t[2])
     assert ImuStream.from_flight(Flight("y", t, [Tags.empty()] * 10)) is None
     # a known IMU time offset d: the sample stamped t was measured at t - d, so on the camera's
-    # clock it holds from t - d: the window [t_2, t_3) is led by the sample stamped t_2 + d's holder
-    d = 0.5 * (t[3] - t[2])
+    # clock it stands at t - d: the window [t_2, t_3) is led by sample 2 and, from the midpoint of
+    # samples 2 and 3 moved by -d, held by sample 3
+    d = 0.25 * (t[3] - t[2])
     late = Flight("z", t, [Tags.empty()] * 10, imu=ImuData(t, g, a),
                   calib=dataclasses.replace(Calibration.default(), time_offset_imu_s=d))
     s, _ = ImuStream.from_flight(late).between(t[2], t[3])
-    np.testing.assert_allclose(s.t, [t[2], t[3] - d])
+    np.testing.assert_allclose(s.t, [t[2], 0.5 * (t[2] + t[3]) - d])
     np.testing.assert_array_equal(s.gyro, g[2:4])
+    # shift_s adds to the calibration's offset (the start-up's re-cut)
+    s2, _ = ImuStream.from_flight(fl, shift_s=d).between(t[2], t[3])
+    np.testing.assert_allclose(s2.t, s.t)
+
+
+def test_instants_integrate_a_ramp_without_lag():
+    """Instantaneous samples of a ramp held around their stamps integrate it without lag: exactly
+    over a window whose ends are midpoints of samples (the midpoint rule), and over any other to
+    within its two partial holds' end effects, at most 2 (dt / 2)^2 / (t1 - t0) as a lag; held
+    from their stamps on, they lag by half a sample period (the bias the offset estimators found
+    before: time_offset_imu_s = dt / 2 on flights with a true offset of 0)."""
+    dt = 0.005                                                   # 200 Hz
+    t = 0.003 + np.arange(400) * dt
+    slope = np.array([2.0, -1.0, 0.5])
+    w = t[:, None] * slope
+    centred, forward = ImuStream(t, w, w, instants=True), ImuStream(t, w, w)
+
+    def lag(stream, t0, t1):
+        s, _ = stream.between(t0, t1)
+        exact = 0.5 * (t1 ** 2 - t0 ** 2) * slope
+        return (exact - s.dt @ s.gyro) / (slope * (t1 - t0))
+
+    np.testing.assert_allclose(lag(centred, t[20] + 0.5 * dt, t[24] + 0.5 * dt), 0.0, atol=1e-12)
+    for t0, t1 in ((0.1, 0.12), (0.2013, 0.2391), (1.0, 1.5)):
+        end = 2 * (0.5 * dt) ** 2 / (t1 - t0) + 1e-12
+        assert np.all(np.abs(lag(centred, t0, t1)) <= end)
+        assert np.all(np.abs(lag(forward, t0, t1) - 0.5 * dt) <= end)
+
+
+def test_instants_gap_is_flagged_across_its_two_halves():
+    """With instants the two samples either side of a gap each hold over half of it: a frame
+    anywhere in the gap is flagged with the gap's whole length; one away from it is not."""
+    t, g, a = packet_stream(100)
+    keep = (t < 0.8) | (t > 1.8)                                # a 1 s IMU gap
+    imu = ImuStream(t[keep], g[keep], a[keep], instants=True)
+    tk = t[keep]
+    G = tk[np.flatnonzero(tk > 1.8)[0]] - tk[np.flatnonzero(tk < 0.8)[-1]]
+    for k in (np.flatnonzero(t > 0.8)[0], np.flatnonzero(t > 1.3)[0], np.flatnonzero(t > 1.8)[0]):
+        s, info = imu.between(t[k - 1], t[k])
+        assert s is not None and info["gap"] and info["max_hold_s"] == pytest.approx(G)
+    s, info = imu.between(t[5], t[6])
+    assert not info["gap"]
+    s, info = imu.between(t[-1], t[-1] + 1.0)                   # beyond the last sample
+    assert info["gap"] and info["max_hold_s"] == pytest.approx(1.0)

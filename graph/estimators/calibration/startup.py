@@ -234,8 +234,7 @@ def recut_stream(flight, frames, shift_s: float, given_frames: bool):
     frames handed in ready-made (measurement-level simulation), a stream of their samples."""
     from frontends.imu import ImuStream
     if not given_frames and flight.has_imu:
-        d = flight.calib.time_offset_imu_s + shift_s
-        return ImuStream(flight.imu.t - d, flight.imu.gyro, flight.imu.accel)
+        return ImuStream.from_flight(flight, shift_s=shift_s)
     parts = [f.imu for f in frames if f.imu is not None]
     if not parts:
         return None
