@@ -8,8 +8,9 @@ with the continuous densities of ``ImuNoise`` (per-sample sigma = density / sqrt
 nominal period dt, the simulator's and Kalibr's convention), biases a random walk with increments
 ``N(0, walk^2 dt_i)`` over the actual gaps, and d = the calibration's ``time_offset_imu_s`` (the
 sample stamped t_i was measured at t_i - d). Samples are instantaneous values, which the
-estimators' zero-order hold (``frontends.imu.ImuStream.between``) integrates with an O(dt) error
-per step: 4x smaller at 200 Hz than at 50 Hz.
+estimators hold over the half-intervals around their stamps (``frontends.imu.ImuStream`` with
+instants: the midpoint rule, no lag; held from the stamp on instead, they would stand dt / 2 late
+and the offset estimators would find d + dt / 2).
 """
 from __future__ import annotations
 

@@ -16,10 +16,10 @@ estimators and re-cut the IMU samples, so the estimators only model a small resi
 
 Signs (DESIGN.md): the IMU sample stored with stamp t was measured at t - d, so
 ``gyro_stored(t) = omega(t - d)``; the twist stored with stamp t describes the motion at t - d.
-The pipeline's IMU convention adds to what the IMU offset measures: it holds each sample over the
-interval after its stamp, so an instantaneous sample (the simulator's, or a course log's, one per
-packet) looks half a sample period late: the estimated time_offset_imu_s includes that half
-period (~10 ms at 50 Hz), and applying it re-centres the hold.
+A log's IMU sample is the value at its stamp, held over the half-intervals around it
+(``frontends.imu.ImuStream``, instants), so a true offset of 0 is found as 0 at any IMU rate
+(held from its stamp on, as before, every sample stood half a period late: the offsets found
+then included dt / 2, ~10 ms with one sample a 50 Hz packet, 2.5 ms at 200 Hz).
 """
 from __future__ import annotations
 
