@@ -51,7 +51,10 @@ def test_frames_from_a_simulated_flight(flight):
             assert f.imu is None and f.twist is None
         else:
             assert f.imu.t0 == flight.t[f.k - 1] and f.imu.t1 == f.t
-            np.testing.assert_array_equal(f.imu.gyro, flight.imu.gyro[f.k - 1:f.k])
+            # packet samples are values at the packet times, each held around its stamp: frame k
+            # gets packet k-1's over the interval's first half and packet k's over its second
+            np.testing.assert_array_equal(f.imu.gyro, flight.imu.gyro[f.k - 1:f.k + 1])
+            np.testing.assert_allclose(f.imu.t, [flight.t[f.k - 1], 0.5 * (flight.t[f.k - 1] + f.t)])
     assert n_pose >= 0.95 * len(frames) and n_twist >= 0.95 * (len(frames) - 1)
     wrong = sum(int(np.sum(m)) for m in flight.meta["wrong_id_mask"])
     assert pipe.stats["tags_rejected"] >= 0.8 * wrong          # wrong ids caught (2-tag frames give none)
