@@ -109,6 +109,9 @@ class SelfCalSettings:
     online_window_s: float = setting(5.0, 0, 3600)                     # s of flight per window solve of the
     #   online smoother's mount (smoother.windowcal: fused over the flight, seeded by the start-up window; 0: the
     #   start-up window's mount only, with startup_mount)
+    online_apply_p: float = setting(0.05, 0, 0.5)                      # the online smoother's mount parts are
+    #   switched on at this significance, tested at each window (smoother.windowcal): the windows so far have
+    #   several times the flight's sigma, and a part switched on wrongly costs the trajectory about that much
     startup_sigma_scale: float = setting(3.0, 1.0, 100)                # prior sigma / the start-up's own sigma
     startup_sigma_floor_s: float = setting(0.003, 0, 1.0, lo_open=True)  # s: least prior sigma after a start-up
     max_offset_s: float = setting(0.15, 0.001, 1.0)                    # s: the lags the start-up searches

@@ -86,6 +86,7 @@ class WindowCalibrated(MountCorrected):
     not); window_s: seconds of flight per window solve."""
 
     def __init__(self, inner, plan, config, window_s: float):
+        self.config = config                                  # (the gate reads it in _use)
         super().__init__(inner, plan)
         self.base = (plan.seed or {}).get("base", plan)      # the plan with the given prior
         self.config = config
@@ -211,13 +212,16 @@ class WindowCalibrated(MountCorrected):
 
     def _use(self, est, c, cov, used: dict | None = None) -> None:
         """``MountCorrected._use``, and a restart of the inner smoother when the correction
-        changes. Each window's gate decides anew, at ``apply_p / k`` after k windows (Bonferroni:
-        a flight without a mount error then passes any of its k tests about as rarely as the
-        offline smoother's one test; measured on a 26 s course flight at 200 Hz: the fourth
-        window's rotation passed at apply_p, 0.075 -> 0.32 deg, and not at apply_p / 4)."""
+        changes. Each window's gate decides anew at ``[selfcal] online_apply_p`` (0.05: stricter
+        than the offline smoother's one test at apply_p, 0.2, because the online decision is
+        taken on the windows so far, whose sigma is several times the flight's, and a part
+        switched on wrongly costs the trajectory about that much; measured: on the 26 s course
+        flight at 200 Hz without a mount error the largest window statistic of the rotation was
+        5.4 (limit 7.8 at 0.05, 4.6 at 0.2: switched on, 0.075 -> 0.32 deg); flights A / B with a
+        mount error: rotation 430-2000, translation 8-29, switched on at the seed or the first
+        window)."""
         if used is None and cov is not None:
-            k = max(len(getattr(self, "_infos", ())), 1)
-            gate = self.plan if k == 1 else dataclasses.replace(self.plan, apply_p=self.plan.apply_p / k)
+            gate = dataclasses.replace(self.plan, apply_p=float(self.config.selfcal.online_apply_p))
             used = {name: v[1] for name, v in gate.significance(c, cov).items()}
         S_old = getattr(self, "S", None)
         used_old = getattr(self, "used", None)
