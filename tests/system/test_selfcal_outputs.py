@@ -29,7 +29,8 @@ def written(tmp_path_factory):
                           tagpose_sigma=(0.002, 0.002), twist_sigma=(0.01, 0.01))
     import dataclasses
     c = Config()
-    cfg = dataclasses.replace(c, selfcal=dataclasses.replace(c.selfcal, mount=True))
+    # one IMU sample a frame, the measurement-level simulator's exact increment: the mount is estimated
+    cfg = dataclasses.replace(c, selfcal=dataclasses.replace(c.selfcal, mount=True, mount_min_imu_per_frame=0.0))
     res = run(sim.flight(), cfg, estimators=["vision", "ekf", "smoother"], frames=sim.frames)
     out = tmp_path_factory.mktemp("run")
     write_run(res, out, cfg)
