@@ -90,13 +90,22 @@ class CalibPlan:
         """Per part: how little the flight has told of it -- the largest ratio, over the part's
         directions, of its posterior sigma to its prior sigma (the square root of the largest
         eigenvalue of ``D^-1/2 Sigma D^-1/2``, D the prior's variances): 1 when the flight says
-        nothing, 0.1 when its information is 99x the prior's in every direction."""
+        nothing, 0.1 when its information is 99x the prior's in every direction.
+
+        The prior is the given calibration's, also in a seeded plan (``seeded``): the seed is
+        what the start-up window of this flight told, not a prior of the flight. Measured
+        against the seeded sigmas an estimator that starts from them (the EKF with the mount in
+        its state) found the mount unexcited for its first 1.4 s and handed out states conditioned
+        on the given mount, 2 deg off, with the seed's tight covariance (flight A: NEES 83 over
+        the first 2 s, 13.4 over the flight)."""
         out = {}
         if cov_c is None:
             return out
         C = np.asarray(cov_c, float)
+        base = (self.seed or {}).get("base")
+        sigma = base.prior_sigma if base is not None and base.layout == self.layout else self.prior_sigma
         for name, idx in self.blocks():
-            s = np.asarray(self.prior_sigma, float)[idx]
+            s = np.asarray(sigma, float)[idx]
             Cn = C[np.ix_(idx, idx)] / np.outer(s, s)
             out[name] = float(np.sqrt(max(float(np.max(np.linalg.eigvalsh(0.5 * (Cn + Cn.T)))), 0.0)))
         return out
