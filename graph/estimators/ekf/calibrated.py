@@ -22,7 +22,7 @@ Image + IMU logs (``graph.estimators.calibration.models``): the state is at true
   and ``J_r(delta xi)`` taken as the identity (both differ from it by the size of the innovation
   or of delta xi: ~1e-3, the EKF's own linearisation error);
 - flow twist (the average over the image interval: the body twist at its midpoint, tau before
-  the stamp): the body twist at ``delta - tau`` from the state with the held rate and
+  the stamp): the body twist at ``delta - tau`` from the state with the frame's mean rate and
   acceleration, ``nu = Exp(-omega dt) R^T (v + a dt)``, seen in the frontend's body frame
   ``Ad(S^-1) [omega; nu]``; the rate rows replace the core's ``omega_m - b_g`` rows;
 - the state handed out is moved to the frame stamp (``models.shift_state``).
@@ -248,6 +248,15 @@ class CalibEkf(OffsetFastPath, Ekf):
         P[:15, 15:] = Pca
         P[15:, :15] = Pca.T
         return P
+
+    def _propagate(self, segments):
+        """``Ekf._propagate``; with several holds a frame the twist's rows get the mean acceleration
+        over the frame, ``(v_k - v_{k-1}) / dt``: the last hold's is one sample's noise (``_twist_part``)."""
+        if len(segments) < 2 or self.kind != "imu":
+            return super()._propagate(segments)
+        v0 = self.x[V_].copy()
+        w, _ = super()._propagate(segments)
+        return w, tuple(((self.x[V_] - v0) / sum(seg[2] for seg in segments)).tolist())
 
     # --- measurements -------------------------------------------------------------------------
     def _parts(self, frame: Frame, w_last, a_last) -> list:
