@@ -101,7 +101,7 @@ class SelfCalSettings:
     ekf_mount: bool = setting(False)                                   # the mount in the EKF's state (else the
     #   EKF takes the start-up window's mount as a constant correction, like the online smoother): off, as the
     #   augmented mount is inconsistent on image-level flights with a fast IMU (aprilgrid flight, 200 Hz IMU,
-    #   25 Hz images: position 0.5 -> 33 mm; README, self-calibration)
+    #   25 Hz images: the mount translation drifts to 41 mm at 5 sigma, mount NEES 31; README, self-calibration)
     startup_mount: bool = setting(False)                               # the online estimators' mount from the
     #   offline smoother over the start-up window (its sigmas times startup_sigma_scale), applied as a constant
     #   correction. Off: on the demo flight (no mount error) the 5 s window's rotation passed the gate wrongly

@@ -70,7 +70,8 @@ def test_online_smoother_uses_the_start_up_window_mount(runs, case):
 
 def test_ekf_with_the_mount_in_its_state():
     """[selfcal] ekf_mount: the mount in the EKF's augmented state (OpenVINS style) on flight A
-    (measured: mount 0.05 deg, 0.9 mm, offset 0.05 ms; position 3.0x, rotation 4.4x; NEES 19)."""
+    (measured: mount 0.07 deg, 0.9 mm, offset 0.13 ms; position 3.2x, rotation 2.0x; NEES 8.2:
+    tests/flights/test_selfcal_ekf_mount.py)."""
     dm, d = ERRORS["A"]
     sim, T_true = _flight(dm, d)
     _, off = _run(sim, _config(on=False), ("ekf",))
