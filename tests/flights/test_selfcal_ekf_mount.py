@@ -25,8 +25,8 @@ pytestmark = pytest.mark.slow
 def test_ekf_mount_is_consistent_from_the_first_frame_on_flight_a():
     """Flight A (30 s, mount 1.5/-1/1 deg, 6/-5/5 mm, +25 ms), the mount in the EKF's state and
     seeded by the start-up window: NEES within 2x its dof over the flight and over its first 2 s
-    (measured 8.2 and 8.3; 13.4 and 83 before); rotation within 2.5x and position within 3.5x
-    of the error-free flight with calibration off (measured 1.97x, 3.2x; 6.5x, 3.2x before:
+    (measured 9.2 and 8.4; 13.4 and 83 before); rotation within 2.5x and position within 3.5x
+    of the error-free flight with calibration off (measured 2.1x, 3.2x; 6.5x, 3.2x before:
     the position pays the mount translation's own sigma, 2 mm per axis after 30 s, as the
     offline smoother's 2.2x does)."""
     sim0, _ = _flight(np.zeros(6), 0.0)
