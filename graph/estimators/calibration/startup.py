@@ -133,20 +133,27 @@ def _kabsch(a, b) -> np.ndarray:
     return U @ D @ Vt
 
 
-def held_stream(frames, field: str = "gyro"):
-    """The frames' held IMU samples of ``field`` ("gyro" or "accel"): (midpoint times, values)
-    -- a held sample is the rate averaged over its interval, so it stands at its midpoint."""
-    t, g = [], []
+def held_samples(frames, field: str = "gyro"):
+    """The frames' held IMU samples of ``field`` ("gyro" or "accel"): (interval starts, interval
+    ends, values)."""
+    t0, t1, g = [], [], []
     for f in frames:
         imu = f.imu
         if imu is None:
             continue
-        ends = np.concatenate((imu.t[1:], [imu.t1]))   # (np.r_: 10 µs a call, every frame)
-        t.append(0.5 * (imu.t + ends))
+        t0.append(imu.t)
+        t1.append(np.concatenate((imu.t[1:], [imu.t1])))   # (np.r_: 10 µs a call, every frame)
         g.append(getattr(imu, field))
-    if not t:
-        return np.zeros(0), np.zeros((0, 3))
-    return np.concatenate(t), np.concatenate(g)
+    if not t0:
+        return np.zeros(0), np.zeros(0), np.zeros((0, 3))
+    return np.concatenate(t0), np.concatenate(t1), np.concatenate(g)
+
+
+def held_stream(frames, field: str = "gyro"):
+    """The frames' held IMU samples of ``field`` ("gyro" or "accel"): (midpoint times, values)
+    -- a held sample is the rate averaged over its interval, so it stands at its midpoint."""
+    t0, t1, g = held_samples(frames, field)
+    return 0.5 * (t0 + t1), g
 
 
 def imu_offset_from_frames(frames, max_lag_s: float = 0.15) -> LagEstimate | None:

@@ -31,7 +31,7 @@ from frontends.core.geometry import se3_exp_batch
 from graph.config import Config
 from graph.estimators.base import TrajectoryEstimate
 from graph.estimators.calibration.models import shift_state
-from graph.estimators.calibration.startup import held_stream
+from graph.estimators.calibration.startup import held_samples
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.factors import _Builder, batch_graph
@@ -62,42 +62,70 @@ def _batch(frames, config, has_imu, kind):
     return graph, init, key, n, b.records
 
 
-def rate_function(frames, field: str = "gyro", half_window: int = 3):
+# The half-width of the rate fit (s): the span of today's seven held samples at one sample a 50 Hz
+# frame (7 x 20 ms = 2 x 70 ms), now a time whatever the IMU's rate (rate_function).
+RATE_HALF_WIDTH_S = 0.07
+
+
+def rate_function(frames, field: str = "gyro", half_width_s: float = RATE_HALF_WIDTH_S):
     """A rate of the frames' held IMU samples at any time (the frames' stamps): piecewise linear
-    through the samples' midpoints after a local straight-line fit over 2 half_window + 1 samples.
+    through the samples' midpoints after a local straight-line fit over the 2 half_width_s around
+    each (``_moving_line``: a time, not a number of samples).
     Why smoothed: the flow twist's offset column is the change of the body twist over one frame,
     and white gyro noise in that regressor pulls the offset (errors in variables). Measured over
-    20 simulated 10 s figure-eights (tests/flights/test_selfcal_offline.py, ``mc_flights``), mean
-    NEES of the offset (1 dof; 99 % interval [0.37, 2.0]) with fits over 1 / 3 / 5 / 7 samples:
-    18.3 / 3.8 / 2.3 / 1.8 (the mount's 8.9 / 6.6 / 6.2 / 6.2 for 6 dof), and the same flights
-    without the flow twist 0.63: seven samples make the offset's sigma honest. The line's own lag
-    on a curved rate stays below 0.03 ms on noiseless flights (one or four samples a frame)."""
-    tm, val = held_stream(frames, field)
-    if not len(tm):
+    20 simulated 10 s figure-eights at one IMU sample a 50 Hz frame (tests/flights/
+    test_selfcal_offline.py, ``mc_flights``), mean NEES of the offset (1 dof; 99 % interval
+    [0.37, 2.0]) with fits over 1 / 3 / 5 / 7 samples: 18.3 / 3.8 / 2.3 / 1.8 (the mount's
+    8.9 / 6.6 / 6.2 / 6.2 for 6 dof), and the same flights without the flow twist 0.63: seven
+    samples (140 ms) make the offset's sigma honest. It is the time that counts: the regressor's
+    noise is the gyro's white noise averaged over the fit's span, q / (2 half_width_s), whatever
+    the rate; seven samples at 200 Hz (35 ms) left the sigmas overconfident (README,
+    self-calibration). The line's own lag on a curved rate stays below 0.03 ms on noiseless
+    flights (one or four samples a frame)."""
+    t0, t1, val = held_samples(frames, field)
+    if not len(t0):
         return None
-    if half_window > 0 and len(tm) > 2 * half_window + 1:
-        val = _moving_line(val, half_window)
+    tm = 0.5 * (t0 + t1)
+    if half_width_s > 0 and t1[-1] - t0[0] > 2 * half_width_s:
+        val = _moving_line(t0, t1, val, half_width_s)
     return lambda t: np.column_stack([np.interp(t, tm, val[:, j]) for j in range(3)])
 
 
-def _moving_line(x, h: int) -> np.ndarray:
-    """The value at each sample of a straight line fitted over the 2h+1 samples around it (a
-    first-order Savitzky-Golay filter: in the interior the centred mean; at the ends the line
-    through the first / last 2h+1 samples)."""
-    n = len(x)
-    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-    w = 2 * h + 1
-    out = x.copy()
-    out[h:n - h] = (c[w:] - c[:-w]) / w
-    k = np.arange(w) - h
-    for sl, centre in ((slice(0, w), h), (slice(n - w, n), n - h - 1)):
-        seg = x[sl]
-        mean = seg.mean(axis=0)
-        slope = (k[:, None] * (seg - mean)).sum(axis=0) / np.sum(k * k)
-        idx = np.arange(sl.start, sl.stop)
-        ends = idx[:h] if centre == h else idx[-h:]
-        out[ends] = mean + slope[None] * (ends - centre)[:, None]
-    return out
+def _moving_line(t0, t1, x, h: float) -> np.ndarray:
+    """The value at each held sample's midpoint of the straight line fitted by weighted least
+    squares to the samples (at their midpoints) over the window [c - h, c + h], c the midpoint
+    (moved inside the data at the ends: there the line through the first / last 2h). A sample's
+    weight is how much of its interval lies in the window (white noise of density q: a held
+    sample's variance is q / dt), so the window is a time, its edges cut samples smoothly, and a
+    rate linear in time comes out exact. With equal intervals dt and h = (m + 1/2) dt the interior
+    value is the mean of the 2m + 1 samples around (the fit over 2m + 1 samples)."""
+    ref = t0[0]
+    a, b = t0 - ref, t1 - ref
+    tm = 0.5 * (a + b)
+    c = np.clip(tm, a[0] + h, b[-1] - h)
+    # per unit of covered time: 1, t, t^2, x, x t (t the sample's midpoint, relative to c later)
+    f = np.column_stack((np.ones_like(tm), tm, tm * tm, x, x * tm[:, None]))
+    cum = np.vstack((np.zeros((1, f.shape[1])), np.cumsum(f * (b - a)[:, None], axis=0)))
+
+    def prim(q):
+        """sum over the samples of (their interval's overlap with (-inf, q]) * f"""
+        j = np.clip(np.searchsorted(a, q, side="right") - 1, 0, len(a) - 1)
+        part = np.clip(q, a[j], b[j]) - a[j]
+        return np.where((q < a[0])[:, None], 0.0, cum[j] + part[:, None] * f[j])
+
+    S = prim(c + h) - prim(c - h)
+    S0, T1, T2 = S[:, 0], S[:, 1], S[:, 2]
+    k = x.shape[1]
+    X, XT = S[:, 3:3 + k], S[:, 3 + k:]
+    S1 = T1 - c * S0                               # about the centre: s = t - c
+    S2 = T2 - 2 * c * T1 + c * c * S0
+    XS = XT - c[:, None] * X
+    det = S0 * S2 - S1 * S1
+    ok = det > 1e-9 * S0 * S2                      # (one sample in the window: its value)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
+    alpha = np.where(ok[:, None], (S2[:, None] * X - S1[:, None] * XS) * inv, X / S0[:, None])
+    beta = (S0[:, None] * XS - S1[:, None] * X) * inv
+    return alpha + beta * (tm - c)[:, None]
 
 
 def _states(values, n):
