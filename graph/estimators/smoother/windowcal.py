@@ -125,13 +125,13 @@ class WindowCalibrated(MountCorrected):
 
     # --- one window ------------------------------------------------------------------------
     def _state(self, i: int):
-        """State i as the inner smoother has it now: (pose, v, bias [gyro, accel])."""
+        """State i as the inner smoother has it now: (pose, v, gtsam bias)."""
         sm = self.inner
         if i in sm._frozen:
             s = sm._frozen[i]
-            return gtsam.Pose3(s.T_world_body), np.asarray(s.v_world, float), np.asarray(s.bias, float)
-        nav = sm._read(i)
-        return nav.pose, nav.v, nav.bias
+            return gtsam.Pose3(s.T_world_body), np.asarray(s.v_world, float), noise.to_gtsam_bias(s.bias)
+        be = sm._backend
+        return be.calculateEstimatePose3(X(i)), be.calculateEstimateVector(V(i)), be.calculateEstimateConstantBias(B(i))
 
     def _solve(self, win) -> None:
         sm = self.inner
@@ -172,14 +172,14 @@ class WindowCalibrated(MountCorrected):
             pose, v, bias = self._state(i)
             values.insert(X(j), pose3=pose)
             values.insert(V(j), vector=v)
-            values.insert(B(j), constant_bias=noise.to_gtsam_bias(bias))
+            values.insert(B(j), constant_bias=bias)
             if j == 0:
                 # vague priors (100x the run's first-state priors) at the online estimate: they
                 # keep the window's system regular without telling it anything (a prior there
                 # would be information on c, counted again in every window)
                 native.add(gtsam.PriorFactorPose3(X(0), pose, self._vague[0]))
                 native.add(gtsam.PriorFactorVector(V(0), v, self._vague[1]))
-                native.add(gtsam.PriorFactorConstantBias(B(0), noise.to_gtsam_bias(bias), self._vague[2]))
+                native.add(gtsam.PriorFactorConstantBias(B(0), bias, self._vague[2]))
                 records.append((0, f, None))
             else:
                 native.add(mf[i].rekey([X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j)]))
