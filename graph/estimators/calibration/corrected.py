@@ -1,20 +1,22 @@
-"""An online estimator fed measurements corrected by a fixed calibration estimate: the online
-smoother's self-calibration (issue 14), numpy only.
+"""An online estimator fed measurements corrected by a calibration estimate (issue 14), numpy
+only: the EKF's start-up window mount (``[selfcal] startup_mount``) and the base of the online
+smoother's windowed mount (``graph.estimators.smoother.windowcal``, which updates the estimate
+every window).
 
-The online smoother does not carry the calibration as a variable (a global variable in iSAM2 is
-re-eliminated at every update and its back-substitution touches every clique: measured O(n) per
-frame, 4.8x today's median cost over 30 s; /work/scratch/calib/NOTES.md section 5.1). It gets
-instead what the runner's start-up found before the estimators start: the IMU samples re-cut with
-the start-up offset (every estimator gets those frames), and the mount of the offline smoother
-over the start-up window (``CalibPlan.seeded``), applied here to each frame when it differs
-significantly from the given one (the plan's gate):
+Neither carries the mount as a variable of its own graph or state (the EKF can, ``ekf_mount``; a
+global variable in iSAM2 is re-eliminated at every update and its back-substitution touches every
+clique: measured O(n) per frame, 4.8x today's median cost over 30 s). They get instead what the
+runner's start-up found before the estimators start: the IMU samples re-cut with the start-up
+offset (every estimator gets those frames), and the mount of the offline smoother over the
+start-up window (``CalibPlan.seeded``), applied here to each frame when it differs significantly
+from the given one (the plan's gate):
 
 - tag pose: the frontend's ``z = X S`` (``S = T0 Exp(m) T0^-1``) becomes ``z S^-1``, its right
   perturbation ``Ad(S)`` e, so its covariance ``Ad(S) C Ad(S)^T``;
 - flow twist: the frontend's ``Ad(S^-1) xi`` becomes ``Ad(S) meas``, covariance likewise.
 
 The estimate it reports (``calibration()``) is that start-up estimate with its sigmas, the same at
-every frame. The trajectory's covariance carries the mount's uncertainty as a consider parameter
+every frame (the windowed smoother: the estimate fused so far). The trajectory's covariance carries the mount's uncertainty as a consider parameter
 (Schmidt): the body pose is the tag's through the mount, ``X = z S^-1``, so a mount error dm
 (``S_true = S Exp(J dm)``) moves every pose by the right perturbation ``-Ad(S) J dm``: the window's
 mount covariance ``Sigma_m`` adds ``Ad(S) J Sigma_m J^T Ad(S)^T`` to each state's pose block (one
