@@ -25,7 +25,10 @@ Measured in one run on one machine, so the ratios are meaningful even on a share
   figure is the target);
 - the lagged output (``smoother_lagged``, issue 18) against the fixed-lag smoother without it on
   the 20-minute flight: per-frame cost interleaved in one process, memory in child processes
-  (``graph.app.bench_lagged``).
+  (``graph.app.bench_lagged``);
+- self-calibration (issue 14): each estimator with the calibration estimated against itself
+  without, on a 30 s simulated flight with known errors (the online smoother's windowed mount,
+  the EKF's offset, the offline smoother's mount and offset; ``graph.app.bench_selfcal``).
 
 ``--repeat N`` (default 3, 1 with ``--quick``) runs the online pipeline and the floor N times
 and keeps the least (see ``pipeline_bench``). ``--quick`` shrinks every size (a smoke test: the
@@ -362,6 +365,9 @@ def main(args) -> int:
     from graph.app.bench_lagged import lagged_bench
     with stage(progress, "lagged"):
         report["lagged"] = lagged_bench(config, 0.2 if quick else 20.0)
+    from graph.app.bench_selfcal import selfcal_bench
+    with stage(progress, "self-calibration"):
+        report["selfcal"] = selfcal_bench(config, 12.0 if quick else 30.0, 1 if quick else 3)
     report["peak_rss_mb"] = peak_rss_mb()
     report["machine"]["load_after"] = _load()
     report["wall_s"] = time.perf_counter() - t_all

@@ -96,6 +96,9 @@ def summary_table(r: dict) -> str:
     if "lagged" in r:
         from graph.app.bench_lagged import summary_lines
         out += summary_lines(r["lagged"])
+    if "selfcal" in r:
+        from graph.app.bench_selfcal import summary_lines as selfcal_lines
+        out += selfcal_lines(r["selfcal"], W)
     if "peak_rss_mb" in r:
         out.append(f"{'peak memory, wall time':<{W}}{r['peak_rss_mb']:.0f} MB, {r.get('wall_s', float('nan')):.0f} s")
     return "\n".join(out)

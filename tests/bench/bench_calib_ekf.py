@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from frontends.core.calib import Calibration  # noqa: E402
+from graph.app.bench_selfcal import feed  # noqa: E402  (add + estimate per frame, shared)
 from frontends.sim import trajectory as tr  # noqa: E402
 from frontends.sim.frames import simulate_frames  # noqa: E402
 from graph.config import Config  # noqa: E402
@@ -59,19 +60,6 @@ def from_log(path: str):
     if plan is None or not plan.active:
         raise SystemExit(f"{path}: the run estimates no calibration (nothing to compare)")
     return r.frames, fl.calib, fl.has_imu, plan.without_mount()
-
-
-def feed(make, frames) -> tuple[np.ndarray, object]:
-    """Seconds of each frame's add + estimate, and the filter."""
-    e = make()
-    out = np.empty(len(frames))
-    clock = time.perf_counter
-    for i, f in enumerate(frames):
-        t0 = clock()
-        e.add(f)
-        e.estimate()
-        out[i] = clock() - t0
-    return out, e
 
 
 def compare(name: str, frames, calib, has_imu: bool, plan, repeats: int, generic: bool) -> None:
