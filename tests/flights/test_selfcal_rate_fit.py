@@ -2,10 +2,10 @@
 IMU samples: with the IMU at several samples a frame, the Monte Carlo of
 ``test_selfcal_offline.mc_flights`` still gives honest calibration sigmas.
 
-Measured (12 flights of 10 s at 8 IMU samples a 50 Hz frame): the fit over seven held samples
-(17.5 ms there) gave the offset's mean NEES 3.03 (99 % interval [0.26, 2.36]; rms error 0.36 ms
-against sigmas of 0.21 ms) and the mount's 4.96; the fit over +-70 ms gives 0.98 and 4.86 (rms
-0.28 ms, sigmas 0.27 ms)."""
+Measured (12 flights of 10 s at 8 IMU samples a 50 Hz frame): the straight line over seven held
+samples (17.5 ms there) gave the offset's mean NEES 3.03 (99 % interval [0.26, 2.36]; rms error
+0.36 ms against sigmas of 0.21 ms) and the mount's 4.96; the parabola over +-140 ms gives 1.10
+and 4.88 (rms 0.29 ms, sigmas 0.27 ms)."""
 import numpy as np
 import pytest
 

@@ -62,70 +62,85 @@ def _batch(frames, config, has_imu, kind):
     return graph, init, key, n, b.records
 
 
-# The half-width of the rate fit (s): the span of today's seven held samples at one sample a 50 Hz
-# frame (7 x 20 ms = 2 x 70 ms), now a time whatever the IMU's rate (rate_function).
-RATE_HALF_WIDTH_S = 0.07
+# The rate fit (rate_function): a parabola over +-140 ms of time, whatever the IMU's rate.
+RATE_HALF_WIDTH_S = 0.14
+RATE_ORDER = 2
+RATE_NODES_PER_WIDTH = 20       # the fitted rate is kept at nodes at least half_width / 20 apart (7 ms)
 
 
-def rate_function(frames, field: str = "gyro", half_width_s: float = RATE_HALF_WIDTH_S):
+def rate_function(frames, field: str = "gyro", half_width_s: float = RATE_HALF_WIDTH_S, order: int = RATE_ORDER):
     """A rate of the frames' held IMU samples at any time (the frames' stamps): piecewise linear
-    through the samples' midpoints after a local straight-line fit over the 2 half_width_s around
-    each (``_moving_line``: a time, not a number of samples).
-    Why smoothed: the flow twist's offset column is the change of the body twist over one frame,
-    and white gyro noise in that regressor pulls the offset (errors in variables). Measured over
-    20 simulated 10 s figure-eights at one IMU sample a 50 Hz frame (tests/flights/
-    test_selfcal_offline.py, ``mc_flights``), mean NEES of the offset (1 dof; 99 % interval
-    [0.37, 2.0]) with fits over 1 / 3 / 5 / 7 samples: 18.3 / 3.8 / 2.3 / 1.8 (the mount's
-    8.9 / 6.6 / 6.2 / 6.2 for 6 dof), and the same flights without the flow twist 0.63: seven
-    samples (140 ms) make the offset's sigma honest. It is the time that counts: the regressor's
-    noise is the gyro's white noise averaged over the fit's span, q / (2 half_width_s), whatever
-    the rate; seven samples at 200 Hz (35 ms) left the sigmas overconfident (README,
-    self-calibration). The line's own lag on a curved rate stays below 0.03 ms on noiseless
-    flights (one or four samples a frame)."""
+    through nodes at the samples' midpoints (every sample, or every few at a fast IMU: at least
+    half_width_s / 20 apart) of a local polynomial fit over the 2 half_width_s around each
+    (``_moving_line``: a time, not a number of samples; order 2: a parabola).
+    Why smoothed: the offset's columns hold the body rate (the tag pose's ``X Exp(d xi)``, the flow
+    twist's change of it over one frame), and white gyro noise in that regressor pulls the offset
+    towards zero (errors in variables). Measured over 20 simulated 10 s figure-eights at one IMU
+    sample a 50 Hz frame (tests/flights/test_selfcal_offline.py, ``mc_flights``; 99 % interval
+    [0.37, 2.0]), mean NEES of the offset with straight lines over 1 / 3 / 5 / 7 held samples:
+    18.3 / 3.8 / 2.3 / 1.8. It is the span that counts (the regressor's noise is the gyro's
+    density averaged over it, whatever the rate): seven samples at 8 a frame (17.5 ms) gave 3.03
+    over 12 such flights (interval [0.26, 2.36]), now 1.10; one sample a frame 0.99; an image-less
+    200 Hz flight whose IMU stamps are 20 ms late found 14.1 ms (NEES 147), now 19.1 ms. Why a
+    parabola: a straight line over +-70 ms (as noisy as this one) flattened the curved rate of
+    the simulator's figure-eight by 2.6 %, so the offset came out 2.6 % too large on noiseless
+    flights (0.39 ms of 15 ms); the parabola's residual 0.03 ms (README, self-calibration)."""
     t0, t1, val = held_samples(frames, field)
     if not len(t0):
         return None
     tm = 0.5 * (t0 + t1)
-    if half_width_s > 0 and t1[-1] - t0[0] > 2 * half_width_s:
-        val = _moving_line(t0, t1, val, half_width_s)
-    return lambda t: np.column_stack([np.interp(t, tm, val[:, j]) for j in range(3)])
+    if not (half_width_s > 0 and t1[-1] - t0[0] > 2 * half_width_s):
+        return lambda t: np.column_stack([np.interp(t, tm, val[:, j]) for j in range(3)])
+    at = _nodes(tm, half_width_s / RATE_NODES_PER_WIDTH)
+    fit = _moving_line(t0, t1, val, half_width_s, order, at)
+    tn = tm[at]
+    return lambda t: np.column_stack([np.interp(t, tn, fit[:, j]) for j in range(3)])
 
 
-def _moving_line(t0, t1, x, h: float) -> np.ndarray:
-    """The value at each held sample's midpoint of the straight line fitted by weighted least
-    squares to the samples (at their midpoints) over the window [c - h, c + h], c the midpoint
-    (moved inside the data at the ends: there the line through the first / last 2h). A sample's
-    weight is how much of its interval lies in the window (white noise of density q: a held
-    sample's variance is q / dt), so the window is a time, its edges cut samples smoothly, and a
-    rate linear in time comes out exact. With equal intervals dt and h = (m + 1/2) dt the interior
-    value is the mean of the 2m + 1 samples around (the fit over 2m + 1 samples)."""
-    ref = t0[0]
-    a, b = t0 - ref, t1 - ref
+def _nodes(tm, spacing: float) -> np.ndarray:
+    """Indices of the midpoints tm kept as nodes: the first, the last, and in between each one at
+    least spacing after the last kept (all of them at a slow IMU)."""
+    if len(tm) < 3 or np.min(np.diff(tm)) >= spacing:
+        return np.arange(len(tm))
+    keep = np.unique(np.searchsorted(tm, np.arange(tm[0], tm[-1], spacing)))
+    return np.unique(np.concatenate((keep, [len(tm) - 1])))
+
+
+def _moving_line(t0, t1, x, h: float, order: int = 1, at=None) -> np.ndarray:
+    """The value at held samples' midpoints (those of the indices ``at``; all by default) of the
+    polynomial (order 1: a straight line; 2: a parabola) fitted by weighted least squares to the
+    samples (at their midpoints) over the window [c - h, c + h], c the midpoint (moved inside the
+    data at the ends: there the fit over the first / last 2h). A sample's weight is how much of its
+    interval lies in the window (white noise of density q: a held sample's variance is q / dt), so
+    the window is a time, its edges cut samples smoothly, and a rate polynomial in time of at most
+    that order comes out exact. With equal intervals dt, h = (m + 1/2) dt and order 1 the interior
+    value is the mean of the 2m + 1 samples around. Sums in the window's own scaled time, one
+    offset at a time (cumulative sums of t^4 over a flight would lose the window's digits)."""
+    a, b = t0 - t0[0], t1 - t0[0]
     tm = 0.5 * (a + b)
-    c = np.clip(tm, a[0] + h, b[-1] - h)
-    # per unit of covered time: 1, t, t^2, x, x t (t the sample's midpoint, relative to c later)
-    f = np.column_stack((np.ones_like(tm), tm, tm * tm, x, x * tm[:, None]))
-    cum = np.vstack((np.zeros((1, f.shape[1])), np.cumsum(f * (b - a)[:, None], axis=0)))
-
-    def prim(q):
-        """sum over the samples of (their interval's overlap with (-inf, q]) * f"""
-        j = np.clip(np.searchsorted(a, q, side="right") - 1, 0, len(a) - 1)
-        part = np.clip(q, a[j], b[j]) - a[j]
-        return np.where((q < a[0])[:, None], 0.0, cum[j] + part[:, None] * f[j])
-
-    S = prim(c + h) - prim(c - h)
-    S0, T1, T2 = S[:, 0], S[:, 1], S[:, 2]
-    k = x.shape[1]
-    X, XT = S[:, 3:3 + k], S[:, 3 + k:]
-    S1 = T1 - c * S0                               # about the centre: s = t - c
-    S2 = T2 - 2 * c * T1 + c * c * S0
-    XS = XT - c[:, None] * X
-    det = S0 * S2 - S1 * S1
-    ok = det > 1e-9 * S0 * S2                      # (one sample in the window: its value)
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
-    alpha = np.where(ok[:, None], (S2[:, None] * X - S1[:, None] * XS) * inv, X / S0[:, None])
-    beta = (S0[:, None] * XS - S1[:, None] * X) * inv
-    return alpha + beta * (tm - c)[:, None]
+    n, k = len(tm), x.shape[1]
+    idx = np.arange(n) if at is None else np.asarray(at, int)
+    c = np.clip(tm[idx], a[0] + h, b[-1] - h)
+    first = np.searchsorted(b, c - h, side="right")           # the samples whose interval meets the window
+    last = np.searchsorted(a, c + h, side="left") - 1
+    p = order + 1
+    mom = np.zeros((2 * p - 1, len(idx)))                      # sum of w s^q
+    r = np.zeros((p, len(idx), k))                             # sum of w s^q x
+    for off in range(int(np.min(first - idx)), int(np.max(last - idx)) + 1):
+        jo = idx + off
+        j = np.clip(jo, 0, n - 1)
+        w = np.where((jo >= first) & (jo <= last), np.minimum(b[j], c + h) - np.maximum(a[j], c - h), 0.0) / h
+        s = (tm[j] - c) / h                                    # about the centre, in units of h
+        xj = x[j]
+        for q in range(2 * p - 1):
+            mom[q] += w
+            if q < p:
+                r[q] += w[:, None] * xj
+            w = w * s
+    M = np.stack([np.stack([mom[i + m] for m in range(p)], axis=-1) for i in range(p)], axis=-2)   # (N, p, p)
+    beta = np.linalg.solve(M + 1e-12 * np.eye(p), np.moveaxis(r, 0, 1))                           # (N, p, k)
+    pw = ((tm[idx] - c) / h)[:, None] ** np.arange(p)
+    return np.einsum("np,npk->nk", pw, beta)
 
 
 def _states(values, n):
