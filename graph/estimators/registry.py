@@ -55,7 +55,7 @@ def _smoother(mode: str, lagged: bool = False):
         from graph.estimators.smoother.online import Smoother
         sm = Smoother(config, calib=flight.calib, has_imu=flight.has_imu, mode=mode, lagged=lagged)
         if plan is not None and plan.active and plan.kind == "imu":   # the start-up's offset (and window mount)
-            if plan.layout.mount and config.selfcal.online_window_s > 0:
+            if config.selfcal.online_window_s > 0:      # the mount and / or the offset, as the flight goes
                 from graph.estimators.smoother.windowcal import WindowCalibrated
                 return WindowCalibrated(sm, plan, config, config.selfcal.online_window_s)
             from graph.estimators.calibration.corrected import MountCorrected

@@ -267,7 +267,14 @@ def calibration_convergence(histories: dict):
                 ax.fill_between(t, scale * (v[:, j] - 3 * s[:, j]), scale * (v[:, j] + 3 * s[:, j]),
                                 color=_color(name), alpha=0.08)
             ax.set_ylabel(unit)
-    axes[0].legend(fontsize=7, ncol=3)
+    legend = False
+    for ax in axes:
+        if not ax.get_legend_handles_labels()[0]:      # no estimator estimates it (the mount: an IMU
+            ax.text(0.5, 0.5, "not estimated", transform=ax.transAxes, ha="center", va="center",
+                    color="0.5")                       # of one sample a packet)
+        elif not legend:
+            ax.legend(fontsize=7, ncol=3)
+            legend = True
     axes[0].set_title("online calibration estimates (change from the given mount; offset) with ±3σ")
     axes[-1].set_xlabel("t [s]")
     _margins(fig, left=0.1, top=0.94, hspace=0.12)

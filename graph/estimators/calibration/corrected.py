@@ -122,7 +122,8 @@ class MountCorrected:
         T0 = np.asarray(plan.T0, float)
         self.S = T0 @ exp6(m) @ inv4(T0) if self.applied else None
         self._Si_Ad = None if self.S is None else (inv4(self.S), adj6(self.S))
-        self.consider = None if cov is None else consider_pose_cov(plan, c, cov, m, self.S, self.applied)
+        self.consider = (None if cov is None or not plan.layout.mount
+                         else consider_pose_cov(plan, c, cov, m, self.S, self.applied))
 
     def add(self, frame) -> None:
         self.inner.add(frame if self.S is None else corrected_frame(frame, self.S, *self._Si_Ad))

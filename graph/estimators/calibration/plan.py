@@ -272,7 +272,8 @@ class CalibEstimate:
 class CalibHistory:
     """An online estimator's calibration over the flight: at each frame's time t, the estimate's
     change from the given calibration in the body frame -- rotation (rad), translation (m) -- and
-    the offsets (s), with their sigmas (NaN where absent)."""
+    the offsets (s), with their sigmas (NaN where absent: the mount of an estimator that does
+    not estimate it, so the figure draws nothing for it)."""
 
     t: list = field(default_factory=list)
     values: list = field(default_factory=list)     # (7,): rot xyz, trans xyz, offset
@@ -282,11 +283,11 @@ class CalibHistory:
         T0 = np.asarray(T0, float)
         v = np.full(7, np.nan)
         s = np.full(7, np.nan)
-        v[:3] = so3_log(est.T_body_cam[:3, :3] @ T0[:3, :3].T)
-        v[3:6] = est.T_body_cam[:3, 3] - T0[:3, 3]
         off, var = ((est.time_offset_imu_s, est.var_time_offset_imu) if est.time_offset_imu_s is not None
                     else (est.time_offset_twist_s, est.var_time_offset_twist))
-        if est.cov_mount_body is not None:
+        if est.cov_mount_body is not None:           # an estimator that does not estimate the mount: NaN
+            v[:3] = so3_log(est.T_body_cam[:3, :3] @ T0[:3, :3].T)
+            v[3:6] = est.T_body_cam[:3, 3] - T0[:3, 3]
             s[:6] = np.sqrt(np.clip(np.diag(est.cov_mount_body), 0.0, None))
         if off is not None:
             v[6] = off
