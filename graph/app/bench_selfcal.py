@@ -153,10 +153,10 @@ def selfcal_bench(config, duration: float = 30.0, repeats: int = 3) -> dict:
 
 def summary_lines(r: dict, width: int = 34) -> list:
     o, e, f = r["smoother_online"], r["ekf"], r["offline"]
-    return [f"{'selfcal: online smoother':<{width}}x{o['ratio']:.2f} a frame ({o['plain_ms']:.3f} -> "
-            f"{o['calibrated_ms']:.3f} ms; {o['windows']} window solves of {o['window_solve_ms']:.0f} ms; "
-            f"the seed once {o['seed_s']:.2f} s; target <= 1.3)",
-            f"{'selfcal: EKF (offset)':<{width}}x{e['ratio']:.2f} a frame ({e['plain_ms']:.3f} -> "
-            f"{e['calibrated_ms']:.3f} ms)",
-            f"{'selfcal: offline smoother':<{width}}x{f['ratio']:.2f} ({f['plain_s']:.2f} -> {f['calibrated_s']:.2f} s; "
-            f"target <= 2)"]
+    return [(f"{'selfcal: online smoother':<{width}}x{o['ratio']:.2f} a frame ({o['plain_ms']:.3f} -> "
+             f"{o['calibrated_ms']:.3f} ms; {o['windows']} window solves of {o['window_solve_ms']:.0f} ms; "
+             f"the seed once {o['seed_s']:.2f} s; target <= 1.3)"),
+            (f"{'selfcal: EKF (offset)':<{width}}x{e['ratio']:.2f} a frame ({e['plain_ms']:.3f} -> "
+             f"{e['calibrated_ms']:.3f} ms)"),
+            (f"{'selfcal: offline smoother':<{width}}x{f['ratio']:.2f} ({f['plain_s']:.2f} -> {f['calibrated_s']:.2f} s; "
+             f"target <= 2)")]

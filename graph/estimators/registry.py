@@ -45,7 +45,7 @@ def _ekf(variant: str, name: str):
             plan = plan.seed["base"]
         if outside and (plan.seed is not None or not own.active):
             from graph.estimators.calibration.corrected import MountCorrected
-            return MountCorrected(ekf, plan)
+            return MountCorrected(ekf, plan, apply_p=config.selfcal.online_apply_p)
         return ekf
     return make
 

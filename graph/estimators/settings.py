@@ -102,11 +102,11 @@ class SelfCalSettings:
     #   EKF takes the start-up window's mount as a constant correction, like the online smoother): off, as the
     #   augmented mount is inconsistent on image-level flights with a fast IMU (aprilgrid flight, 200 Hz IMU,
     #   25 Hz images: the mount translation drifts to 41 mm at 5 sigma, mount NEES 31; README, self-calibration)
-    startup_mount: bool = setting(False)                               # the EKF's mount (without ekf_mount) from
+    startup_mount: bool = setting(True)                                # the EKF's mount (without ekf_mount) from
     #   the offline smoother over the start-up window (its sigmas times startup_sigma_scale), applied as a constant
-    #   correction (the online smoother always starts from it and refines it: online_window_s). Off: a 5 s
-    #   window's rotation can pass the gate wrongly (demo flight, before the mount needed an IMU at its own rate:
-    #   EKF 0.108 -> 0.494 deg, NEES 8 -> 774); on flights with a mount error it helps (README)
+    #   correction where it passes the gate at online_apply_p (the online smoother always starts from it and
+    #   refines it: online_window_s). At apply_p (0.2) a 5 s window's rotation passed wrongly on the demo flight
+    #   (before the mount needed an IMU at its own rate: EKF 0.108 -> 0.494 deg, NEES 8 -> 774); README
     online_window_s: float = setting(5.0, 0, 3600)                     # s of flight per window solve of the
     #   online smoother's mount (smoother.windowcal: fused over the flight, seeded by the start-up window; 0: the
     #   start-up window's mount only, with startup_mount)

@@ -50,9 +50,9 @@ def test_metrics_json_calibration_has_the_contract_form(written):
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
         assert "time_offset_imu_s" in part and "time_offset_twist_s" not in part   # an IMU log
         assert set(part["sigma"]) == SIGMA_KEYS
-    for part in (c["given"], c["estimated"]["smoother"]):          # the EKF's mount: only with ekf_mount
+    # the EKF's mount: the start-up window's ([selfcal] startup_mount), or its own with ekf_mount
+    for part in (c["given"], c["estimated"]["smoother"], c["estimated"]["ekf"]):
         assert len(part["sigma"]["rotation_deg"]) == 3 and len(part["sigma"]["translation_m"]) == 3
-    assert c["estimated"]["ekf"]["sigma"]["rotation_deg"] is None
     for part in [c["given"], *c["estimated"].values()]:
         assert part["sigma"]["time_offset_twist_s"] is None
     for part in c["estimated"].values():

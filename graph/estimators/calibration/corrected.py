@@ -35,7 +35,7 @@ import numpy as np
 from graph.estimators.calibration.fast import adj6, exp6, inv4, jr6_small
 from graph.estimators.calibration.plan import CalibHistory
 
-__all__ = ["MountCorrected", "corrected_frame", "consider_pose_cov"]
+__all__ = ["MountCorrected", "consider_pose_cov", "corrected_frame", "mount_gate"]
 
 
 def _replaced(obj, **changes):
@@ -86,14 +86,29 @@ def consider_pose_cov(plan, c, cov_c, m, S, applied: bool) -> np.ndarray:
     return 0.5 * (out + out.T)
 
 
+def mount_gate(plan, gate, c, cov) -> dict:
+    """{part: used}: the mount's rotation and translation at ``gate``'s level, the offset at the
+    plan's own (the gate is stricter for the mount alone: its window sigma is what a wrong switch
+    costs the trajectory)."""
+    used = {k: v[1] for k, v in plan.significance(c, cov).items()}
+    if gate is not plan:
+        sig = gate.significance(c, cov)
+        used.update({k: sig[k][1] for k in ("rotation", "translation") if k in sig})
+    return used
+
+
 class MountCorrected:
     """``inner`` (an online estimator) fed frames corrected by the seeded plan's mount (none when
     the plan has no seed: then only the calibration it reports, the given mount and the start-up's
-    offset with the prior's sigmas); every other attribute is the inner estimator's."""
+    offset with the prior's sigmas); every other attribute is the inner estimator's. apply_p:
+    the gate's level for the window's mount (``[selfcal] online_apply_p`` for the EKF: a 5 s
+    window's sigma is several times the flight's)."""
 
-    def __init__(self, inner, plan):
+    def __init__(self, inner, plan, apply_p: float | None = None):
         self.inner = inner
         self.plan = plan
+        # the gate of the window's mount (None: the plan's apply_p)
+        self._gate = plan if apply_p is None else dataclasses.replace(plan, apply_p=float(apply_p))
         seed = plan.seed or {}
         est = seed.get("estimate")
         if est is None:                   # no window: the given mount and the start-up's offset (re-cut)
@@ -111,8 +126,7 @@ class MountCorrected:
         plan = self.plan
         self._estimate = est
         if used is None:
-            sig = plan.significance(c, cov) if cov is not None else {}
-            used = {k: v[1] for k, v in sig.items()}
+            used = mount_gate(self.plan, self._gate, c, cov) if cov is not None else {}
         self.used = dict(used)
         self.applied = bool(used.get("rotation", False) or used.get("translation", False))
         m = c[:6].copy()

@@ -28,18 +28,16 @@ per ``online_window_s`` (~0.1 ms a frame amortised: tests/bench/bench_windowcal.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from graph.estimators.calibration.corrected import MountCorrected
+from graph.estimators.calibration.corrected import MountCorrected, mount_gate
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.calibrated import _Problem
 
-__all__ = ["WindowCalibrated", "window_information", "fuse"]
+__all__ = ["WindowCalibrated", "fuse", "window_information"]
 
 VAGUE = 100.0          # the window's first-state priors: this times the run's
 # a changed correction restarts iSAM2 when a part is switched on or off, or when it moves by more
@@ -86,8 +84,8 @@ class WindowCalibrated(MountCorrected):
     not); window_s: seconds of flight per window solve."""
 
     def __init__(self, inner, plan, config, window_s: float):
-        self.config = config                                  # (the gate reads it in _use)
-        super().__init__(inner, plan)
+        self.config = config
+        super().__init__(inner, plan, apply_p=config.selfcal.online_apply_p)
         self.base = (plan.seed or {}).get("base", plan)      # the plan with the given prior
         self.config = config
         self.window_s = float(window_s)
@@ -212,7 +210,8 @@ class WindowCalibrated(MountCorrected):
 
     def _use(self, est, c, cov, used: dict | None = None) -> None:
         """``MountCorrected._use``, and a restart of the inner smoother when the correction
-        changes. Each window's gate decides anew at ``[selfcal] online_apply_p`` (0.05: stricter
+        changes. Each window's gate decides anew, the mount's parts at ``[selfcal]
+        online_apply_p`` (``corrected.mount_gate``; 0.05: stricter
         than the offline smoother's one test at apply_p, 0.2, because the online decision is
         taken on the windows so far, whose sigma is several times the flight's, and a part
         switched on wrongly costs the trajectory about that much; measured: on the 26 s course
@@ -221,8 +220,7 @@ class WindowCalibrated(MountCorrected):
         mount error: rotation 430-2000, translation 8-29, switched on at the seed or the first
         window)."""
         if used is None and cov is not None:
-            gate = dataclasses.replace(self.plan, apply_p=float(self.config.selfcal.online_apply_p))
-            used = {name: v[1] for name, v in gate.significance(c, cov).items()}
+            used = mount_gate(self.plan, self._gate, c, cov)
         S_old = getattr(self, "S", None)
         used_old = getattr(self, "used", None)
         super()._use(est, c, cov, used)
