@@ -90,20 +90,21 @@ def test_online_smoother_estimates_the_mount_as_the_flight_goes(runs, case):
     assert on[name]["position_rmse_m"] < 0.5 * off[name]["position_rmse_m"]
 
 
-def test_online_mount_switched_on_late_restarts_the_smoother_without_a_transient():
+@pytest.mark.parametrize("name", ["smoother_online", "smoother_fixed_lag"])
+def test_online_mount_switched_on_late_restarts_the_smoother_without_a_transient(name):
     """A flight whose start-up window (0.5 s here) says nothing of the mount: the first window
     solve (5.5 s) switches the correction on and iSAM2 restarts around its newest state
     (``Smoother.restart``), so the half second after the switch is already near the settled
     error, not a transient of the two corrections meeting in one graph (measured on flight B:
     5.5 mm in the half second after the switch against 3.9 mm settled; 9.0 mm without the
-    restart: 2.3x)."""
+    restart: 2.3x; the fixed-lag smoother 5.4 against 9.2 mm)."""
     dm, d = ERRORS["B"]
     sim, _ = _flight(dm, d)
-    res, on = _run(sim, _config(on=True, startup_s=0.5), ("smoother_online",))
-    e = res.estimates["smoother_online"]
+    res, on = _run(sim, _config(on=True, startup_s=0.5), (name,))
+    e = res.estimates[name]
     truth = sim.flight().truth.at(e.t)
     err = np.linalg.norm(e.p_world_body - truth.p_world_body, axis=1)
-    t, v, s = res.calibration["histories"]["smoother_online"].arrays()
+    t, v, s = res.calibration["histories"][name].arrays()
     t_on = t[np.flatnonzero(np.any(np.diff(v, axis=0) != 0, axis=1))[0] + 1]
     rms = lambda a, b: float(np.sqrt(np.mean(err[(e.t >= a) & (e.t < b)] ** 2)))
     assert 5.0 < t_on < 6.0

@@ -3,6 +3,7 @@ joint X/V/B marginal information as one prior), the earlier states frozen. With 
 must change the causal estimates by a small fraction of their own sigma (what is lost: the
 relinearisation of the past); with a right factor D the newest pose moves by exactly D."""
 import numpy as np
+import pytest
 
 from frontends.core.calib import Calibration
 from frontends.core.geometry import make_T, so3_exp, so3_log
@@ -18,10 +19,11 @@ def _flight():
                            twist_sigma=(0.01, 0.01)).frames
 
 
-def test_a_restart_without_a_correction_keeps_the_online_estimates():
+@pytest.mark.parametrize("mode,lagged", [("online", False), ("fixed_lag", False), ("fixed_lag", True)])
+def test_a_restart_without_a_correction_keeps_the_online_estimates(mode, lagged):
     frames = _flight()
     cfg = Config()
-    a, b = Smoother(cfg), Smoother(cfg)
+    a, b = Smoother(cfg, mode=mode, lagged=lagged), Smoother(cfg, mode=mode, lagged=lagged)
     k = len(frames) // 2
     for j, f in enumerate(frames):
         a.add(f)
@@ -40,6 +42,10 @@ def test_a_restart_without_a_correction_keeps_the_online_estimates():
     # the states before the restart keep their estimates in the smoothed trajectory
     tb = b.trajectory(with_cov=False)
     assert np.all(np.isfinite(tb.p_world_body[:k]))
+    if lagged:                      # and the lagged output keeps a covariance for every frame
+        lg = b.lagged_trajectory()
+        assert np.all(np.isfinite(lg.cov[:, 0, 0]))
+        assert b.stats["lagged_early"] > 0
 
 
 def test_a_restart_moves_the_newest_pose_by_its_right_factor():

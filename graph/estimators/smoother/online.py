@@ -47,6 +47,7 @@ from graph.config import Config
 from graph.estimators.base import State, TrajectoryEstimate
 from graph.estimators.smoother import lagged as lagcov
 from graph.estimators.smoother import models as noise
+from graph.estimators.smoother import rebuild
 from graph.estimators.smoother.factors import (
     _Builder,
     _joint_cov,
@@ -371,51 +372,12 @@ class Smoother:
             self._lag.start(i, vals, point)   # no information: answers None until a start succeeds
 
     def _freeze_all(self, backend) -> None:
-        """Online: every state not frozen yet keeps the backend's current estimate."""
-        try:
-            est = backend.calculateEstimate()
-            for j in range(self._n):
-                if j not in self._frozen and est.exists(X(j)):
-                    self._frozen[j] = _state_at(est, j, self._t[self._row_of(j)], self.has_imu)
-        except RuntimeError:
-            pass
+        rebuild.freeze_all(self, backend)
 
     def restart(self, D=None) -> bool:
-        """Online: rebuild the backend around the newest state -- its estimate, the pose moved
-        by the right factor D (4x4, ``X D``) when given, with its joint X/V/B marginal
-        information as one prior -- the earlier states keeping their current estimates. The
-        windowed self-calibration (``smoother.windowcal``) calls it when the mount correction of
-        the frames changes, so frames corrected before and after never meet in one graph (their
-        conflict would be a step in the body pose the IMU factors resist). -> whether it did."""
-        if self.mode != "online" or self._n == 0:
-            return False
-        i = self._n - 1
-        keys = lagcov.state_keys(i)
-        try:
-            nav = self._read(i)
-            F = self._backend.jointMarginalInformation(keys).fullMatrix()
-            L = np.linalg.cholesky(0.5 * (F + F.T))
-        except (RuntimeError, IndexError, np.linalg.LinAlgError):
-            return False
-        pose = nav.pose if D is None else nav.pose.compose(gtsam.Pose3(np.asarray(D, float)))
-        vals = _nav_values(i, pose, nav.v, nav.gtsam_bias())
-        # F = U^T U: the prior's whitened rows, zero residual (F is in the tangent at the old pose:
-        # at X D it is Ad(D^-1) of it, the identity to the mount change's size, ~1e-2)
-        U = L.T
-        jf = gtsam.JacobianFactor(keys[0], U[:, :6], keys[1], U[:, 6:9], keys[2], U[:, 9:], np.zeros(15),
-                                  gtsam.noiseModel.Unit.Create(15))
-        g = gtsam.NonlinearFactorGraph()
-        g.add(gtsam.LinearContainerFactor(jf, vals))
-        backend = self._new_backend()
-        try:
-            backend.update(g, vals)
-        except RuntimeError:
-            return False
-        self._freeze_all(self._backend)
-        self._backend = backend
-        self._last = _Nav(pose, nav.v, nav.bias, nav.cov, gbias=nav.gbias)
-        self.stats["restarts"] = self.stats.get("restarts", 0) + 1
-        return True
+        """``smoother.rebuild.restart``: the backend rebuilt around the newest state (its pose
+        moved by the right factor D), the earlier states frozen. -> whether it did."""
+        return rebuild.restart(self, D)
 
     def _row_of(self, i: int) -> int:
         # rows and state indices differ only by the frames before the first tag pose
