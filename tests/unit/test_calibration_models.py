@@ -168,3 +168,22 @@ def test_layout_and_mount_covariance_frames():
     C[2, 2] = 1.0
     Cb = mount_cov_body(T0, C)
     assert Cb[2, 2] == pytest.approx(1.0) and abs(Cb[0, 0]) < 1e-12
+
+
+def test_the_mount_is_estimated_only_where_the_imu_runs_at_its_own_rate():
+    """[selfcal] mount_min_imu_per_frame: one IMU sample held a packet (the course .mat) leaves the
+    mount out of the plan (the held sample's model error biased it: README), the IMU at its own
+    rate keeps it; 0 keeps it always, mount = false never; without the count (None) the setting
+    alone decides."""
+    from frontends.core.calib import Calibration
+    from graph.estimators.calibration.plan import plan_for
+    from graph.estimators.settings import SelfCalSettings
+
+    cal = Calibration.default()
+    on = lambda s, n: plan_for(s, cal, True, False, None, n).layout.mount
+    assert not on(SelfCalSettings(), 1.0)
+    assert on(SelfCalSettings(), 4.0)
+    assert on(SelfCalSettings(), None)
+    assert on(SelfCalSettings(mount_min_imu_per_frame=0.0), 1.0)
+    assert not on(SelfCalSettings(mount=False), 8.0)
+    assert plan_for(SelfCalSettings(), cal, True, False, None, 1.0).layout.offset     # the offset stays
