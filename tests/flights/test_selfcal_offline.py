@@ -127,9 +127,10 @@ def test_errors_make_today_inconsistent_and_calibration_restores_it():
     assert on["smoother"]["rotation_rmse_deg"] < 0.1 * off["smoother"]["rotation_rmse_deg"]
 
 
-def mc_flights(n: int = 20, duration: float = 10.0, seed0: int = 100, config=None, **kw):
+def mc_flights(n: int = 20, duration: float = 10.0, seed0: int = 100, config=None, name: str = "smoother", **kw):
     """n short figure-eights with random mount errors (<= 2 deg, <= 1 cm) and IMU offsets
-    (+-30 ms): per flight the calibration's NEES (mount 6, offset 1, all 7) against the truth."""
+    (+-30 ms): per flight estimator ``name``'s calibration NEES (mount 6, offset 1, all 7)
+    against the truth."""
     rng = np.random.default_rng(seed0)
     out = []
     for k in range(n):
@@ -140,8 +141,8 @@ def mc_flights(n: int = 20, duration: float = 10.0, seed0: int = 100, config=Non
         d = float(rng.uniform(-0.03, 0.03))
         sim, T_true = _flight(np.r_[rot, pos], d, duration=duration, seed=seed0 + k,
                               period=float(rng.uniform(4.0, 6.0)), yaw_rate=float(rng.uniform(0.2, 0.5)), **kw)
-        res, _ = _run(sim, config or _config())
-        est = res.calibration["estimates"]["smoother"]
+        res, _ = _run(sim, config or _config(), (name,))
+        est = res.calibration["estimates"][name]
         err = est.errors_to(T_true, imu_true=d)
         e7 = np.r_[np.radians(err["rotation_deg"]), err["translation_m"], err["time_offset_imu_s"]]
         out.append({"mount": err["mount_nees"], "offset": err["time_offset_imu_nees"], "err": e7,
@@ -154,6 +155,22 @@ def test_monte_carlo_calibration_sigmas_are_honest():
     """20 flights of 10 s: the mean NEES of the mount (6 dof) and of the offset (1 dof) inside
     their 99 % chi-square intervals for 20 samples."""
     runs = mc_flights(20, 10.0)
+    mount = np.mean([r["mount"] for r in runs])
+    offset = np.mean([r["offset"] for r in runs])
+    lo6, hi6 = chi2_interval(6, len(runs), 0.99)
+    lo1, hi1 = chi2_interval(1, len(runs), 0.99)
+    assert lo6 <= mount <= hi6, (mount, lo6, hi6)
+    assert lo1 <= offset <= hi1, (offset, lo1, hi1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["smoother_online", "ekf"])
+def test_monte_carlo_online_calibration_sigmas_are_honest(name):
+    """The same 20 random errors on flights of 12 s (the start-up window's 5 s seed and one
+    window solve of the online smoother; the EKF: its own offset, the seed's mount): the online
+    estimators' calibration at the last frame, mean NEES inside the 99 % chi-square intervals
+    (measured: online smoother mount 5.70, offset 1.09; EKF 5.98, 1.21)."""
+    runs = mc_flights(20, 12.0, name=name)
     mount = np.mean([r["mount"] for r in runs])
     offset = np.mean([r["offset"] for r in runs])
     lo6, hi6 = chi2_interval(6, len(runs), 0.99)
