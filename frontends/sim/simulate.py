@@ -209,8 +209,11 @@ def simulate(traj: Trajectory, calib: Calibration | None = None, opts: SimOption
         # the IMU on its own clock and rate (frontends.sim.imu), from its own random stream
         from frontends.sim.imu import imu_times, simulate_imu
         t_imu = imu_times(max(t_all[0] - 1.0 / opts.imu_rate_hz, 0.0), t_all[-1], opts.imu_rate_hz)
+        # its sample stamped t measured at t - d, d the calibration's time_offset_imu_s (the truth
+        # the simulation is made with: a run given another calibration sees that offset as an error)
         own = simulate_imu(traj, t_imu, noise, opts.gyro_bias0, opts.accel_bias0,
-                           np.random.default_rng(np.random.SeedSequence(opts.seed, spawn_key=(6,))))
+                           np.random.default_rng(np.random.SeedSequence(opts.seed, spawn_key=(6,))),
+                           time_offset_imu_s=float(calib.time_offset_imu_s))
 
     # ---- tags ------------------------------------------------------------------------------
     # in blocks of frames: one block of 2000 frames x 108 tags x 5 points is ~30 MB per array
