@@ -150,17 +150,20 @@ def mc_flights(n: int = 20, duration: float = 10.0, seed0: int = 100, config=Non
     return out
 
 
+def assert_honest(runs, p: float = 0.99) -> None:
+    """The mean NEES over ``mc_flights`` runs of the mount (6 dof) and of the offset (1 dof)
+    inside their chi-square intervals at p for that many samples."""
+    for key, dof in (("mount", 6), ("offset", 1)):
+        mean = float(np.mean([r[key] for r in runs]))
+        lo, hi = chi2_interval(dof, len(runs), p)
+        assert lo <= mean <= hi, (key, mean, lo, hi)
+
+
 @pytest.mark.slow
 def test_monte_carlo_calibration_sigmas_are_honest():
     """20 flights of 10 s: the mean NEES of the mount (6 dof) and of the offset (1 dof) inside
     their 99 % chi-square intervals for 20 samples."""
-    runs = mc_flights(20, 10.0)
-    mount = np.mean([r["mount"] for r in runs])
-    offset = np.mean([r["offset"] for r in runs])
-    lo6, hi6 = chi2_interval(6, len(runs), 0.99)
-    lo1, hi1 = chi2_interval(1, len(runs), 0.99)
-    assert lo6 <= mount <= hi6, (mount, lo6, hi6)
-    assert lo1 <= offset <= hi1, (offset, lo1, hi1)
+    assert_honest(mc_flights(20, 10.0))
 
 
 @pytest.mark.slow
@@ -170,10 +173,4 @@ def test_monte_carlo_online_calibration_sigmas_are_honest(name):
     window solve of the online smoother; the EKF: its own offset, the seed's mount): the online
     estimators' calibration at the last frame, mean NEES inside the 99 % chi-square intervals
     (measured: online smoother mount 5.70, offset 1.09; EKF 5.98, 1.21)."""
-    runs = mc_flights(20, 12.0, name=name)
-    mount = np.mean([r["mount"] for r in runs])
-    offset = np.mean([r["offset"] for r in runs])
-    lo6, hi6 = chi2_interval(6, len(runs), 0.99)
-    lo1, hi1 = chi2_interval(1, len(runs), 0.99)
-    assert lo6 <= mount <= hi6, (mount, lo6, hi6)
-    assert lo1 <= offset <= hi1, (offset, lo1, hi1)
+    assert_honest(mc_flights(20, 12.0, name=name))
