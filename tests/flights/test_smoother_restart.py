@@ -58,3 +58,26 @@ def test_a_restart_moves_the_newest_pose_by_its_right_factor():
     assert sm.restart(D)
     after = sm._read(sm._n - 1).pose.matrix()
     np.testing.assert_allclose(after, before @ D, atol=1e-12)
+
+
+def test_a_window_that_fails_leaves_the_run_and_the_calibration_as_they_were():
+    """A window solve that raises (a recovered backend, a singular window) is counted in
+    ``stats_windows['failed']``; the flight goes on with the estimate it had (here the prior)."""
+    from graph.estimators.calibration.plan import plan_for
+    from graph.estimators.settings import SelfCalSettings
+    from graph.estimators.smoother.windowcal import WindowCalibrated
+
+    frames = _flight()
+    cfg = Config()
+    plan = plan_for(SelfCalSettings(mount=True), Calibration.default(), True, False, None)
+    w = WindowCalibrated(Smoother(cfg), plan, cfg, 2.0)
+
+    def fail(win, mf):
+        raise RuntimeError("Indeterminant linear system")
+    w._window = fail
+    for f in frames:
+        w.add(f)
+        assert w.estimate() is not None or f is frames[0]
+    assert w.stats_windows["failed"] >= 3 and w.stats_windows["solved"] == 0
+    np.testing.assert_allclose(w.calibration().T_body_cam, Calibration.default().T_body_cam)
+    assert not w.inner.motion_factors or min(w.inner.motion_factors) > len(frames) // 2   # not kept

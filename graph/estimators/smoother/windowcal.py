@@ -139,7 +139,8 @@ class WindowCalibrated(MountCorrected):
             if len(win) < 10 or np.any(np.diff(idx) != 1):
                 raise RuntimeError("window not contiguous")
             c_w, cov_w, steps = self._window(win, mf)
-        except (RuntimeError, IndexError, np.linalg.LinAlgError):
+        except (RuntimeError, IndexError, KeyError, ValueError, np.linalg.LinAlgError):
+            # (a window the smoother could not give: a recovered backend, a singular window)
             self.stats_windows["failed"] += 1
             c_w = None
         finally:
