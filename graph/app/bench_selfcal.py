@@ -158,5 +158,5 @@ def summary_lines(r: dict, width: int = 34) -> list:
              f"the seed once {o['seed_s']:.2f} s; target <= 1.3)"),
             (f"{'selfcal: EKF (offset)':<{width}}x{e['ratio']:.2f} a frame ({e['plain_ms']:.3f} -> "
              f"{e['calibrated_ms']:.3f} ms)"),
-            (f"{'selfcal: offline smoother':<{width}}x{f['ratio']:.2f} ({f['plain_s']:.2f} -> {f['calibrated_s']:.2f} s; "
-             f"target <= 2)")]
+            (f"{'selfcal: offline smoother':<{width}}x{f['ratio']:.2f} ({f['plain_s']:.2f} -> "
+             f"{f['calibrated_s']:.2f} s; target <= 2)")]

@@ -16,7 +16,8 @@ from the given one (the plan's gate):
 - flow twist: the frontend's ``Ad(S^-1) xi`` becomes ``Ad(S) meas``, covariance likewise.
 
 The estimate it reports (``calibration()``) is that start-up estimate with its sigmas, the same at
-every frame (the windowed smoother: the estimate fused so far). The trajectory's covariance carries the mount's uncertainty as a consider parameter
+every frame (the windowed smoother: the estimate fused so far). The trajectory's covariance
+carries the mount's uncertainty as a consider parameter
 (Schmidt): the body pose is the tag's through the mount, ``X = z S^-1``, so a mount error dm
 (``S_true = S Exp(J dm)``) moves every pose by the right perturbation ``-Ad(S) J dm``: the window's
 mount covariance ``Sigma_m`` adds ``Ad(S) J Sigma_m J^T Ad(S)^T`` to each state's pose block (one

@@ -32,7 +32,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from graph.estimators.calibration.corrected import MountCorrected, mount_gate
+from graph.estimators.calibration.corrected import MountCorrected
 from graph.estimators.smoother import calib_factors as cf
 from graph.estimators.smoother import models as noise
 from graph.estimators.smoother.calibrated import _Problem
@@ -84,7 +84,6 @@ class WindowCalibrated(MountCorrected):
     not); window_s: seconds of flight per window solve."""
 
     def __init__(self, inner, plan, config, window_s: float):
-        self.config = config
         super().__init__(inner, plan, apply_p=config.selfcal.online_apply_p)
         self.base = (plan.seed or {}).get("base", plan)      # the plan with the given prior
         self.config = config
@@ -97,7 +96,6 @@ class WindowCalibrated(MountCorrected):
         self._win: list = []                                  # (raw frame, state index) of this window
         self._infos: list = []
         self._c = np.asarray(self.base.prior_mean, float).copy()
-        self._cov = None                                      # the fused covariance (None: the prior's)
         seed = plan.seed
         self._t_seed = -np.inf        # the seed's frames: their information is in it already
         if seed is not None and seed.get("cov_c") is not None:
@@ -106,7 +104,6 @@ class WindowCalibrated(MountCorrected):
             self._infos.append(window_information(seed["c"], seed["cov_c"], self.base.prior_mean,
                                                   self.base.prior_sigma))
             self._c = np.asarray(seed["c"], float).copy()
-            self._cov = np.asarray(seed["cov_c"], float).copy()
         self._history: list = []                              # per frame: the estimate then
         self.windows: list = []                               # (t first, t last, c_w, Sigma_w) per window solved
         self.stats_windows = {"solved": 0, "failed": 0, "gn_steps": []}
@@ -153,7 +150,7 @@ class WindowCalibrated(MountCorrected):
         self.windows.append((win[0][0].t, win[-1][0].t, c_w, cov_w))
         self._infos.append(window_information(c_w, cov_w, self.base.prior_mean, self.base.prior_sigma))
         c, cov = fuse(self.base.prior_mean, self.base.prior_sigma, self._infos)
-        self._c, self._cov = c, cov
+        self._c = c
         self._use(self.base.estimate(c, cov), c, cov)
 
     def _window(self, win, mf, max_steps: int = 3, tol: float = 3.0):
@@ -220,17 +217,15 @@ class WindowCalibrated(MountCorrected):
         5.4 (limit 7.8 at 0.05, 4.6 at 0.2: switched on, 0.075 -> 0.32 deg); flights A / B with a
         mount error: rotation 430-2000, translation 8-29, switched on at the seed or the first
         window)."""
-        if used is None and cov is not None:
-            used = mount_gate(self.plan, self._gate, c, cov)
         S_old = getattr(self, "S", None)
         used_old = getattr(self, "used", None)
-        super()._use(est, c, cov, used)
-        self.used_changed = used_old is not None and used_old != self.used
+        super()._use(est, c, cov, used)                       # (the gate: corrected.mount_gate)
+        switched = used_old is not None and used_old != self.used
         if S_old is None and self.S is None:
             return
         D = (np.eye(4) if S_old is None else S_old) @ (np.eye(4) if self.S is None else self._Si_Ad[0])
         step = np.abs(D - np.eye(4))
-        if self.inner._n and (self.used_changed or np.max(step[:3, :3]) > RESTART_ROT or np.max(step[:3, 3]) > RESTART_POS):
+        if self.inner._n and (switched or np.max(step[:3, :3]) > RESTART_ROT or np.max(step[:3, 3]) > RESTART_POS):
             # the frames from now on are corrected anew: X_new = z S_new^-1 = X_old S_old S_new^-1
             self.inner.restart(D)
 
